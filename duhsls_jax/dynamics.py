@@ -1,0 +1,176 @@
+"""Equations of motion of the DUH-SLS, built from the geometry by automatic differentiation.
+
+With the point positions r_i(q) of `geometry` and J_i = d r_i / d q:
+
+  T = 1/2 sum_i m_i |J_i qdot|^2 + 1/2 (I1 eta1dot^2 + I2 eta2dot^2 + I3 epsdot^2)
+  U = g sum_i m_i r_i.y
+
+Lagrange's equations (paper Eq. 4) give M(q) qddot = h(q, qdot, u) with
+
+  M = sum_i m_i J_i^T J_i + diag(0, 0, I3, 0, 0, I1, I2)
+  h = sum_j J_j^T F_j - sum_i m_i J_i^T (dJ_i/dt qdot)
+
+where F_j are the forces at their points (gravity and drag at the centroids,
+thrust at the rotor hubs, paper Eq. 7-9) and dJ_i/dt qdot is the second
+directional derivative of r_i along qdot (a nested jvp). `paper_equations`
+holds the hand-expanded Eq. (10) as an independent check.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import geometry
+from ._checks import check_finite, check_shape
+from .geometry import NUM_CONTROLS, NUM_COORDINATES, NUM_STATES
+from .params import Params, hover_thrusts
+from .wind import airspeed, drag_force
+
+
+class Mechanics(NamedTuple):
+    """The terms of M(q) qddot = h for one state and control."""
+
+    mass_matrix: jnp.ndarray  # M(q), (7, 7), SI
+    velocity_product: jnp.ndarray  # sum m_i J_i^T Jdot_i qdot, (7,)
+    gravity: jnp.ndarray  # dU/dq, (7,)
+    thrust_force: jnp.ndarray  # generalized thrust force Q, (7,)
+    drag_force: jnp.ndarray  # generalized drag force, (7,) (zero without wind)
+
+
+def _point_positions(q, params):
+    p = geometry.body_positions(q, params)
+    return jnp.stack([p.uah1, p.uah2, p.load, p.hub1, p.hub2])  # (5, 2)
+
+
+def _masses(params):
+    return jnp.stack([params.m1, params.m2, params.m3])
+
+
+def _rotational_inertia(params, like):
+    zero = jnp.zeros((), like.dtype)
+    return jnp.stack([zero, zero, params.I3, zero, zero, params.I1, params.I2])
+
+
+def thrust_vectors(control, eta1, eta2):
+    """Thrust forces F1, F2 (each (2,), N) of Eq. (7): P_i (-sin(lambda_i + eta_i), cos(...))."""
+    P1, P2, thrust_angle1, thrust_angle2 = control[0], control[1], control[2], control[3]
+    direction1, direction2 = thrust_angle1 + eta1, thrust_angle2 + eta2
+    return (
+        P1 * jnp.stack([-jnp.sin(direction1), jnp.cos(direction1)]),
+        P2 * jnp.stack([-jnp.sin(direction2), jnp.cos(direction2)]),
+    )
+
+
+def mechanics(state, control, params: Params, wind_speed=None) -> Mechanics:
+    """All terms of the equations of motion at one state and control.
+
+    Args:
+        state: (14,) [q, qdot], SI units and rad.
+        control: (4,) [P1, P2, lambda1, lambda2], N and rad.
+        params: model parameters.
+        wind_speed: None for no aerodynamic force (Eq. 10), or V_air in m/s.
+
+    Returns:
+        Mechanics with M (7, 7) and the generalized force terms (7,).
+    """
+    q, qdot = state[:NUM_COORDINATES], state[NUM_COORDINATES:]
+    positions = lambda q_: _point_positions(q_, params)  # noqa: E731
+    jacobians = jax.jacfwd(positions)(q)  # (5, 2, 7)
+    point_velocity = lambda q_: jax.jvp(positions, (q_,), (qdot,))[1]  # noqa: E731
+    velocities, bias_accelerations = jax.jvp(point_velocity, (q,), (qdot,))  # (5, 2) each
+
+    masses = _masses(params)
+    mass_jacobians = jacobians[:3]  # centroids of UAH1, UAH2, load
+    mass_matrix = jnp.einsum("i,iaj,iak->jk", masses, mass_jacobians, mass_jacobians)
+    mass_matrix = mass_matrix + jnp.diag(_rotational_inertia(params, q))
+    velocity_product = jnp.einsum("i,iaj,ia->j", masses, mass_jacobians, bias_accelerations[:3])
+    gravity = params.g * jnp.einsum("i,ij->j", masses, mass_jacobians[:, 1, :])
+
+    c = geometry.unpack(q)
+    thrust1, thrust2 = thrust_vectors(control, c.eta1, c.eta2)
+    thrust_force = jacobians[3].T @ thrust1 + jacobians[4].T @ thrust2
+
+    if wind_speed is None:
+        drag = jnp.zeros_like(q)
+    else:
+        areas = (params.S1, params.S2, params.S3)
+        drag = sum(
+            mass_jacobians[i].T
+            @ drag_force(airspeed(velocities[i], wind_speed), params.Cd, params.rho, areas[i])
+            for i in range(3)
+        )
+    return Mechanics(mass_matrix, velocity_product, gravity, thrust_force, drag)
+
+
+def generalized_acceleration(state, control, params: Params, wind_speed=None):
+    """qddot (7,) from M qddot = Q_thrust + Q_drag - dU/dq - velocity products."""
+    m = mechanics(state, control, params, wind_speed)
+    rhs = m.thrust_force + m.drag_force - m.gravity - m.velocity_product
+    return jnp.linalg.solve(m.mass_matrix, rhs)
+
+
+def _state_derivative(state, control, params, wind_speed):
+    qddot = generalized_acceleration(state, control, params, wind_speed)
+    return jnp.concatenate([state[NUM_COORDINATES:], qddot])
+
+
+def state_derivative(state, control, params: Params, wind_speed=None):
+    """d state / dt of the DUH-SLS (paper Eq. 12, or Eq. A1 with wind).
+
+    Jittable, vmappable and differentiable in every argument. Concrete inputs
+    are checked; traced ones pass through.
+
+    Args:
+        state: (14,) [x_s, y_s, eps, theta1, theta2, eta1, eta2, and their
+            rates], m, rad, m/s, rad/s.
+        control: (4,) [P1, P2, lambda1, lambda2], N and rad.
+        params: model parameters.
+        wind_speed: None means the paper's Eq. (10), with no aerodynamic force.
+            A number (0.0 included) means Appendix A's drag on both
+            helicopters and the load against their airspeed, with a wind of
+            that speed (m/s) blowing towards -x.
+
+    Returns:
+        (14,) time derivative of the state.
+
+    Raises:
+        ValueError: a wrong shape, or a concrete NaN or infinite entry.
+
+    Examples:
+        >>> import duhsls_jax as dj, jax.numpy as jnp
+        >>> p = dj.Params()
+        >>> dj.state_derivative(dj.hover_state(15.0, 5.0), dj.hover_control(p), p)
+    """
+    check_shape("state", state, (NUM_STATES,))
+    check_shape("control", control, (NUM_CONTROLS,))
+    check_finite("state", state)
+    check_finite("control", control)
+    if wind_speed is not None:
+        check_finite("wind_speed", wind_speed)
+    return _state_derivative(jnp.asarray(state), jnp.asarray(control), params, wind_speed)
+
+
+def energy(state, params: Params):
+    """Kinetic and potential energy (T, U), J, of Eq. (5); U = 0 at y = 0."""
+    q, qdot = state[:NUM_COORDINATES], state[NUM_COORDINATES:]
+    m = mechanics(state, jnp.zeros(NUM_CONTROLS, state.dtype), params)
+    kinetic = 0.5 * qdot @ m.mass_matrix @ qdot
+    positions = _point_positions(q, params)
+    potential = params.g * _masses(params) @ positions[:3, 1]
+    return kinetic, potential
+
+
+def hover_state(x_s=0.0, y_s=0.0, dtype=None):
+    """The level hover state at load position (x_s, y_s): all angles and rates zero, (14,)."""
+    state = jnp.zeros(NUM_STATES, dtype=dtype or jnp.result_type(float))
+    return state.at[0].set(x_s).at[1].set(y_s)
+
+
+def hover_control(params: Params, dtype=None):
+    """The hover equilibrium control [(m1 + m3/2) g, (m2 + m3/2) g, 0, 0], (4,)."""
+    P1, P2 = hover_thrusts(params)
+    zero = jnp.zeros((), dtype=dtype or jnp.result_type(P1))
+    return jnp.stack([P1 + zero, P2 + zero, zero, zero])

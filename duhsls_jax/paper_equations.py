@@ -1,0 +1,208 @@
+"""The paper's hand-expanded Eq. (10) and (A1), with the lost signs restored and typos fixed.
+
+An independent second implementation of the model, written term by term from
+the printed equations (docs: model.md), used by the tests to check
+`dynamics`, which derives the same equations from the geometry. Fixes:
+
+- rows are in q order (x_s, y_s, eps, theta1, theta2, eta1, eta2); the paper
+  prints the eps row last, which makes its "M" look unsymmetric;
+- row y_s: the UAH2 velocity-product terms are cos(theta2) and cos(eta2)
+  (printed sin, in Eq. 10 and A1 alike);
+- drag is f_i = -1/2 Cd rho S_i |V_i| V_i (the printed arctan direction is
+  only right while v_x + V_air > 0).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .params import Params
+from .wind import airspeed, drag_force
+
+
+def mass_matrix(q, params: Params):
+    """M(q) (7, 7) read off the qddot coefficients of Eq. (10)."""
+    x_s, y_s, eps, th1, th2, eta1, eta2 = (q[i] for i in range(7))
+    m1, m2, m3, b, l1, l2 = params.m1, params.m2, params.m3, params.b, params.l1, params.l2
+    s = params.L / 2
+    total = m1 + m2 + m3
+    zero = jnp.zeros_like(eps)
+    rows = [
+        [
+            total,
+            zero,
+            s * jnp.sin(eps) * (m1 - m2),
+            -m1 * l1 * jnp.cos(th1),
+            -m2 * l2 * jnp.cos(th2),
+            -m1 * b * jnp.cos(eta1),
+            -m2 * b * jnp.cos(eta2),
+        ],
+        [
+            zero,
+            total,
+            s * jnp.cos(eps) * (m2 - m1),
+            -m1 * l1 * jnp.sin(th1),
+            -m2 * l2 * jnp.sin(th2),
+            -m1 * b * jnp.sin(eta1),
+            -m2 * b * jnp.sin(eta2),
+        ],
+        [
+            s * (m1 - m2) * jnp.sin(eps),
+            s * (m2 - m1) * jnp.cos(eps),
+            s**2 * m1 + s**2 * m2 + params.I3,
+            s * m1 * l1 * jnp.sin(th1 - eps),
+            -s * m2 * l2 * jnp.sin(th2 - eps),
+            s * m1 * b * jnp.sin(eta1 - eps),
+            -s * m2 * b * jnp.sin(eta2 - eps),
+        ],
+        [
+            -m1 * l1 * jnp.cos(th1),
+            -m1 * l1 * jnp.sin(th1),
+            s * m1 * l1 * jnp.sin(th1 - eps),
+            m1 * l1**2,
+            zero,
+            m1 * b * l1 * jnp.cos(eta1 - th1),
+            zero,
+        ],
+        [
+            -m2 * l2 * jnp.cos(th2),
+            -m2 * l2 * jnp.sin(th2),
+            -s * m2 * l2 * jnp.sin(th2 - eps),
+            zero,
+            m2 * l2**2,
+            zero,
+            m2 * b * l2 * jnp.cos(eta2 - th2),
+        ],
+        [
+            -m1 * b * jnp.cos(eta1),
+            -m1 * b * jnp.sin(eta1),
+            s * m1 * b * jnp.sin(eta1 - eps),
+            m1 * b * l1 * jnp.cos(eta1 - th1),
+            zero,
+            params.I1 + m1 * b**2,
+            zero,
+        ],
+        [
+            -m2 * b * jnp.cos(eta2),
+            -m2 * b * jnp.sin(eta2),
+            -s * m2 * b * jnp.sin(eta2 - eps),
+            zero,
+            m2 * b * l2 * jnp.cos(eta2 - th2),
+            zero,
+            params.I2 + m2 * b**2,
+        ],
+    ]
+    return jnp.stack([jnp.stack([jnp.asarray(v) + zero for v in row]) for row in rows])
+
+
+def _velocity_terms(q, qdot, params):
+    """The qdot^2 terms of Eq. (10), on the left-hand side, (7,)."""
+    _, _, eps, th1, th2, eta1, eta2 = (q[i] for i in range(7))
+    _, _, deps, dth1, dth2, deta1, deta2 = (qdot[i] for i in range(7))
+    m1, m2, b, l1, l2 = params.m1, params.m2, params.b, params.l1, params.l2
+    s = params.L / 2
+    return jnp.stack(
+        [
+            m1 * (s * deps**2 * jnp.cos(eps) + l1 * dth1**2 * jnp.sin(th1) + b * deta1**2 * jnp.sin(eta1))
+            + m2 * (-s * deps**2 * jnp.cos(eps) + l2 * dth2**2 * jnp.sin(th2) + b * deta2**2 * jnp.sin(eta2)),
+            m1 * (s * deps**2 * jnp.sin(eps) - l1 * dth1**2 * jnp.cos(th1) - b * deta1**2 * jnp.cos(eta1))
+            + m2 * (-s * deps**2 * jnp.sin(eps) - l2 * dth2**2 * jnp.cos(th2) - b * deta2**2 * jnp.cos(eta2)),
+            s * m1 * l1 * jnp.cos(th1 - eps) * dth1**2
+            + s * m1 * b * jnp.cos(eta1 - eps) * deta1**2
+            - s * m2 * l2 * jnp.cos(th2 - eps) * dth2**2
+            - s * m2 * b * jnp.cos(eta2 - eps) * deta2**2,
+            -s * m1 * l1 * deps**2 * jnp.cos(th1 - eps) - m1 * b * l1 * jnp.sin(eta1 - th1) * deta1**2,
+            s * m2 * l2 * deps**2 * jnp.cos(th2 - eps) - m2 * b * l2 * jnp.sin(eta2 - th2) * deta2**2,
+            -s * m1 * b * deps**2 * jnp.cos(eta1 - eps) + m1 * b * l1 * jnp.sin(eta1 - th1) * dth1**2,
+            s * m2 * b * jnp.cos(eta2 - eps) * deps**2 + m2 * b * l2 * jnp.sin(eta2 - th2) * dth2**2,
+        ]
+    )
+
+
+def _gravity_terms(q, params):
+    """The g terms of Eq. (10), on the left-hand side, (7,)."""
+    _, _, eps, th1, th2, eta1, eta2 = (q[i] for i in range(7))
+    m1, m2, m3, b, l1, l2, g = params.m1, params.m2, params.m3, params.b, params.l1, params.l2, params.g
+    s = params.L / 2
+    zero = jnp.zeros_like(eps)
+    return jnp.stack(
+        [
+            zero,
+            (m1 + m2 + m3) * g + zero,
+            -s * m1 * g * jnp.cos(eps) + s * m2 * g * jnp.cos(eps),
+            -m1 * g * l1 * jnp.sin(th1),
+            -m2 * g * l2 * jnp.sin(th2),
+            -m1 * g * b * jnp.sin(eta1),
+            -m2 * g * b * jnp.sin(eta2),
+        ]
+    )
+
+
+def generalized_thrust(q, control, params: Params):
+    """Q1..Q7 of Eq. (9), (7,)."""
+    _, _, eps, th1, th2, eta1, eta2 = (q[i] for i in range(7))
+    P1, P2, lam1, lam2 = (control[i] for i in range(4))
+    s, hub = params.L / 2, params.a + params.b
+    return jnp.stack(
+        [
+            -P1 * jnp.sin(eta1 + lam1) - P2 * jnp.sin(eta2 + lam2),
+            P1 * jnp.cos(eta1 + lam1) + P2 * jnp.cos(eta2 + lam2),
+            -s * P1 * jnp.cos(eta1 + lam1 - eps) + s * P2 * jnp.cos(eta2 + lam2 - eps),
+            P1 * params.l1 * jnp.sin(eta1 + lam1 - th1),
+            P2 * params.l2 * jnp.sin(eta2 + lam2 - th2),
+            hub * P1 * jnp.sin(lam1),
+            hub * P2 * jnp.sin(lam2),
+        ]
+    )
+
+
+def _drag_terms(q, qdot, params, wind_speed):
+    """The f terms of Eq. (A1), moved to the right-hand side, (7,)."""
+    _, _, eps, th1, th2, eta1, eta2 = (q[i] for i in range(7))
+    dx, dy, deps, dth1, dth2, deta1, deta2 = (qdot[i] for i in range(7))
+    b, l1, l2 = params.b, params.l1, params.l2
+    s = params.L / 2
+    v_uah1 = jnp.stack(
+        [
+            dx + s * jnp.sin(eps) * deps - l1 * jnp.cos(th1) * dth1 - b * jnp.cos(eta1) * deta1,
+            dy - s * jnp.cos(eps) * deps - l1 * jnp.sin(th1) * dth1 - b * jnp.sin(eta1) * deta1,
+        ]
+    )
+    v_uah2 = jnp.stack(
+        [
+            dx - s * jnp.sin(eps) * deps - l2 * jnp.cos(th2) * dth2 - b * jnp.cos(eta2) * deta2,
+            dy + s * jnp.cos(eps) * deps - l2 * jnp.sin(th2) * dth2 - b * jnp.sin(eta2) * deta2,
+        ]
+    )
+    v_load = jnp.stack([dx, dy])
+    f1x, f1y = drag_force(airspeed(v_uah1, wind_speed), params.Cd, params.rho, params.S1)
+    f2x, f2y = drag_force(airspeed(v_uah2, wind_speed), params.Cd, params.rho, params.S2)
+    fsx, fsy = drag_force(airspeed(v_load, wind_speed), params.Cd, params.rho, params.S3)
+    return jnp.stack(
+        [
+            f1x + f2x + fsx,
+            f1y + f2y + fsy,
+            s * ((f1x - f2x) * jnp.sin(eps) + (f2y - f1y) * jnp.cos(eps)),
+            -l1 * (f1x * jnp.cos(th1) + f1y * jnp.sin(th1)),
+            -l2 * (f2x * jnp.cos(th2) + f2y * jnp.sin(th2)),
+            -b * (f1x * jnp.cos(eta1) + f1y * jnp.sin(eta1)),
+            -b * (f2x * jnp.cos(eta2) + f2y * jnp.sin(eta2)),
+        ]
+    )
+
+
+def right_hand_side(state, control, params: Params, wind_speed=None):
+    """h(q, qdot, u) (7,) of M qddot = h, from Eq. (10) (or A1 when wind_speed is a number)."""
+    q, qdot = state[:7], state[7:]
+    h = generalized_thrust(q, control, params) - _gravity_terms(q, params) - _velocity_terms(q, qdot, params)
+    if wind_speed is not None:
+        h = h + _drag_terms(q, qdot, params, wind_speed)
+    return h
+
+
+def state_derivative(state, control, params: Params, wind_speed=None):
+    """d state / dt from the hand-expanded equations, (14,)."""
+    qddot = jnp.linalg.solve(
+        mass_matrix(state[:7], params), right_hand_side(state, control, params, wind_speed)
+    )
+    return jnp.concatenate([state[7:], qddot])
