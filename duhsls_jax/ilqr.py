@@ -1,0 +1,359 @@
+"""The iLQR solver of the paper's Section 3.2: offline iterations, then the online feedback law.
+
+Each iteration (paper Steps 2-5): linearise the discrete model along the
+nominal trajectory (A_k, B_k by `jax.jacfwd`, all k at once), run the backward
+Riccati recursion (`lqr.riccati_backward`, under `lax.scan`), update, and
+check the relative cost decrease. Two update rules:
+
+- "robust" (default): nonlinear rollout with the feedback law
+  u = u* + alpha k + K (x - x*), backtracking over alpha with an Armijo test
+  against the expected decrease, and Levenberg-Marquardt regularisation of
+  Q_uu that adapts (down on success, up on failure);
+- "paper": the paper's Step 4 as printed: dX propagated through the linear
+  model, full step (alpha = 1), no line search; the new "trajectory"
+  X* + dX is not a rollout of u* + du (see `ILQRSolution.defect`).
+
+Control limits are enforced in the backward pass (box QP, see `lqr`). The
+whole loop is a `lax.while_loop`, so `solve` jits and vmaps: a batch of
+problems solves in one call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ._checks import check_finite, check_shape
+from .cost import CostWeights, total_cost, validate_weights
+from .discretisation import Discretisation, linearize, model_step, rollout
+from .geometry import NUM_CONTROLS, NUM_STATES
+from .lqr import riccati_backward
+from .params import Params
+
+CONVERGED, MAX_ITERATIONS, DIVERGED, STALLED = 0, 1, 2, 3
+STATUS_NAMES = ("converged", "iteration_limit", "diverged", "stalled")
+VARIANTS = ("robust", "paper")
+
+
+def status_name(status) -> str:
+    """Human-readable name of a solver status code."""
+    return STATUS_NAMES[int(status)]
+
+
+class ILQRProblem(NamedTuple):
+    """An optimal control problem of the form of Eq. (15)."""
+
+    initial_state: jnp.ndarray  # X_1, (14,)
+    reference: jnp.ndarray  # Xc_k, (N + 1, 14)
+    control_ref: jnp.ndarray  # u_ref_k, (N, 4): hover control (default) or 0 (paper-literal)
+    weights: CostWeights  # Q, R, F
+    params: Params  # the design model's parameters
+
+
+@dataclasses.dataclass(frozen=True)
+class ILQRConfig:
+    """Static solver settings (they shape the compiled code).
+
+    Attributes:
+        ts: sampling time Ts, s.
+        integrator: "rk4" or "euler" (the paper's Eq. 13).
+        variant: "robust" or "paper" (module doc).
+        max_iterations: cap on backward/forward attempts.
+        tolerance: stop when (J_old - J_new) / J_old < tolerance (Step 5).
+        enforce_limits: box-constrained backward pass at the control limits.
+        regularization_init, regularization_min, regularization_max: mu schedule.
+        regularization_factor: mu is multiplied/divided by this on failure/success.
+        line_search_steps: alpha = 1, 1/2, ..., 2^-(steps - 1).
+        armijo: accept when actual decrease >= armijo * expected decrease.
+    """
+
+    ts: float = 0.01
+    integrator: str = "rk4"
+    variant: str = "robust"
+    max_iterations: int = 50
+    tolerance: float = 1e-6
+    enforce_limits: bool = True
+    regularization_init: float = 1e-6
+    regularization_min: float = 1e-9
+    regularization_max: float = 1e10
+    regularization_factor: float = 10.0
+    line_search_steps: int = 10
+    armijo: float = 1e-4
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant {self.variant!r} is unknown: use one of {VARIANTS}")
+        if self.max_iterations < 1:
+            raise ValueError(f"max_iterations = {self.max_iterations} must be >= 1")
+        if not self.tolerance > 0:
+            raise ValueError(f"tolerance = {self.tolerance} must be > 0")
+
+    @property
+    def step(self) -> Discretisation:
+        """The design model's discrete dynamics F_d (no wind)."""
+        return model_step(self.ts, self.integrator)
+
+
+class ILQRSolution(NamedTuple):
+    """The result of `solve`; `status` is never hidden: check it."""
+
+    states: jnp.ndarray  # X_opt, (N + 1, 14)
+    controls: jnp.ndarray  # u_opt, (N, 4)
+    gains: jnp.ndarray  # K_k, (N, 4, 14): du = K (x - x_opt) for the online law
+    feedforward: jnp.ndarray  # k_k of the last backward pass, (N, 4)
+    cost: jnp.ndarray  # J at the solution
+    cost_history: jnp.ndarray  # (max_iterations + 1,): J after each attempt, padded with the last value
+    iterations: jnp.ndarray  # accepted updates
+    status: jnp.ndarray  # CONVERGED, MAX_ITERATIONS, DIVERGED or STALLED
+    regularization: jnp.ndarray  # final mu
+    defect: jnp.ndarray  # max |X_{k+1} - F_d(X_k, u_k)| (0 for "robust", > 0 for "paper")
+
+
+class _Loop(NamedTuple):
+    states: jnp.ndarray
+    controls: jnp.ndarray
+    gains: jnp.ndarray
+    feedforward: jnp.ndarray
+    cost: jnp.ndarray
+    history: jnp.ndarray
+    attempt: jnp.ndarray
+    accepted: jnp.ndarray
+    status: jnp.ndarray
+    done: jnp.ndarray
+    mu: jnp.ndarray
+
+
+def _limits(params: Params, dtype):
+    low = jnp.stack([params.thrust_min, params.thrust_min, params.thrust_angle_min, params.thrust_angle_min])
+    high = jnp.stack([params.thrust_max, params.thrust_max, params.thrust_angle_max, params.thrust_angle_max])
+    return low.astype(dtype), high.astype(dtype)
+
+
+def _cost(problem: ILQRProblem, states, controls):
+    return total_cost(states, controls, problem.reference, problem.control_ref, problem.weights)
+
+
+def _feedback_rollout(step, problem, states, controls, K, k, alpha, low, high):
+    """Nonlinear rollout of u = clip(u* + alpha k + K (x - x*))."""
+    times = step.dt * jnp.arange(controls.shape[0], dtype=controls.dtype)
+
+    def body(x, inputs):
+        x_nom, u_nom, K_k, k_k, t = inputs
+        u = jnp.clip(u_nom + alpha * k_k + K_k @ (x - x_nom), low, high)
+        x_next = step(x, u, t, problem.params)
+        return x_next, (x_next, u)
+
+    _, (xs, us) = jax.lax.scan(body, problem.initial_state, (states[:-1], controls, K, k, times))
+    return jnp.concatenate([problem.initial_state[None], xs]), us
+
+
+def _linear_update(problem, states, controls, A, B, K, k, low, high):
+    """The paper's Step 4: dX_{k+1} = A dX + B du, du = k + K dX, X_new = X* + dX."""
+    def body(dx, inputs):
+        A_k, B_k, K_k, k_k, u_nom = inputs
+        du = jnp.clip(u_nom + k_k + K_k @ dx, low, high) - u_nom
+        return A_k @ dx + B_k @ du, (dx, du)
+
+    dx_last, (dxs, dus) = jax.lax.scan(body, jnp.zeros_like(problem.initial_state), (A, B, K, k, controls))
+    return states + jnp.concatenate([dxs, dx_last[None]]), controls + dus
+
+
+def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
+    step = config.step
+    Q, R, F = problem.weights
+    dtype = loop.states.dtype
+    low, high = _limits(problem.params, dtype)
+    A, B = linearize(step, loop.states, loop.controls, problem.params)
+    lx = (loop.states[:-1] - problem.reference[:-1]) @ Q
+    lu = (loop.controls - problem.control_ref) @ R
+    terminal_gradient = F @ (loop.states[-1] - problem.reference[-1])
+    bounds = (low - loop.controls, high - loop.controls) if config.enforce_limits else (None, None)
+    back = riccati_backward(A, B, lx, lu, problem.weights, terminal_gradient, loop.mu,
+                            *bounds, k_init=loop.feedforward)
+
+    if config.variant == "paper":
+        new_states, new_controls = _linear_update(problem, loop.states, loop.controls, A, B,
+                                                  back.K, back.k, low, high)
+        new_cost = _cost(problem, new_states, new_controls)
+        accept = back.success & (new_cost < loop.cost)
+    else:
+        def try_alpha(carry):
+            i, _, _, _, _ = carry
+            alpha = jnp.asarray(0.5, dtype) ** i
+            xs, us = _feedback_rollout(step, problem, loop.states, loop.controls, back.K, back.k,
+                                       alpha, low, high)
+            cost = _cost(problem, xs, us)
+            expected = -(alpha * back.expected_linear + alpha**2 * back.expected_quadratic)
+            ok = (cost < loop.cost) & ((loop.cost - cost) >= config.armijo * expected)
+            return i + 1, ok, xs, us, cost
+
+        init = (jnp.array(0), jnp.array(False), loop.states, loop.controls, loop.cost)
+        _, accept, new_states, new_controls, new_cost = jax.lax.while_loop(
+            lambda c: back.success & ~c[1] & (c[0] < config.line_search_steps), try_alpha, init
+        )
+        accept = accept & back.success
+
+    relative_decrease = (loop.cost - new_cost) / jnp.maximum(jnp.abs(loop.cost), jnp.finfo(dtype).tiny)
+    converged = accept & (relative_decrease < config.tolerance)
+    mu_up = jnp.maximum(loop.mu * config.regularization_factor, config.regularization_min)
+    mu_down = jnp.maximum(loop.mu / config.regularization_factor, config.regularization_min)
+    mu = jnp.where(accept, mu_down, mu_up)
+    if config.variant == "paper":
+        # No regularisation schedule in the paper: a cost increase ends the iteration.
+        mu = loop.mu
+        stalled = ~accept
+    else:
+        stalled = ~accept & (mu > config.regularization_max)
+    attempt = loop.attempt + 1
+    status = jnp.where(converged, CONVERGED, jnp.where(stalled, STALLED, MAX_ITERATIONS))
+    keep = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
+    cost = keep(new_cost, loop.cost)
+    return _Loop(
+        states=keep(new_states, loop.states),
+        controls=keep(new_controls, loop.controls),
+        gains=jnp.where(back.success, back.K, loop.gains),
+        feedforward=jnp.where(back.success, back.k, loop.feedforward),
+        cost=cost,
+        history=loop.history.at[attempt].set(cost),
+        attempt=attempt,
+        accepted=loop.accepted + accept.astype(loop.accepted.dtype),
+        status=status,
+        done=converged | stalled | (attempt >= config.max_iterations),
+        mu=mu,
+    )
+
+
+def _defect(step, problem, states, controls):
+    times = step.dt * jnp.arange(controls.shape[0], dtype=controls.dtype)
+    predicted = jax.vmap(step, in_axes=(0, 0, 0, None))(states[:-1], controls, times, problem.params)
+    return jnp.max(jnp.abs(predicted - states[1:]))
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _solve(problem: ILQRProblem, initial_controls, config: ILQRConfig) -> ILQRSolution:
+    step = config.step
+    dtype = problem.initial_state.dtype
+    low, high = _limits(problem.params, dtype)
+    controls = jnp.clip(initial_controls.astype(dtype), low, high)
+    states = rollout(step, problem.initial_state, controls, problem.params)
+    cost = _cost(problem, states, controls)
+    n = controls.shape[0]
+    loop = _Loop(
+        states=states,
+        controls=controls,
+        gains=jnp.zeros((n, NUM_CONTROLS, NUM_STATES), dtype),
+        feedforward=jnp.zeros((n, NUM_CONTROLS), dtype),
+        cost=cost,
+        history=jnp.full(config.max_iterations + 1, cost),
+        attempt=jnp.array(0),
+        accepted=jnp.array(0),
+        status=jnp.array(MAX_ITERATIONS),
+        done=~jnp.isfinite(cost),
+        mu=jnp.asarray(config.regularization_init, dtype),
+    )
+    loop = jax.lax.while_loop(lambda s: ~s.done, functools.partial(_iteration, config, problem), loop)
+    history = jnp.where(jnp.arange(config.max_iterations + 1) > loop.attempt, loop.cost, loop.history)
+    finite = jnp.isfinite(loop.cost) & jnp.all(jnp.isfinite(loop.states)) & jnp.all(jnp.isfinite(loop.gains))
+    status = jnp.where(finite, loop.status, DIVERGED)
+    return ILQRSolution(
+        states=loop.states,
+        controls=loop.controls,
+        gains=loop.gains,
+        feedforward=loop.feedforward,
+        cost=loop.cost,
+        cost_history=history,
+        iterations=loop.accepted,
+        status=status,
+        regularization=loop.mu,
+        defect=_defect(step, problem, loop.states, loop.controls),
+    )
+
+
+def validate_problem(problem: ILQRProblem, initial_controls) -> None:
+    """Raise ValueError for wrong shapes, non-finite values or non-PSD weights (concrete values)."""
+    check_shape("initial_state", problem.initial_state, (NUM_STATES,))
+    check_finite("initial_state", problem.initial_state)
+    n = initial_controls.shape[0] if hasattr(initial_controls, "shape") else len(initial_controls)
+    check_shape("reference", problem.reference, (n + 1, NUM_STATES))
+    check_shape("control_ref", problem.control_ref, (n, NUM_CONTROLS))
+    check_shape("initial_controls", initial_controls, (n, NUM_CONTROLS))
+    check_finite("reference", problem.reference)
+    check_finite("control_ref", problem.control_ref)
+    check_finite("initial_controls", initial_controls)
+    validate_weights(problem.weights)
+
+
+def solve(problem: ILQRProblem, initial_controls, config: ILQRConfig = ILQRConfig()) -> ILQRSolution:
+    """Solve the problem by iLQR from an initial control sequence.
+
+    Args:
+        problem: initial state, reference, control reference, weights, params.
+        initial_controls: (N, 4) initial guess (see `initial_guess`).
+        config: static settings.
+
+    Returns:
+        ILQRSolution; a numerically diverging run ends with status DIVERGED,
+        never with an exception.
+
+    Raises:
+        ValueError: a wrong shape, a NaN input or a non-PSD weight (concrete inputs).
+    """
+    validate_problem(problem, initial_controls)
+    return _solve(problem, jnp.asarray(initial_controls), config)
+
+
+def _online_law(states, controls, gains, k, t, state):
+    i = jnp.minimum(k, controls.shape[0] - 1)
+    return controls[i] + gains[i] @ (state - states[i])
+
+
+def ilqr_policy(solution: ILQRSolution):
+    """The online law of Eq. (24-25): u_k = u_opt_k + K_k (X_k - X_opt_k), as a policy.
+
+    The feedforward terms of Eq. (24) vanish at convergence (they are the last
+    backward pass's k, already folded into u_opt), so the law uses the
+    feedback term only. Beyond the horizon the last gain and control are
+    held. The simulator saturates the result at the actuator limits.
+    """
+    return jax.tree_util.Partial(_online_law, solution.states, solution.controls, solution.gains)
+
+
+INITIALISATIONS = ("lqr", "hover", "zero")
+
+
+def initial_guess(problem: ILQRProblem, method: str = "lqr", config: ILQRConfig = ILQRConfig()):
+    """An initial control sequence (N, 4) for `solve`.
+
+    Args:
+        problem: the problem to solve.
+        method: "lqr" (the paper's strategy: the controls of a closed-loop
+            simulation of the LQR controller on the design model), "hover"
+            (constant hover thrust, zero thrust angles) or "zero" (the paper's
+            Step 1 example).
+        config: supplies Ts and the integrator.
+
+    Raises:
+        ValueError: an unknown method.
+    """
+    from .dynamics import hover_control, hover_state
+    from .lqr import design_lqr, lqr_policy
+    from .simulation import simulate
+
+    n = problem.control_ref.shape[0]
+    dtype = problem.initial_state.dtype
+    hover = hover_control(problem.params, dtype)
+    if method == "zero":
+        return jnp.zeros((n, NUM_CONTROLS), dtype)
+    if method == "hover":
+        return jnp.tile(hover, (n, 1))
+    if method == "lqr":
+        controller = design_lqr(config.step, problem.reference, problem.control_ref, problem.weights,
+                                problem.params, hover_state(dtype=dtype), hover)
+        run = simulate(lqr_policy(controller), problem.initial_state, problem.params, steps=n,
+                       dt=config.ts, method=config.integrator)
+        return run.controls
+    raise ValueError(f"initialisation {method!r} is unknown: use one of {INITIALISATIONS}")

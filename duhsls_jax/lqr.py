@@ -1,0 +1,188 @@
+"""Time-varying LQR: the backward Riccati recursion under `lax.scan`, and the paper's LQR controller.
+
+`riccati_backward` solves the local problem of every iLQR iteration (paper
+Step 3) and, with constant A, B, the finite-horizon tracking LQR of Eq. (26-28).
+It uses the standard Q-function form, equivalent to the paper's Eq. (20-22):
+with V the value function (S_k = V_xx, v_k ~ V_x),
+
+  Q_x = l_x + A' V_x        Q_u = l_u + B' V_x
+  Q_xx = l_xx + A' V_xx A   Q_uu = l_uu + B' V_xx B   Q_ux = B' V_xx A
+
+and the control correction du = k + K dx. Control limits are handled by a
+box-constrained QP per step (projected Newton, Tassa et al. 2014,
+"Control-limited differential dynamic programming"): k solves
+min 1/2 k' Q_uu k + Q_u' k subject to lower <= k <= upper, and the rows of K
+of clamped channels are zero, so feedback never pushes a saturated channel
+past its limit.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .cost import CostWeights
+
+BOX_QP_ITERATIONS = 20
+_ARMIJO = 0.1
+_STEP_SIZES = 0.5 ** jnp.arange(10.0)
+
+
+class BackwardPass(NamedTuple):
+    """Result of the backward recursion."""
+
+    K: jnp.ndarray  # (N, 4, 14) feedback gains
+    k: jnp.ndarray  # (N, 4) feedforward corrections
+    expected_linear: jnp.ndarray  # sum k' Q_u (scalar)
+    expected_quadratic: jnp.ndarray  # sum 1/2 k' Q_uu k (scalar)
+    success: jnp.ndarray  # bool: every Q_uu (regularised) was positive definite
+    free: jnp.ndarray  # (N, 4) bool: channels not clamped at a limit
+
+
+def _masked_cholesky(H, free):
+    eye = jnp.eye(H.shape[-1], dtype=H.dtype)
+    both = free[:, None] & free[None, :]
+    return jnp.linalg.cholesky(jnp.where(both, H, eye))
+
+
+def _chol_solve(L, b):
+    y = jax.scipy.linalg.solve_triangular(L, b, lower=True)
+    return jax.scipy.linalg.solve_triangular(L.T, y, lower=False)
+
+
+def box_qp(H, g, lower, upper, x0):
+    """min 1/2 x'Hx + g'x s.t. lower <= x <= upper, by projected Newton (H SPD, (m, m)).
+
+    Returns (x, free): the minimiser and the mask of channels not clamped.
+    Converges in one Newton step when no bound is active.
+    """
+    def clamped_set(x, grad):
+        return ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
+
+    def objective(x):
+        return 0.5 * x @ H @ x + g @ x
+
+    def body(carry):
+        x, _, i = carry
+        grad = g + H @ x
+        free = ~clamped_set(x, grad)
+        L = _masked_cholesky(H, free)
+        direction = -_chol_solve(L, jnp.where(free, grad, 0.0))
+        direction = jnp.where(free, direction, 0.0)
+        candidates = jnp.clip(x[None] + _STEP_SIZES.astype(x.dtype)[:, None] * direction[None], lower, upper)
+        values = jax.vmap(objective)(candidates)
+        f0 = objective(x)
+        ok = values <= f0 + _ARMIJO * (candidates - x[None]) @ grad
+        first = jnp.argmax(ok)
+        new_x = jnp.where(jnp.any(ok), candidates[first], x)
+        done = jnp.max(jnp.abs(new_x - x)) <= 1e-12 * (1.0 + jnp.max(jnp.abs(x)))
+        return new_x, done, i + 1
+
+    x = jnp.clip(x0, lower, upper)
+    x, _, _ = jax.lax.while_loop(
+        lambda c: (~c[1]) & (c[2] < BOX_QP_ITERATIONS), body, (x, jnp.array(False), 0)
+    )
+    free = ~clamped_set(x, g + H @ x)
+    return x, free
+
+
+def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regularization,
+                     lower=None, upper=None, k_init=None) -> BackwardPass:
+    """Backward recursion of a time-varying LQ problem with quadratic weights.
+
+    Args:
+        A: (N, n, n), B: (N, n, m) dynamics of the deviations dx_{k+1} = A dx + B du.
+        lx: (N, n) state cost gradients Q (x_k - xc_k); lu: (N, m) R (u_k - u_ref_k).
+        weights: Q, R, F (the cost Hessians).
+        terminal_gradient: (n,) F (x_N - xc_N).
+        regularization: mu >= 0, added to Q_uu (Levenberg-Marquardt).
+        lower, upper: (N, m) bounds on du (control limits minus nominal), or None.
+        k_init: (N, m) warm start of the box QP (the previous iteration's k).
+
+    Returns:
+        BackwardPass.
+    """
+    n_steps, _, m = B.shape
+    eye_m = jnp.eye(m, dtype=B.dtype)
+    constrained = lower is not None
+    if not constrained:
+        lower = upper = k_init = jnp.zeros((n_steps, m), B.dtype)
+    elif k_init is None:
+        k_init = jnp.zeros((n_steps, m), B.dtype)
+
+    def step(carry, inputs):
+        Vx, Vxx = carry
+        A_k, B_k, lx_k, lu_k, lo, hi, k0 = inputs
+        VxxA = Vxx @ A_k
+        Qx = lx_k + A_k.T @ Vx
+        Qu = lu_k + B_k.T @ Vx
+        Qxx = weights.Q + A_k.T @ VxxA
+        Quu = weights.R + B_k.T @ Vxx @ B_k
+        Qux = B_k.T @ VxxA
+        Quu_reg = 0.5 * (Quu + Quu.T) + regularization * eye_m
+        if constrained:
+            k, free = box_qp(Quu_reg, Qu, lo, hi, k0)
+        else:
+            free = jnp.ones(m, bool)
+            k = -_chol_solve(jnp.linalg.cholesky(Quu_reg), Qu)
+        L = _masked_cholesky(Quu_reg, free)
+        K = jnp.where(free[:, None], -_chol_solve(L, Qux), 0.0)
+        ok = jnp.all(jnp.isfinite(L))
+        Vx_new = Qx + K.T @ Quu @ k + K.T @ Qu + Qux.T @ k
+        Vxx_new = Qxx + K.T @ Quu @ K + K.T @ Qux + Qux.T @ K
+        Vxx_new = 0.5 * (Vxx_new + Vxx_new.T)
+        return (Vx_new, Vxx_new), (K, k, k @ Qu, 0.5 * k @ Quu @ k, ok, free)
+
+    _, (K, k, d1, d2, ok, free) = jax.lax.scan(
+        step, (terminal_gradient, weights.F), (A, B, lx, lu, lower, upper, k_init), reverse=True
+    )
+    return BackwardPass(K, k, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), free)
+
+
+class LQRController(NamedTuple):
+    """The paper's LQR controller (Eq. 26-28): u_k = u* + k_k + K_k (X_k - X*)."""
+
+    K: jnp.ndarray  # (N, 4, 14) feedback gains
+    k: jnp.ndarray  # (N, 4) tracking feedforward (the g_k terms of Eq. 28)
+    state_eq: jnp.ndarray  # X*, (14,): the linearisation point (hover at the command)
+    control_eq: jnp.ndarray  # u*, (4,): the hover control
+
+
+def design_lqr(step, reference, control_ref, weights: CostWeights, params, state_eq, control_eq) -> LQRController:
+    """Finite-horizon tracking LQR on the model linearised at the equilibrium (state_eq, control_eq).
+
+    A~_L, B~_L = dF_d/dX, dF_d/du at the equilibrium (jacfwd, one point: the
+    model is translation invariant, so hover at any position gives the same
+    matrices). Cost: 1/2 sum (X - Xc)' Q (X - Xc) + (u - u_ref)' R (u - u_ref)
+    with the terminal F, on the linear model; no control limits (the
+    simulator's actuators saturate), as in the paper.
+
+    Args:
+        step: the discretisation F_d.
+        reference: (N + 1, 14) commands Xc_k; control_ref: (N, 4).
+        weights: Q, R, F.
+        params: design model parameters.
+        state_eq, control_eq: the equilibrium, (14,) and (4,).
+    """
+    A, B = jax.jacfwd(step, argnums=(0, 1))(state_eq, control_eq, 0.0, params)
+    n = control_ref.shape[0]
+    offset = reference - state_eq  # the command in deviation coordinates
+    lx = -offset[:-1] @ weights.Q
+    lu = (control_eq - control_ref) @ weights.R
+    back = riccati_backward(
+        jnp.broadcast_to(A, (n,) + A.shape), jnp.broadcast_to(B, (n,) + B.shape),
+        lx, lu, weights, -weights.F @ offset[-1], jnp.zeros((), A.dtype),
+    )
+    return LQRController(back.K, back.k, state_eq, control_eq)
+
+
+def _lqr_law(controller: LQRController, k, t, state):
+    i = jnp.minimum(k, controller.K.shape[0] - 1)
+    return controller.control_eq + controller.k[i] + controller.K[i] @ (state - controller.state_eq)
+
+
+def lqr_policy(controller: LQRController):
+    """The LQR law as a simulation policy `(k, t, state) -> control` (a pytree)."""
+    return jax.tree_util.Partial(_lqr_law, controller)
