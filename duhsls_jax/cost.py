@@ -42,9 +42,9 @@ def paper_weights(terminal_scale: float = 1.0, dtype=None) -> CostWeights:
     return CostWeights(Q, R, terminal_scale * Q)
 
 
-def validate_weights(weights: CostWeights) -> None:
+def validate_weights(weights: CostWeights, n_states: int = 14, n_controls: int = 4) -> None:
     """Raise ValueError unless Q, F are symmetric PSD and R symmetric PD (concrete values only)."""
-    shapes = {"Q": (14, 14), "R": (4, 4), "F": (14, 14)}
+    shapes = {"Q": (n_states, n_states), "R": (n_controls, n_controls), "F": (n_states, n_states)}
     for name, shape in shapes.items():
         matrix = getattr(weights, name)
         if np.shape(matrix) != shape:

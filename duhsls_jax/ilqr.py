@@ -26,11 +26,12 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._checks import check_finite, check_shape
 from .cost import CostWeights, total_cost, validate_weights
 from .discretisation import Discretisation, linearize, model_step, rollout
-from .geometry import NUM_CONTROLS, NUM_STATES
+from .geometry import NUM_CONTROLS
 from .lqr import riccati_backward
 from .params import Params
 
@@ -51,7 +52,9 @@ class ILQRProblem(NamedTuple):
     reference: jnp.ndarray  # Xc_k, (N + 1, 14)
     control_ref: jnp.ndarray  # u_ref_k, (N, 4): hover control (default) or 0 (paper-literal)
     weights: CostWeights  # Q, R, F
-    params: Params  # the design model's parameters
+    params: Params  # the design model's parameters (any pytree for custom `dynamics`)
+    control_lower: jnp.ndarray  # (4,) control limits, N and rad (see `params.control_limits`)
+    control_upper: jnp.ndarray  # (4,)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,6 +72,9 @@ class ILQRConfig:
         regularization_factor: mu is multiplied/divided by this on failure/success.
         line_search_steps: alpha = 1, 1/2, ..., 2^-(steps - 1).
         armijo: accept when actual decrease >= armijo * expected decrease.
+        dynamics: a custom discrete step `(state, control, t, params) -> next`
+            with a `dt` attribute (e.g. a `Discretisation`); None means the
+            DUH-SLS model at `ts` with `integrator`.
     """
 
     ts: float = 0.01
@@ -77,12 +83,13 @@ class ILQRConfig:
     max_iterations: int = 50
     tolerance: float = 1e-6
     enforce_limits: bool = True
-    regularization_init: float = 1e-6
+    regularization_init: float = 0.0
     regularization_min: float = 1e-9
     regularization_max: float = 1e10
     regularization_factor: float = 10.0
     line_search_steps: int = 10
     armijo: float = 1e-4
+    dynamics: Discretisation | None = None
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -95,7 +102,7 @@ class ILQRConfig:
     @property
     def step(self) -> Discretisation:
         """The design model's discrete dynamics F_d (no wind)."""
-        return model_step(self.ts, self.integrator)
+        return self.dynamics or model_step(self.ts, self.integrator)
 
 
 class ILQRSolution(NamedTuple):
@@ -125,12 +132,6 @@ class _Loop(NamedTuple):
     status: jnp.ndarray
     done: jnp.ndarray
     mu: jnp.ndarray
-
-
-def _limits(params: Params, dtype):
-    low = jnp.stack([params.thrust_min, params.thrust_min, params.thrust_angle_min, params.thrust_angle_min])
-    high = jnp.stack([params.thrust_max, params.thrust_max, params.thrust_angle_max, params.thrust_angle_max])
-    return low.astype(dtype), high.astype(dtype)
 
 
 def _cost(problem: ILQRProblem, states, controls):
@@ -166,7 +167,7 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
     step = config.step
     Q, R, F = problem.weights
     dtype = loop.states.dtype
-    low, high = _limits(problem.params, dtype)
+    low, high = problem.control_lower.astype(dtype), problem.control_upper.astype(dtype)
     A, B = linearize(step, loop.states, loop.controls, problem.params)
     lx = (loop.states[:-1] - problem.reference[:-1]) @ Q
     lu = (loop.controls - problem.control_ref) @ R
@@ -197,8 +198,13 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
         )
         accept = accept & back.success
 
-    relative_decrease = (loop.cost - new_cost) / jnp.maximum(jnp.abs(loop.cost), jnp.finfo(dtype).tiny)
-    converged = accept & (relative_decrease < config.tolerance)
+    scale = jnp.maximum(jnp.abs(loop.cost), jnp.finfo(dtype).tiny)
+    relative_decrease = (loop.cost - new_cost) / scale
+    # At a stationary point the model predicts no decrease: nothing is left to gain.
+    predicted = -(back.expected_linear + back.expected_quadratic) / scale
+    converged = (accept & (relative_decrease < config.tolerance)) | (
+        back.success & ~accept & (predicted < config.tolerance)
+    )
     mu_up = jnp.maximum(loop.mu * config.regularization_factor, config.regularization_min)
     mu_down = jnp.maximum(loop.mu / config.regularization_factor, config.regularization_min)
     mu = jnp.where(accept, mu_down, mu_up)
@@ -237,16 +243,15 @@ def _defect(step, problem, states, controls):
 def _solve(problem: ILQRProblem, initial_controls, config: ILQRConfig) -> ILQRSolution:
     step = config.step
     dtype = problem.initial_state.dtype
-    low, high = _limits(problem.params, dtype)
+    low, high = problem.control_lower.astype(dtype), problem.control_upper.astype(dtype)
     controls = jnp.clip(initial_controls.astype(dtype), low, high)
     states = rollout(step, problem.initial_state, controls, problem.params)
     cost = _cost(problem, states, controls)
-    n = controls.shape[0]
     loop = _Loop(
         states=states,
         controls=controls,
-        gains=jnp.zeros((n, NUM_CONTROLS, NUM_STATES), dtype),
-        feedforward=jnp.zeros((n, NUM_CONTROLS), dtype),
+        gains=jnp.zeros(controls.shape + states.shape[-1:], dtype),
+        feedforward=jnp.zeros_like(controls),
         cost=cost,
         history=jnp.full(config.max_iterations + 1, cost),
         attempt=jnp.array(0),
@@ -275,16 +280,17 @@ def _solve(problem: ILQRProblem, initial_controls, config: ILQRConfig) -> ILQRSo
 
 def validate_problem(problem: ILQRProblem, initial_controls) -> None:
     """Raise ValueError for wrong shapes, non-finite values or non-PSD weights (concrete values)."""
-    check_shape("initial_state", problem.initial_state, (NUM_STATES,))
+    n_states, = np.shape(problem.initial_state)
+    n, n_controls = np.shape(initial_controls)
     check_finite("initial_state", problem.initial_state)
-    n = initial_controls.shape[0] if hasattr(initial_controls, "shape") else len(initial_controls)
-    check_shape("reference", problem.reference, (n + 1, NUM_STATES))
-    check_shape("control_ref", problem.control_ref, (n, NUM_CONTROLS))
-    check_shape("initial_controls", initial_controls, (n, NUM_CONTROLS))
+    check_shape("reference", problem.reference, (n + 1, n_states))
+    check_shape("control_ref", problem.control_ref, (n, n_controls))
+    check_shape("control_lower", problem.control_lower, (n_controls,))
+    check_shape("control_upper", problem.control_upper, (n_controls,))
     check_finite("reference", problem.reference)
     check_finite("control_ref", problem.control_ref)
     check_finite("initial_controls", initial_controls)
-    validate_weights(problem.weights)
+    validate_weights(problem.weights, n_states, n_controls)
 
 
 def solve(problem: ILQRProblem, initial_controls, config: ILQRConfig = ILQRConfig()) -> ILQRSolution:

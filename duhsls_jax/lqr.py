@@ -150,7 +150,9 @@ class LQRController(NamedTuple):
     control_eq: jnp.ndarray  # u*, (4,): the hover control
 
 
-def design_lqr(step, reference, control_ref, weights: CostWeights, params, state_eq, control_eq) -> LQRController:
+def design_lqr(
+    step, reference, control_ref, weights: CostWeights, params, state_eq, control_eq
+) -> LQRController:
     """Finite-horizon tracking LQR on the model linearised at the equilibrium (state_eq, control_eq).
 
     A~_L, B~_L = dF_d/dX, dF_d/du at the equilibrium (jacfwd, one point: the

@@ -156,3 +156,10 @@ def require_feasible_payload(params: Params) -> None:
             f"thrust_max = {float(params.thrust_max):.0f} N holds at most "
             f"{float(np.min(limit)):.1f} kg in hover"
         )
+
+
+def control_limits(params: Params, dtype=None):
+    """Lower and upper control limits, each (4,) [P1, P2, lambda1, lambda2], N and rad."""
+    low = jnp.stack([params.thrust_min, params.thrust_min, params.thrust_angle_min, params.thrust_angle_min])
+    high = jnp.stack([params.thrust_max, params.thrust_max, params.thrust_angle_max, params.thrust_angle_max])
+    return low.astype(dtype or low.dtype), high.astype(dtype or high.dtype)

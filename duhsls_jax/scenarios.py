@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from .cost import CONTROL_REFERENCES, CostWeights, paper_weights
 from .dynamics import hover_control
 from .ilqr import ILQRProblem
-from .params import DEG, Params
+from .params import DEG, Params, control_limits
 
 HOVER_COMMAND = (15.0, 5.0)  # m, Section 4.1
 TRACKING_PERIOD = 50.0  # s: x = 12 sin(pi t / 25), y = 5 + 5 cos(pi t / 25)
@@ -103,4 +103,5 @@ def scenario_problem(
         x0, reference = table7_state(dtype=dtype), ellipse_reference(steps, ts, int(name[-1]), dtype)
     if initial_state is not None:
         x0 = jnp.asarray(initial_state, dtype)
-    return ILQRProblem(x0, reference, control_reference(steps, params, control_ref, dtype), weights, params)
+    u_ref = control_reference(steps, params, control_ref, dtype)
+    return ILQRProblem(x0, reference, u_ref, weights, params, *control_limits(params, dtype))

@@ -12,7 +12,8 @@ the control held over the interval (zero-order hold).
 from __future__ import annotations
 
 import functools
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -20,7 +21,7 @@ import jax.numpy as jnp
 from ._checks import check_finite, check_shape
 from .discretisation import model_step
 from .geometry import NUM_STATES
-from .params import Params
+from .params import Params, control_limits
 from .wind import WindProfile
 
 Policy = Callable[[jnp.ndarray, jnp.ndarray, jnp.ndarray], jnp.ndarray]
@@ -37,9 +38,7 @@ class SimulationResult(NamedTuple):
 
 def saturate(control, params: Params):
     """Clip [P1, P2, lambda1, lambda2] to the actuator limits of `params`."""
-    low = jnp.stack([params.thrust_min, params.thrust_min, params.thrust_angle_min, params.thrust_angle_min])
-    high = jnp.stack([params.thrust_max, params.thrust_max, params.thrust_angle_max, params.thrust_angle_max])
-    return jnp.clip(control, low.astype(control.dtype), high.astype(control.dtype))
+    return jnp.clip(control, *control_limits(params, control.dtype))
 
 
 def zero_order_hold_policy(controls) -> Policy:

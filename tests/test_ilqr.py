@@ -1,0 +1,226 @@
+"""iLQR: exactness on LQ problems, optimality, monotone cost, limits, batching, errors."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import duhsls_jax as dj
+from duhsls_jax import ilqr, scenarios
+from duhsls_jax.simulation import simulate
+from duhsls_jax.cost import CostWeights, total_cost
+
+# A short hover problem keeps compilation fast: 5 s at Ts = 0.05 s (100 steps).
+SHORT = dict(duration=5.0, ts=0.05)
+
+
+@dataclasses.dataclass(frozen=True)
+class LinearStep:
+    """x_{k+1} = A x + B u, with (A, B) passed as the problem's params."""
+
+    dt: float = 1.0
+
+    def __call__(self, state, control, t, params):
+        A, B = params
+        return A @ state + B @ control
+
+
+def _lq_problem(seed=0, n=4, m=2, steps=8):
+    rng = np.random.default_rng(seed)
+    A = np.eye(n) + 0.1 * rng.standard_normal((n, n))
+    B = 0.5 * rng.standard_normal((n, m))
+    Qh = rng.standard_normal((n, n))
+    Q = Qh @ Qh.T + 0.1 * np.eye(n)
+    Rh = rng.standard_normal((m, m))
+    R = Rh @ Rh.T + 0.5 * np.eye(m)
+    F = 2.0 * Q
+    x0 = rng.standard_normal(n)
+    reference = rng.standard_normal((steps + 1, n))
+    control_ref = rng.standard_normal((steps, m))
+    big = np.full(m, np.inf)
+    problem = ilqr.ILQRProblem(
+        jnp.asarray(x0), jnp.asarray(reference), jnp.asarray(control_ref),
+        CostWeights(jnp.asarray(Q), jnp.asarray(R), jnp.asarray(F)), (jnp.asarray(A), jnp.asarray(B)),
+        jnp.asarray(-big), jnp.asarray(big),
+    )
+    return problem, (A, B, Q, R, F, x0, reference, control_ref)
+
+
+def _kkt_solution(A, B, Q, R, F, x0, reference, control_ref):
+    """Dense KKT solve in NumPy: variables [x_1..x_N, u_0..u_{N-1}], multipliers for x_{k+1} = A x_k + B u_k."""
+    steps, m = control_ref.shape
+    n = x0.size
+    nx, nu = steps * n, steps * m
+    H = np.zeros((nx + nu, nx + nu))
+    g = np.zeros(nx + nu)
+    for k in range(1, steps + 1):
+        W = F if k == steps else Q
+        sl = slice((k - 1) * n, k * n)
+        H[sl, sl] = W
+        g[sl] = -W @ reference[k]
+    for k in range(steps):
+        sl = slice(nx + k * m, nx + (k + 1) * m)
+        H[sl, sl] = R
+        g[sl] = -R @ control_ref[k]
+    C = np.zeros((nx, nx + nu))
+    d = np.zeros(nx)
+    for k in range(steps):
+        rows = slice(k * n, (k + 1) * n)
+        C[rows, k * n:(k + 1) * n] = np.eye(n)  # x_{k+1}
+        if k > 0:
+            C[rows, (k - 1) * n:k * n] = -A
+        C[rows, nx + k * m:nx + (k + 1) * m] = -B
+        d[rows] = A @ x0 if k == 0 else 0.0
+    kkt = np.block([[H, C.T], [C, np.zeros((nx, nx))]])
+    z = np.linalg.solve(kkt, np.concatenate([-g, d]))
+    states = np.vstack([x0, z[:nx].reshape(steps, n)])
+    return states, z[nx:nx + nu].reshape(steps, m)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_one_iteration_solves_lq_problem_exactly(seed):
+    problem, data = _lq_problem(seed)
+    expected_states, expected_controls = _kkt_solution(*data)
+    config = ilqr.ILQRConfig(dynamics=LinearStep(), max_iterations=1)
+    solution = ilqr.solve(problem, jnp.zeros_like(problem.control_ref), config)
+    np.testing.assert_allclose(solution.states, expected_states, atol=1e-8)
+    np.testing.assert_allclose(solution.controls, expected_controls, atol=1e-8)
+    assert int(solution.iterations) == 1
+
+
+def test_lq_problem_reports_converged_at_the_optimum():
+    problem, _ = _lq_problem(2)
+    solution = ilqr.solve(problem, jnp.zeros_like(problem.control_ref), ilqr.ILQRConfig(dynamics=LinearStep()))
+    assert ilqr.status_name(solution.status) == "converged"
+    # The first step reaches the optimum; a second one may only shave round-off.
+    assert int(solution.iterations) <= 2
+    np.testing.assert_allclose(solution.cost_history[1], solution.cost, rtol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def hover_solution():
+    problem = scenarios.scenario_problem("hover", **SHORT)
+    config = ilqr.ILQRConfig(ts=SHORT["ts"], tolerance=1e-9, max_iterations=100)
+    initial = ilqr.initial_guess(problem, "lqr", config)
+    return problem, config, initial, ilqr.solve(problem, initial, config)
+
+
+@pytest.mark.slow
+def test_cost_never_increases_and_solution_is_first_order_optimal(hover_solution):
+    problem, config, initial, solution = hover_solution
+    history = np.asarray(solution.cost_history)
+    assert np.all(np.diff(history) <= 1e-9 * history[0])
+    assert float(solution.cost) < float(history[0])
+    assert ilqr.status_name(solution.status) == "converged", ilqr.status_name(solution.status)
+
+    def cost_of(controls):
+        states = dj.rollout(config.step, problem.initial_state, controls, problem.params)
+        return total_cost(states, controls, problem.reference, problem.control_ref, problem.weights)
+
+    low, high = problem.control_lower, problem.control_upper
+    at_limit = (solution.controls <= low + 1e-9) | (solution.controls >= high - 1e-9)
+
+    def free_gradient_norm(controls):
+        grad = np.asarray(jax.grad(cost_of)(controls))
+        free = ~np.asarray((controls <= low + 1e-9) | (controls >= high - 1e-9))
+        # Scale each channel by its typical size so thrust and angle gradients compare.
+        scale = np.array([1000.0, 1000.0, 0.1, 0.1])
+        return np.linalg.norm(np.where(free, grad * scale, 0.0))
+
+    initial_norm = free_gradient_norm(jnp.clip(initial, low, high))
+    final_norm = free_gradient_norm(solution.controls)
+    # Tolerance: the free-channel gradient drops by at least 1e4 from the LQR guess.
+    assert final_norm < 1e-4 * initial_norm, (final_norm, initial_norm)
+    # Channels at a limit push outwards (KKT sign condition).
+    grad = np.asarray(jax.grad(cost_of)(solution.controls))
+    lower_active = np.asarray(solution.controls <= low + 1e-9)
+    upper_active = np.asarray(solution.controls >= high - 1e-9)
+    assert np.all(grad[lower_active] >= -1e-6 * np.abs(grad).max())
+    assert np.all(grad[upper_active] <= 1e-6 * np.abs(grad).max())
+    assert np.any(at_limit), "the test is meant to exercise active limits"
+
+
+@pytest.mark.slow
+def test_limits_hold_and_saturated_channels_have_no_feedback(hover_solution):
+    problem, _, _, solution = hover_solution
+    controls, gains = np.asarray(solution.controls), np.asarray(solution.gains)
+    low, high = np.asarray(problem.control_lower), np.asarray(problem.control_upper)
+    assert np.all(controls >= low - 1e-12) and np.all(controls <= high + 1e-12)
+    saturated = (controls <= low + 1e-9) | (controls >= high - 1e-9)
+    assert saturated.any()
+    np.testing.assert_array_equal(gains[saturated], 0.0)
+    assert float(solution.defect) < 1e-10
+
+
+@pytest.mark.slow
+def test_hover_problem_converges_near_the_command():
+    # 20 s at Ts = 0.05 s (RK4): long enough for the load to settle at (15, 5) m.
+    problem = scenarios.scenario_problem("hover", duration=20.0, ts=0.05)
+    config = ilqr.ILQRConfig(ts=0.05, tolerance=1e-7, max_iterations=80)
+    solution = ilqr.solve(problem, ilqr.initial_guess(problem, "lqr", config), config)
+    assert ilqr.status_name(solution.status) == "converged"
+    terminal = np.asarray(solution.states[-1])
+    error = np.hypot(terminal[0] - 15.0, terminal[1] - 5.0)
+    assert error < 0.05, error  # measured: see README (about 1e-3 m)
+
+
+@pytest.mark.slow
+def test_vmapped_batch_equals_one_by_one():
+    config = ilqr.ILQRConfig(ts=SHORT["ts"], max_iterations=5)
+    masses = [240.0, 300.0, 380.0]
+    problems = [scenarios.scenario_problem("hover", params=dj.Params(m3=m), **SHORT) for m in masses]
+    initial = [ilqr.initial_guess(p, "hover", config) for p in problems]
+    singles = [ilqr.solve(p, u, config) for p, u in zip(problems, initial)]
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *problems)
+    batch = jax.vmap(lambda p, u: ilqr.solve(p, u, config))(stacked, jnp.stack(initial))
+    for i, single in enumerate(singles):
+        np.testing.assert_allclose(batch.controls[i], single.controls, rtol=1e-9, atol=1e-6)
+        np.testing.assert_allclose(batch.cost[i], single.cost, rtol=1e-10)
+        assert int(batch.status[i]) == int(single.status)
+        assert int(batch.iterations[i]) == int(single.iterations)
+
+
+def test_bad_problems_are_refused():
+    problem = scenarios.scenario_problem("hover", **SHORT)
+    guess = jnp.tile(dj.hover_control(dj.Params()), (problem.control_ref.shape[0], 1))
+    with pytest.raises(ValueError, match=r"initial_state\[3\]"):
+        ilqr.solve(problem._replace(initial_state=problem.initial_state.at[3].set(jnp.nan)), guess)
+    bad_q = problem.weights.Q.at[0, 0].set(-1.0)
+    with pytest.raises(ValueError, match="Q must be positive semi-definite"):
+        ilqr.solve(problem._replace(weights=problem.weights._replace(Q=bad_q)), guess)
+    with pytest.raises(ValueError, match="R must be positive definite"):
+        ilqr.solve(problem._replace(weights=problem.weights._replace(R=jnp.zeros((4, 4)))), guess)
+    with pytest.raises(ValueError, match=r"must have shape \(100, 14\), got \(101, 14\)"):
+        ilqr.solve(problem, guess[:-1])
+    with pytest.raises(ValueError, match="variant"):
+        ilqr.ILQRConfig(variant="fast")
+
+
+def test_numerical_divergence_ends_with_status_not_exception():
+    problem = scenarios.scenario_problem("hover", **SHORT)
+    exploding = problem.initial_state.at[10].set(1e200)  # an absurd cable rate overflows the rollout
+    guess = jnp.tile(dj.hover_control(dj.Params()), (problem.control_ref.shape[0], 1))
+    solution = ilqr.solve(problem._replace(initial_state=exploding), guess, ilqr.ILQRConfig(ts=SHORT["ts"]))
+    assert ilqr.status_name(solution.status) == "diverged"
+
+
+@pytest.mark.slow
+def test_paper_variant_runs_and_reports_its_defect():
+    problem = scenarios.scenario_problem("hover", **SHORT)
+    config = ilqr.ILQRConfig(ts=SHORT["ts"], variant="paper", max_iterations=3)
+    initial = ilqr.initial_guess(problem, "lqr", config)
+    solution = ilqr.solve(problem, initial, config)
+    assert ilqr.status_name(solution.status) in ilqr.STATUS_NAMES
+    assert int(solution.iterations) >= 1
+    # The linearly propagated states are not a rollout of the controls.
+    assert float(solution.defect) > 0.0
+
+
+def test_online_policy_reproduces_the_optimal_trajectory_on_the_nominal_plant(hover_solution):
+    problem, config, _, solution = hover_solution
+    steps = problem.control_ref.shape[0]
+    run = simulate(ilqr.ilqr_policy(solution), problem.initial_state, problem.params,
+                                 steps=steps, dt=config.ts)
+    np.testing.assert_allclose(run.states, solution.states, atol=1e-8)
