@@ -59,8 +59,14 @@ def cmd_simulate(args) -> int:
     states, state, done = [scenarios.table4_state()[None]], scenarios.table4_state(), 0
     while done < steps:
         n = min(chunk, steps - done)
-        run = simulate(zero_order_hold_policy(jnp.tile(u, (n, 1))), state, params, steps=n, dt=args.ts,
-                       method=args.integrator)
+        run = simulate(
+            zero_order_hold_policy(jnp.tile(u, (n, 1))),
+            state,
+            params,
+            steps=n,
+            dt=args.ts,
+            method=args.integrator,
+        )
         states.append(run.states[1:])
         state, done = run.states[-1], done + n
         _progress(f"simulate: {done * args.ts:6.2f} / {steps * args.ts:.2f} s")
@@ -73,8 +79,13 @@ def cmd_simulate(args) -> int:
         np.savez(out / "simulation.npz", times=times, states=states, control=np.asarray(u))
     else:
         header = "t," + ",".join(STATE_NAMES)
-        np.savetxt(out / "simulation.csv", np.column_stack([times, states]), delimiter=",", header=header,
-                   comments="")
+        np.savetxt(
+            out / "simulation.csv",
+            np.column_stack([times, states]),
+            delimiter=",",
+            header=header,
+            comments="",
+        )
     plotting.open_loop_figure(times, states, out / "open_loop.png")
     finite = np.all(np.isfinite(states))
     max_angle = float(np.degrees(np.max(np.abs(states[:, 2:7])))) if finite else float("nan")
@@ -95,14 +106,22 @@ def cmd_solve(args) -> int:
 
     params = Params(m3=args.payload)
     require_feasible_payload(params)
-    problem = scenarios.scenario_problem(args.scenario, duration=args.duration, ts=args.ts, params=params,
-                                         control_ref=args.control_ref)
-    config = ilqr.ILQRConfig(ts=args.ts, integrator=args.integrator, variant=args.variant,
-                             max_iterations=args.max_iterations, tolerance=args.tolerance)
+    problem = scenarios.scenario_problem(
+        args.scenario, duration=args.duration, ts=args.ts, params=params, control_ref=args.control_ref
+    )
+    config = ilqr.ILQRConfig(
+        ts=args.ts,
+        integrator=args.integrator,
+        variant=args.variant,
+        max_iterations=args.max_iterations,
+        tolerance=args.tolerance,
+    )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    _progress(f"solve: {args.scenario}, {problem.control_ref.shape[0]} steps, init {args.init}, "
-              f"variant {args.variant}, control_ref {args.control_ref}")
+    _progress(
+        f"solve: {args.scenario}, {problem.control_ref.shape[0]} steps, init {args.init}, "
+        f"variant {args.variant}, control_ref {args.control_ref}"
+    )
     initial = jax.block_until_ready(ilqr.initial_guess(problem, args.init, config))
     start = time.perf_counter()
     compiled = jax.jit(ilqr._solve, static_argnames=("config",)).lower(problem, initial, config).compile()
@@ -113,13 +132,20 @@ def cmd_solve(args) -> int:
     report = solution_report(problem, config, solution, compile_s, solve_s)
     report["init"] = args.init
     _write_json(out / "solution.json", report)
-    np.savez(out / "solution.npz", states=np.asarray(solution.states), controls=np.asarray(solution.controls),
-             reference=np.asarray(problem.reference), gains=np.asarray(solution.gains),
-             feedforward=np.asarray(solution.feedforward))
-    _progress(f"status {report['status']} after {report['iterations']} iterations, "
-              f"cost {report['cost']:.6g}, "
-              f"terminal position error {report['terminal_position_error_m']:.4g} m, "
-              f"compile {compile_s:.1f} s, solve {solve_s:.1f} s -> {out}")
+    np.savez(
+        out / "solution.npz",
+        states=np.asarray(solution.states),
+        controls=np.asarray(solution.controls),
+        reference=np.asarray(problem.reference),
+        gains=np.asarray(solution.gains),
+        feedforward=np.asarray(solution.feedforward),
+    )
+    _progress(
+        f"status {report['status']} after {report['iterations']} iterations, "
+        f"cost {report['cost']:.6g}, "
+        f"terminal position error {report['terminal_position_error_m']:.4g} m, "
+        f"compile {compile_s:.1f} s, solve {solve_s:.1f} s -> {out}"
+    )
     return 0 if report["status"] == "converged" else 3
 
 
@@ -153,10 +179,32 @@ def solution_report(problem, config, solution, compile_s, solve_s) -> dict:
         "F": np.diag(np.asarray(problem.weights.F)).tolist(),
         "weights_are_diagonals": True,
         "control_ref": np.asarray(problem.control_ref[0]).tolist(),
-        "control_limits": {"lower": np.asarray(problem.control_lower).tolist(),
-                           "upper": np.asarray(problem.control_upper).tolist()},
+        "control_limits": {
+            "lower": np.asarray(problem.control_lower).tolist(),
+            "upper": np.asarray(problem.control_upper).tolist(),
+        },
         "params": problem.params.to_dict(),
     }
+
+
+def cmd_reproduce(args) -> int:
+    """Every scenario of the paper; report.md, figures/*.png and results.json in --out."""
+    import dataclasses
+
+    from . import reproduce
+
+    config = reproduce.QUICK if args.quick else reproduce.ReproduceConfig()
+    overrides = {k: v for k, v in (("duration", args.duration), ("ts", args.ts)) if v is not None}
+    config = dataclasses.replace(config, montecarlo=not args.skip_montecarlo, **overrides)
+    try:
+        results = reproduce.run_reproduce(args.out, config)
+    except RuntimeError as error:
+        print(f"duhsls reproduce: {error}", file=sys.stderr)
+        return 1
+    _progress(
+        f"wrote {args.out}/report.md, results.json and figures/ in {results['timing_s']['total']:.0f} s"
+    )
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -164,8 +212,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     sim = sub.add_parser("simulate", help="open-loop response from Table 4 under hover thrust")
-    sim.add_argument("--duration", type=float, default=3.0,
-                     help="simulated time, s (default 3: the open-loop hover tumbles within about 4 s)")
+    sim.add_argument(
+        "--duration",
+        type=float,
+        default=3.0,
+        help="simulated time, s (default 3: the open-loop hover tumbles within about 4 s)",
+    )
     sim.add_argument("--ts", type=float, default=0.01, help="time step, s")
     sim.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
     sim.add_argument("--payload", type=float, default=300.0, help="load mass m3, kg")
@@ -180,14 +232,26 @@ def build_parser() -> argparse.ArgumentParser:
     solve.add_argument("--ts", type=float, default=0.01, help="sampling time, s")
     solve.add_argument("--init", choices=("lqr", "hover", "zero"), default="lqr")
     solve.add_argument("--variant", choices=("robust", "paper"), default="robust")
-    solve.add_argument("--control-ref", choices=("hover", "zero"), default="hover",
-                       help="u_ref of the cost: hover (deviation cost, default) or zero (paper-literal)")
+    solve.add_argument(
+        "--control-ref",
+        choices=("hover", "zero"),
+        default="hover",
+        help="u_ref of the cost: hover (deviation cost, default) or zero (paper-literal)",
+    )
     solve.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
     solve.add_argument("--payload", type=float, default=300.0, help="load mass m3, kg")
     solve.add_argument("--max-iterations", type=int, default=100)
     solve.add_argument("--tolerance", type=float, default=1e-6, help="relative cost decrease to stop")
     solve.add_argument("--out", required=True)
     solve.set_defaults(func=cmd_solve)
+
+    rep = sub.add_parser("reproduce", help="every scenario of the paper, with a report")
+    rep.add_argument("--out", required=True)
+    rep.add_argument("--quick", action="store_true", help="short horizons (4 s at Ts = 0.05 s): a smoke run")
+    rep.add_argument("--duration", type=float, default=None, help="override the horizon, s")
+    rep.add_argument("--ts", type=float, default=None, help="override the sampling time, s")
+    rep.add_argument("--skip-montecarlo", action="store_true", help="leave out the Monte Carlo sweep")
+    rep.set_defaults(func=cmd_reproduce)
     return parser
 
 

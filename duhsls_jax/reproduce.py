@@ -1,0 +1,513 @@
+"""`duhsls reproduce`: every scenario of the paper, with our numbers beside the paper's.
+
+Stages (each timed, each written as soon as it is done): hover (Figures 8-10,
+Table 5), payload robustness (Figure 11), wind (Figures 13-14), trajectory
+tracking (Figures 15-19, Eq. 44), and the Monte Carlo sweep (Table 6,
+Figure 12) when requested. Settings the paper leaves open are in
+`ReproduceConfig` and are written into `results.json` and `report.md`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+import traceback
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from . import ilqr, metrics, plotting, scenarios
+from .cost import paper_weights
+from .dynamics import hover_control, hover_state
+from .lqr import design_lqr, lqr_policy
+from .lyapunov import LMCGains, lmc_policy
+from .params import Params
+from .simulation import simulate
+from .wind import paper_wind_profiles
+
+CONTROLLERS = ("ilqr", "lqr", "lmc")
+ANGLES = ("theta1", "theta2", "eta1", "eta2")
+_ANGLE_INDEX = {"eps": 2, "theta1": 3, "theta2": 4, "eta1": 5, "eta2": 6}
+
+PAPER_TABLE5 = {  # kappa (deg) and u_sigma; the second lambda row is lambda2 (model.md)
+    "ilqr": {
+        "theta1": 4.4,
+        "theta2": 1.2,
+        "eta1": 2.6,
+        "eta2": 1.4,
+        "P1": 5589,
+        "lambda1_deg": -4,
+        "P2": 5862,
+        "lambda2_deg": 1.5,
+    },
+    "lqr": {
+        "theta1": 7.7,
+        "theta2": 5.1,
+        "eta1": 4.3,
+        "eta2": 3.2,
+        "P1": 5585,
+        "lambda1_deg": -8,
+        "P2": 5673,
+        "lambda2_deg": 1.7,
+    },
+    "lmc": {
+        "theta1": 9.7,
+        "theta2": 6.7,
+        "eta1": 4.8,
+        "eta2": 3.9,
+        "P1": 5528,
+        "lambda1_deg": -20,
+        "P2": 6426,
+        "lambda2_deg": -5.2,
+    },
+}
+PAPER_TRACKING_ESS = {
+    "condition1": {"ilqr": 0.02, "lqr": 3.57, "lmc": 3.86},
+    "condition2": {"ilqr": 0.14, "lqr": 4.13, "lmc": 3.11},
+}
+PAPER_TRACKING_VAR_LMC = {"condition1": 2.02, "condition2": 0.64}
+
+
+@dataclasses.dataclass(frozen=True)
+class ReproduceConfig:
+    """Settings the paper leaves open (our defaults), stated beside every result.
+
+    Attributes:
+        duration: horizon and simulated time of every scenario, s.
+        ts: sampling time, s (iLQR, LQR and the simulated controllers).
+        integrator: the plant and design model integrator.
+        terminal_scale: F = terminal_scale * Q.
+        control_ref: "hover" (deviation cost) or "zero" (paper-literal).
+        max_iterations, tolerance: iLQR stopping rule.
+        wind_window_s: steady-state errors are means over the last window.
+        gust_reading: "literal" or "smooth" (model.md).
+        montecarlo: also run the Monte Carlo sweep (Table 6).
+    """
+
+    duration: float = 50.0
+    ts: float = 0.01
+    integrator: str = "rk4"
+    terminal_scale: float = 1.0
+    control_ref: str = "hover"
+    max_iterations: int = 100
+    tolerance: float = 1e-6
+    wind_window_s: float = 10.0
+    gust_reading: str = "literal"
+    montecarlo: bool = True
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration / self.ts))
+
+    def ilqr_config(self) -> ilqr.ILQRConfig:
+        return ilqr.ILQRConfig(
+            ts=self.ts,
+            integrator=self.integrator,
+            max_iterations=self.max_iterations,
+            tolerance=self.tolerance,
+        )
+
+
+QUICK = ReproduceConfig(
+    duration=4.0, ts=0.05, max_iterations=15, tolerance=1e-4, wind_window_s=1.0, montecarlo=False
+)
+
+
+def _progress(message):
+    import sys
+
+    print(f"reproduce: {message}", file=sys.stderr, flush=True)
+
+
+def _design(name, config: ReproduceConfig, params: Params):
+    """The iLQR solution, the LQR controller and the problem for one scenario."""
+    problem = scenarios.scenario_problem(
+        name,
+        duration=config.duration,
+        ts=config.ts,
+        params=params,
+        control_ref=config.control_ref,
+        weights=paper_weights(config.terminal_scale),
+    )
+    ilqr_config = config.ilqr_config()
+    initial = ilqr.initial_guess(problem, "lqr", ilqr_config)
+    start = time.perf_counter()
+    solution = jax.block_until_ready(ilqr.solve(problem, initial, ilqr_config))
+    solve_s = time.perf_counter() - start
+    controller = design_lqr(
+        ilqr_config.step,
+        problem.reference,
+        problem.control_ref,
+        problem.weights,
+        params,
+        hover_state(dtype=problem.initial_state.dtype),
+        hover_control(params),
+    )
+    return problem, solution, controller, solve_s
+
+
+def _policies(problem, solution, controller, params):
+    return {
+        "ilqr": ilqr.ilqr_policy(solution),
+        "lqr": lqr_policy(controller),
+        "lmc": lmc_policy(LMCGains(), problem.reference, params),
+    }
+
+
+def _run(policy, x0, params, config, wind=None):
+    run = simulate(policy, x0, params, steps=config.steps, dt=config.ts, wind=wind, method=config.integrator)
+    return {key: np.asarray(value) for key, value in run._asdict().items()}
+
+
+def _terminal_error(run, command):
+    return float(metrics.terminal_position_error(run["states"], command))
+
+
+def _solver_summary(solution, solve_s):
+    return {
+        "status": ilqr.status_name(solution.status),
+        "iterations": int(solution.iterations),
+        "cost": float(solution.cost),
+        "initial_cost": float(solution.cost_history[0]),
+        "solve_s": solve_s,
+    }
+
+
+def stage_hover(config, out, params):
+    problem, solution, controller, solve_s = _design("hover", config, params)
+    runs = {
+        name: _run(policy, problem.initial_state, params, config)
+        for name, policy in _policies(problem, solution, controller, params).items()
+    }
+    command = scenarios.HOVER_COMMAND
+    result = {"solver": _solver_summary(solution, solve_s)}
+    for name, run in runs.items():
+        peaks = {
+            a: abs(metrics.table5_peaks(run["times"], np.degrees(run["states"][:, _ANGLE_INDEX[a]])).kappa)
+            for a in ANGLES
+        }
+        u = metrics.peak_controls(run["controls"])
+        result[name] = {
+            "peaks_deg": peaks,
+            "peak_control": {"P1": u.P1, "P2": u.P2, "lambda1_deg": u.lambda1, "lambda2_deg": u.lambda2},
+            "terminal_position_error_m": _terminal_error(run, command),
+            "finite": bool(np.all(np.isfinite(run["states"]))),
+        }
+    labelled = {name.upper(): (run["times"], run["states"]) for name, run in runs.items()}
+    reference = (runs["ilqr"]["times"], np.asarray(problem.reference))
+    plotting.compare_states_figure(
+        labelled,
+        ("x_s", "y_s", "theta1", "theta2"),
+        out / "fig08_hover_position_swing.png",
+        "Hover: position and swing angles (Figure 8)",
+        reference,
+    )
+    plotting.compare_states_figure(
+        labelled, ("eta1", "eta2", "eps"), out / "fig09_hover_pitch.png", "Hover: pitch angles (Figure 9)"
+    )
+    plotting.controls_figure(
+        {name.upper(): (run["times"][:-1], run["controls"]) for name, run in runs.items()},
+        out / "fig10_hover_controls.png",
+        "Hover: controls (Figure 10)",
+    )
+    return result, (problem, solution)
+
+
+def stage_payload(config, out, design):
+    problem, solution = design
+    policy = ilqr.ilqr_policy(solution)
+    runs, result = {}, {}
+    for mass in (240, 300, 380):
+        run = _run(policy, problem.initial_state, problem.params.replace(m3=float(mass)), config)
+        runs[f"{mass} kg"] = (run["times"], run["states"])
+        result[str(mass)] = {
+            "ilqr": {
+                "terminal_position_error_m": _terminal_error(run, scenarios.HOVER_COMMAND),
+                "finite": bool(np.all(np.isfinite(run["states"]))),
+            }
+        }
+    plotting.compare_states_figure(
+        runs,
+        ("x_s", "y_s", "theta1", "theta2"),
+        out / "fig11_payload.png",
+        "iLQR designed for 300 kg, plants of 240 / 300 / 380 kg (Figure 11)",
+    )
+    return result
+
+
+def stage_wind(config, out, design):
+    problem, solution = design
+    policy = ilqr.ilqr_policy(solution)
+    runs, result = {}, {}
+    for name, profile in paper_wind_profiles(config.gust_reading).items():
+        run = _run(policy, problem.initial_state, problem.params, config, wind=profile)
+        runs[name] = (run["times"], run["states"])
+        x = metrics.steady_state_error(
+            run["times"], run["states"][:, 0], scenarios.HOVER_COMMAND[0], config.wind_window_s
+        )
+        th = metrics.steady_state_error(
+            run["times"], np.degrees(run["states"][:, 3]), 0.0, config.wind_window_s
+        )
+        result[name] = {
+            "ilqr": {
+                "x_ss_error_m": x.mean,
+                "x_ss_error_percent": x.relative_percent,
+                "theta1_ss_error_deg": th.mean,
+                "theta1_ss_error_percent": th.relative_percent,
+                "terminal_position_error_m": _terminal_error(run, scenarios.HOVER_COMMAND),
+                "finite": bool(np.all(np.isfinite(run["states"]))),
+            }
+        }
+    reference = np.asarray(problem.reference)
+    plotting.trajectory_figure(
+        runs, reference, out / "fig13a_wind_trajectory.png", "Load path in wind (Figure 13a)"
+    )
+    plotting.compare_states_figure(
+        runs, ("x_s", "y_s"), out / "fig13_wind_position.png", "iLQR in wind: position (Figure 13)"
+    )
+    plotting.compare_states_figure(
+        runs, ("theta1", "theta2"), out / "fig14_wind_swing.png", "iLQR in wind: swing angles (Figure 14)"
+    )
+    return result
+
+
+def stage_tracking(config, out, params):
+    result = {}
+    errors = {}
+    for condition, figures in (("condition1", ("fig15", "fig16")), ("condition2", ("fig17", "fig18"))):
+        name = "tracking" + condition[-1]
+        problem, solution, controller, solve_s = _design(name, config, params)
+        runs = {
+            c: _run(p, problem.initial_state, params, config)
+            for c, p in _policies(problem, solution, controller, params).items()
+        }
+        reference = np.asarray(problem.reference)
+        result[condition] = {"solver": _solver_summary(solution, solve_s)}
+        for c, run in runs.items():
+            e = metrics.tracking_error(run["states"], reference)
+            stats = metrics.steady_state_stats(run["times"], e)
+            result[condition][c] = {
+                "e_ss_m": stats.mean,
+                "var_ss_m2": stats.variance,
+                "finite": bool(np.all(np.isfinite(run["states"]))),
+            }
+            errors[f"{c.upper()} {condition}"] = (run["times"], e)
+        labelled = {c.upper(): (run["times"], run["states"]) for c, run in runs.items()}
+        plotting.trajectory_figure(
+            labelled,
+            reference,
+            out / f"{figures[0]}a_{condition}_path.png",
+            f"Tracking {condition}: load path",
+        )
+        plotting.compare_states_figure(
+            labelled,
+            ("x_s", "y_s"),
+            out / f"{figures[0]}_{condition}_position.png",
+            f"Tracking {condition}: position",
+            (runs["ilqr"]["times"], reference),
+        )
+        plotting.compare_states_figure(
+            labelled,
+            ("theta1", "theta2", "eps"),
+            out / f"{figures[1]}_{condition}_angles.png",
+            f"Tracking {condition}: swing and load pitch",
+            (runs["ilqr"]["times"], reference),
+        )
+    plotting.series_figure(
+        errors, out / "fig19_tracking_error.png", "t (s)", "e(t) (m)", "Tracking error, Eq. (44) (Figure 19)"
+    )
+    return result
+
+
+def _settings(config: ReproduceConfig) -> dict:
+    return {
+        "Ts_s": config.ts,
+        "horizon_s": config.duration,
+        "horizon_steps": config.steps,
+        "integrator": config.integrator,
+        "F": f"{config.terminal_scale} * Q",
+        "Q_diagonal": [float(v) for v in np.diag(np.asarray(paper_weights().Q))],
+        "R_diagonal": [float(v) for v in np.diag(np.asarray(paper_weights().R))],
+        "control_ref": config.control_ref,
+        "ilqr_init": "lqr",
+        "ilqr_variant": "robust",
+        "ilqr_tolerance": config.tolerance,
+        "ilqr_max_iterations": config.max_iterations,
+        "lqr": "finite-horizon tracking LQR, paper Q, R, F, linearised at hover",
+        "lmc_gains": LMCGains()._asdict(),
+        "online_law": "u = u_opt_k + K_k (x - x_opt_k), saturated",
+        "wind_window_s": config.wind_window_s,
+        "gust_reading": config.gust_reading,
+        "drag": Params().to_dict() | {"note": "Cd, rho, S1..S3 are our defaults; the paper gives none"},
+        "table5_kappa": "metrics.table5_peaks: |angle| at the last significant peak of the deviation "
+        "from the final value (10 % of the largest peak after the first crossing)",
+        "tracking_e_ss": "Eq. (44) over the whole run, t in [0, duration]",
+    }
+
+
+def run_reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, montecarlo_runner=None) -> dict:
+    """Run every stage, writing results.json after each; returns the results.
+
+    Args:
+        out_dir: output folder (created); figures go to out_dir/figures.
+        config: settings.
+        montecarlo_runner: `f(out_dir) -> dict` for the sweep stage, or None.
+
+    Raises:
+        RuntimeError: after writing what it has, when a stage failed.
+    """
+    out = Path(out_dir)
+    figures = out / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    params = Params()
+    results = {"settings": _settings(config), "timing_s": {}, "failed_stages": []}
+
+    def save():
+        (out / "results.json").write_text(json.dumps(results, indent=2, default=float) + "\n")
+        (out / "report.md").write_text(report_markdown(results))
+
+    design = None
+    stages = [
+        ("hover", lambda: stage_hover(config, figures, params)),
+        ("payload", lambda: stage_payload(config, figures, design)),
+        ("wind", lambda: stage_wind(config, figures, design)),
+        ("tracking", lambda: stage_tracking(config, figures, params)),
+    ]
+    if config.montecarlo and montecarlo_runner is not None:
+        stages.append(("montecarlo", lambda: montecarlo_runner(out / "montecarlo")))
+    for name, stage in stages:
+        if name in ("payload", "wind") and design is None:
+            results["failed_stages"].append(name)
+            continue
+        _progress(f"{name} ...")
+        start = time.perf_counter()
+        try:
+            value = stage()
+        except Exception as error:  # noqa: BLE001 - report, keep what we have, go on
+            results["failed_stages"].append(name)
+            results.setdefault("errors", {})[name] = "".join(traceback.format_exception_only(error)).strip()
+            _progress(f"{name} FAILED: {error}")
+        else:
+            if name == "hover":
+                value, design = value
+            results[name] = value
+        results["timing_s"][name] = time.perf_counter() - start
+        _progress(f"{name} done in {results['timing_s'][name]:.1f} s")
+        save()
+    results["timing_s"]["total"] = sum(results["timing_s"].values())
+    save()
+    if results["failed_stages"]:
+        raise RuntimeError(
+            f"stages failed: {', '.join(results['failed_stages'])} (see {out / 'results.json'})"
+        )
+    return results
+
+
+def _fmt(value, digits=2):
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "n/a"
+    return f"{value:.{digits}f}"
+
+
+def report_markdown(results: dict) -> str:
+    """report.md: every table and figure, ours beside the paper's, with the settings stated."""
+    s = results["settings"]
+    lines = [
+        "# duhsls_jax reproduction of Han, Li & Zhang (Aerospace 2026, 13, 329)",
+        "",
+        "## Settings the paper leaves open (ours)",
+        "",
+    ]
+    lines += [f"- {key}: {value}" for key, value in s.items() if key != "drag"]
+    lines += [
+        f"- drag constants: Cd = {s['drag']['Cd']}, rho = {s['drag']['rho']} kg/m^3, "
+        f"S1 = {s['drag']['S1']}, S2 = {s['drag']['S2']}, S3 = {s['drag']['S3']} m^2 (paper gives none)",
+        "",
+    ]
+    if "hover" in results:
+        h = results["hover"]
+        lines += [
+            "## Hover (Section 4.1): Table 5, Figures 8-10",
+            "",
+            f"iLQR: {h['solver']['status']} after {h['solver']['iterations']} iterations from the LQR "
+            f"guess (cost {h['solver']['initial_cost']:.6g} -> {h['solver']['cost']:.6g}).",
+            "",
+            "| quantity | iLQR (ours) | iLQR (paper) | LQR (ours) | LQR (paper) | LMC (ours) | LMC (paper) |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for a in ANGLES:
+            row = [f"kappa {a} (deg)"]
+            for c in CONTROLLERS:
+                row += [_fmt(h[c]["peaks_deg"][a], 1), _fmt(PAPER_TABLE5[c][a], 1)]
+            lines.append("| " + " | ".join(row) + " |")
+        for key, digits in (("P1", 0), ("lambda1_deg", 1), ("P2", 0), ("lambda2_deg", 1)):
+            row = [f"u_sigma {key}"]
+            for c in CONTROLLERS:
+                row += [_fmt(h[c]["peak_control"][key], digits), _fmt(PAPER_TABLE5[c][key], digits)]
+            lines.append("| " + " | ".join(row) + " |")
+        row = ["terminal position error (m)"]
+        for c in CONTROLLERS:
+            row += [_fmt(h[c]["terminal_position_error_m"], 4), "-"]
+        lines += [
+            "| " + " | ".join(row) + " |",
+            "",
+            "Figures: figures/fig08_hover_position_swing.png, fig09_hover_pitch.png, "
+            "fig10_hover_controls.png",
+            "",
+        ]
+    if "payload" in results:
+        lines += [
+            "## Payload robustness (Figure 11): iLQR designed for 300 kg",
+            "",
+            "| plant payload (kg) | terminal position error (m) |",
+            "|---|---|",
+        ]
+        lines += [
+            f"| {m} | {_fmt(v['ilqr']['terminal_position_error_m'], 4)} |"
+            for m, v in results["payload"].items()
+        ]
+        lines += ["", "The paper shows the 240 / 380 kg curves nearly identical to nominal (no numbers).", ""]
+    if "wind" in results:
+        lines += [
+            "## Wind (Figures 13-14): steady-state errors of the iLQR controller",
+            "",
+            f"Means over the last {s['wind_window_s']} s; % of the initial deviation. "
+            "The paper says all stay within 5 %.",
+            "",
+            "| wind | x_ss error (m) | (%) | theta1_ss error (deg) | (%) |",
+            "|---|---|---|---|---|",
+        ]
+        for name, v in results["wind"].items():
+            w = v["ilqr"]
+            lines.append(
+                f"| {name} | {_fmt(w['x_ss_error_m'], 3)} | {_fmt(w['x_ss_error_percent'], 1)} | "
+                f"{_fmt(w['theta1_ss_error_deg'], 3)} | {_fmt(w['theta1_ss_error_percent'], 1)} |"
+            )
+        lines.append("")
+    if "tracking" in results:
+        lines += [
+            "## Trajectory tracking (Section 4.2, Eq. 44, Figures 15-19)",
+            "",
+            "| condition | controller | e_ss ours (m) | e_ss paper (m) | var_ss ours (m^2) |",
+            "|---|---|---|---|---|",
+        ]
+        for cond, v in results["tracking"].items():
+            for c in CONTROLLERS:
+                lines.append(
+                    f"| {cond} | {c} | {_fmt(v[c]['e_ss_m'], 3)} | {_fmt(PAPER_TRACKING_ESS[cond][c], 2)} | "
+                    f"{_fmt(v[c]['var_ss_m2'], 3)} |"
+                )
+        lines += ["", "Paper: LMC variance 2.02 (condition 1) and 0.64 (condition 2); iLQR near zero.", ""]
+    if "montecarlo" in results and isinstance(results["montecarlo"], dict):
+        table = results["montecarlo"].get("table6_markdown")
+        if table:
+            lines += ["## Monte Carlo (Table 6, Figure 12)", "", table, ""]
+    if results.get("failed_stages"):
+        lines += ["## Failed stages", ""] + [
+            f"- {name}: {results.get('errors', {}).get(name, 'skipped')}" for name in results["failed_stages"]
+        ]
+    lines += ["", "## Timing (s)", ""] + [f"- {k}: {v:.1f}" for k, v in results["timing_s"].items()]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,46 @@
+"""`duhsls reproduce` on short horizons writes a complete, well-formed results.json."""
+
+import dataclasses
+import json
+import math
+
+import pytest
+
+from duhsls_jax import reproduce
+
+TINY = dataclasses.replace(reproduce.QUICK, duration=2.0, ts=0.1, max_iterations=3, wind_window_s=0.5)
+
+
+def _finite_numbers(tree):
+    if isinstance(tree, dict):
+        for value in tree.values():
+            yield from _finite_numbers(value)
+    elif isinstance(tree, (int, float)) and not isinstance(tree, bool):
+        yield tree
+
+
+@pytest.mark.slow
+def test_quick_reproduce_writes_every_key(tmp_path):
+    results = reproduce.run_reproduce(tmp_path, TINY)
+    on_disk = json.loads((tmp_path / "results.json").read_text())
+    assert on_disk["failed_stages"] == [] and results["failed_stages"] == []
+    assert on_disk["settings"]["Ts_s"] == 0.1 and on_disk["settings"]["horizon_steps"] == 20
+    for c in reproduce.CONTROLLERS:
+        hover = on_disk["hover"][c]
+        assert set(hover["peaks_deg"]) == {"theta1", "theta2", "eta1", "eta2"}
+        assert set(hover["peak_control"]) == {"P1", "P2", "lambda1_deg", "lambda2_deg"}
+        assert hover["peak_control"]["P1"] <= 6500.0
+        assert math.isfinite(hover["terminal_position_error_m"])
+        for condition in ("condition1", "condition2"):
+            assert {"e_ss_m", "var_ss_m2"} <= set(on_disk["tracking"][condition][c])
+    for mass in ("240", "380"):
+        assert "terminal_position_error_m" in on_disk["payload"][mass]["ilqr"]
+    for wind in ("constant5", "constant10", "sine", "step", "gust"):
+        assert {"x_ss_error_m", "theta1_ss_error_deg"} <= set(on_disk["wind"][wind]["ilqr"])
+    assert {"hover", "payload", "wind", "tracking", "total"} <= set(on_disk["timing_s"])
+    assert all(math.isfinite(v) for v in _finite_numbers(on_disk["hover"]))
+    report = (tmp_path / "report.md").read_text()
+    assert "Table 5" in report and "Eq. 44" in report
+    figures = {p.name for p in (tmp_path / "figures").glob("*.png")}
+    assert {"fig08_hover_position_swing.png", "fig10_hover_controls.png", "fig11_payload.png",
+            "fig19_tracking_error.png"} <= figures
