@@ -141,7 +141,7 @@ def test_casadi_model_matches_numpy_model(problem):
     pytest.importorskip("casadi")
     from benchmarks.baselines.casadi_ipopt import casadi_state_derivative
 
-    f, step = casadi_state_derivative(problem.ts, problem.params)
+    f, step = casadi_state_derivative(problem.params, problem.ts)
     states, controls = _random_points(4, seed=1)
     for state, control in zip(states, controls):
         np.testing.assert_allclose(

@@ -39,12 +39,12 @@ class IpoptResult:
     ipopt_time: float  # s, Ipopt's own wall time as CasADi reports it (t_wall_total), nan if absent
 
 
-def casadi_state_derivative(ts: float | None = None, params: dict[str, float] | None = None):
+def casadi_state_derivative(params: dict[str, float], ts: float | None = None):
     """The model as CasADi Functions: `f(x, u) -> xdot`, and with `ts`, also `step(x, u) -> x_next` (RK4).
 
     Args:
+        params: parameters with the keys of `Params.to_dict()`, SI.
         ts: sampling time, s; None for no step function.
-        params: parameters with the keys of `Params.to_dict()`.
 
     Returns:
         f, or (f, step) when ts is given; both SX Functions of x (14,) and u (4,).
@@ -108,7 +108,7 @@ def solve_casadi_ipopt(
         initial_states = rollout(problem.initial_state, initial_controls, problem)
 
     t0 = time.perf_counter()
-    _, step = casadi_state_derivative(problem.ts, problem.params)
+    _, step = casadi_state_derivative(problem.params, problem.ts)
     opti = ca.Opti()
     X, U = opti.variable(14, n + 1), opti.variable(4, n)
     opti.subject_to(X[:, 0] == problem.initial_state)
