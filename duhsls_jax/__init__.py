@@ -2,7 +2,15 @@
 
 from importlib.metadata import PackageNotFoundError, version
 
+from . import ilqr as ilqr
+from . import lqr as lqr
+from . import lyapunov as lyapunov
+from . import metrics as metrics
 from . import paper_equations as paper_equations
+from . import scenarios as scenarios
+from . import simulation as simulation
+from .cost import CostWeights as CostWeights
+from .cost import paper_weights as paper_weights
 from .discretisation import Discretisation as Discretisation
 from .discretisation import ModelVectorField as ModelVectorField
 from .discretisation import euler as euler
@@ -19,10 +27,15 @@ from .geometry import CONTROL_NAMES as CONTROL_NAMES
 from .geometry import STATE_NAMES as STATE_NAMES
 from .geometry import body_positions as body_positions
 from .geometry import rotor_hubs as rotor_hubs
+from .ilqr import ILQRConfig as ILQRConfig
+from .ilqr import ILQRProblem as ILQRProblem
+from .ilqr import ILQRSolution as ILQRSolution
 from .params import Params as Params
+from .params import control_limits as control_limits
 from .params import hover_thrusts as hover_thrusts
 from .params import max_payload as max_payload
 from .params import require_feasible_payload as require_feasible_payload
+from .simulation import simulate as simulate
 from .wind import constant_wind as constant_wind
 from .wind import gust_wind as gust_wind
 from .wind import paper_wind_profiles as paper_wind_profiles
@@ -37,6 +50,19 @@ except PackageNotFoundError:  # running from a source tree that is not installed
 __all__ = sorted(
     [
         "CONTROL_NAMES",
+        "CostWeights",
+        "ILQRConfig",
+        "ILQRProblem",
+        "ILQRSolution",
+        "control_limits",
+        "ilqr",
+        "lqr",
+        "lyapunov",
+        "metrics",
+        "paper_weights",
+        "scenarios",
+        "simulate",
+        "simulation",
         "Discretisation",
         "ModelVectorField",
         "Params",
