@@ -1,0 +1,80 @@
+"""The `duhsls` commands as a user runs them: outputs written, bad input refused with a clear message."""
+
+import json
+
+import numpy as np
+import pytest
+
+from duhsls_jax import cli
+
+
+def test_simulate_writes_csv_and_figure(tmp_path):
+    assert cli.main(["simulate", "--duration", "0.3", "--ts", "0.01", "--out", str(tmp_path)]) == 0
+    data = np.loadtxt(tmp_path / "simulation.csv", delimiter=",", skiprows=1)
+    assert data.shape == (31, 15)
+    np.testing.assert_allclose(data[0, 1:3], [5.0, 10.0])
+    assert (tmp_path / "open_loop.png").stat().st_size > 0
+
+
+def test_simulate_npz(tmp_path):
+    assert cli.main(["simulate", "--duration", "0.1", "--format", "npz", "--out", str(tmp_path)]) == 0
+    with np.load(tmp_path / "simulation.npz") as f:
+        assert f["states"].shape == (11, 14)
+
+
+@pytest.mark.slow
+def test_solve_writes_the_whole_problem(tmp_path):
+    rc = cli.main(
+        [
+            "solve",
+            "--scenario",
+            "hover",
+            "--duration",
+            "1.0",
+            "--ts",
+            "0.1",
+            "--max-iterations",
+            "3",
+            "--out",
+            str(tmp_path),
+        ]
+    )
+    assert rc in (0, 3)  # 3: finished without converging (status in the JSON)
+    report = json.loads((tmp_path / "solution.json").read_text())
+    for key in (
+        "status",
+        "iterations",
+        "cost_history",
+        "cost",
+        "terminal_position_error_m",
+        "compile_s",
+        "solve_s",
+        "ts",
+        "horizon_steps",
+        "integrator",
+        "initial_state",
+        "Q",
+        "R",
+        "F",
+        "control_ref",
+        "control_limits",
+        "params",
+    ):
+        assert key in report, key
+    assert report["horizon_steps"] == 10 and report["control_ref"][0] == pytest.approx(5390.0)
+    with np.load(tmp_path / "solution.npz") as f:
+        assert f["states"].shape == (11, 14) and f["controls"].shape == (10, 4)
+        assert f["gains"].shape == (10, 4, 14) and f["feedforward"].shape == (10, 4)
+        assert f["reference"].shape == (11, 14)
+
+
+def test_infeasible_payload_is_refused_with_value_and_limit(tmp_path, capsys):
+    rc = cli.main(["solve", "--payload", "600", "--duration", "1", "--out", str(tmp_path)])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "600.0 kg" in err and "526.5 kg" in err and "6500 N" in err
+
+
+def test_bad_time_step_is_refused(tmp_path, capsys):
+    assert cli.main(["simulate", "--ts", "-1", "--out", str(tmp_path)]) == 2
+    assert "--ts -1.0 s must be > 0" in capsys.readouterr().err
