@@ -51,19 +51,26 @@ def paper_arctan_drag(airspeed_vector, drag_coefficient, density, area):
     return -magnitude * jnp.stack([jnp.cos(beta), jnp.sin(beta)])
 
 
+def _time(t):
+    # Follow a floating t's dtype (float32 rollouts stay float32); give
+    # integers and Python numbers the default float dtype.
+    t = jnp.asarray(t)
+    return t if jnp.issubdtype(t.dtype, jnp.floating) else t.astype(jnp.result_type(float))
+
+
 def constant_wind(speed: float) -> WindProfile:
     """V_air(t) = speed (the paper uses 5 and 10 m/s)."""
-    return lambda t: jnp.full_like(jnp.asarray(t, dtype=jnp.result_type(float)), speed)
+    return lambda t: jnp.full_like(_time(t), speed)
 
 
 def sinusoidal_wind(mean: float = 5.0, amplitude: float = 3.0, frequency: float = 0.5) -> WindProfile:
     """V_air(t) = 5 + 3 sin(0.5 t) (Eq. 40a)."""
-    return lambda t: mean + amplitude * jnp.sin(frequency * jnp.asarray(t, dtype=jnp.result_type(float)))
+    return lambda t: mean + amplitude * jnp.sin(frequency * _time(t))
 
 
 def step_wind(before: float = 5.0, after: float = 10.0, step_time: float = 25.0) -> WindProfile:
     """V_air = 5 for t < 25 s, 10 from t = 25 s on (Eq. 40b)."""
-    return lambda t: jnp.where(jnp.asarray(t) < step_time, before, after) + 0.0 * jnp.asarray(t)
+    return lambda t: jnp.where(_time(t) < step_time, before, after) + 0.0 * _time(t)
 
 
 def gust_wind(reading: str = "literal", base: float = 3.0) -> WindProfile:
@@ -82,7 +89,7 @@ def gust_wind(reading: str = "literal", base: float = 3.0) -> WindProfile:
         raise ValueError(f"gust reading {reading!r} is unknown: use one of {GUST_READINGS}")
 
     def profile(t):
-        t = jnp.asarray(t, dtype=jnp.result_type(float))
+        t = _time(t)
         if reading == "literal":
             gust = base + 8.0 * jnp.exp(20.0 - t) - jnp.exp(10.0 - 0.5 * t)
         else:

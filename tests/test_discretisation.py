@@ -1,0 +1,192 @@
+"""Euler and RK4 steps, rollouts under scan, and the vmapped linearisation."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import duhsls_jax as dj
+
+rollout = jax.jit(dj.rollout, static_argnums=0)
+SINE_STEP = dj.model_step(0.05, wind=dj.sinusoidal_wind())
+
+
+@pytest.fixture(scope="module")
+def start(moving_state, generic_control):
+    return jnp.asarray(moving_state), jnp.asarray(generic_control)
+
+
+# The time step and the step count are traced (one compilation per method): the model's field,
+# scaled by h, stepped with dt = 1 is exactly the method at step h (no wind, so t is unused).
+def _scaled_field(state, control, t, scaled):
+    params, h = scaled
+    return h * dj.model_step(1.0).vector_field(state, control, t, params)
+
+
+@jax.jit
+def _final_states(x0, u, params, steps_rk4, steps_euler):
+    def integrate(method, steps):
+        step = method(_scaled_field, 1.0)
+        h = 1.0 / steps
+        return jax.lax.fori_loop(0, steps.astype(jnp.int32), lambda k, x: step(x, u, 0.0, (params, h)), x0)
+
+    return jax.vmap(lambda n: integrate(dj.rk4, n))(steps_rk4), jax.vmap(lambda n: integrate(dj.euler, n))(
+        steps_euler
+    )
+
+
+@pytest.mark.slow
+def test_convergence_orders(start, params):
+    # 1 s from a moving state under a constant, asymmetric, non-hover control.
+    x0, u = start
+    rk4_finals, euler_finals = _final_states(
+        x0, u, params, jnp.array([10.0, 20.0, 40.0, 160.0]), jnp.array([100.0, 200.0])
+    )
+    rk4_finals, euler_finals = np.asarray(rk4_finals), np.asarray(euler_finals)
+    reference = rk4_finals[-1]
+    rk4_errors = np.max(np.abs(rk4_finals[:3] - reference), axis=1)
+    euler_errors = np.max(np.abs(euler_finals - reference), axis=1)
+    rk4_ratios = rk4_errors[:-1] / rk4_errors[1:]
+    # measured: RK4 errors 7.2e-4, 4.7e-5, 3.0e-6 (ratios 15.3, 15.9); Euler 0.108, 0.054 (ratio 2.01)
+    assert np.all((14.0 < rk4_ratios) & (rk4_ratios < 18.0)), rk4_errors
+    assert 1.9 < euler_errors[0] / euler_errors[1] < 2.1, euler_errors
+    # the library's own rollout at dt = 0.05 s lands on the same state as the traced-step path
+    direct = rollout(dj.model_step(0.05), x0, jnp.tile(u, (20, 1)), params)[-1]
+    np.testing.assert_allclose(direct, rk4_finals[1], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_rollout_equals_loop_of_steps(start, params):
+    x0, u = start
+    step = SINE_STEP  # time-dependent, so the step times matter
+    rng = np.random.default_rng(3)
+    controls = jnp.asarray(u + rng.normal(0.0, 1.0, (12, 4)) * np.array([100.0, 100.0, 0.05, 0.05]))
+    states = rollout(step, x0, controls, params, 2.0)
+    jitted = jax.jit(step)
+    state, expected = x0, [x0]
+    for k in range(12):
+        state = jitted(state, controls[k], 2.0 + 0.05 * k, params)
+        expected.append(state)
+    assert states.shape == (13, 14)
+    np.testing.assert_allclose(states, np.stack(expected), rtol=1e-13, atol=1e-13)
+    assert np.max(np.abs(np.asarray(states[-1] - x0))) > 0.1
+
+
+def _forced_pendulum(x, u, t, k):
+    return jnp.stack([x[1], -k * jnp.sin(x[0]) + u[0] * jnp.cos(3.0 * t)])
+
+
+@pytest.mark.parametrize("method", [dj.rk4, dj.euler])
+def test_substeps_equal_smaller_steps(method):
+    x0, u, t, k = jnp.array([0.4, -0.2]), jnp.array([1.5]), 3.0, 9.8
+    two_substeps = method(_forced_pendulum, 0.1, substeps=2)(x0, u, t, k)
+    half = method(_forced_pendulum, 0.05)
+    twice = half(half(x0, u, t, k), u, t + 0.05, k)
+    np.testing.assert_allclose(two_substeps, twice, rtol=1e-15, atol=1e-15)
+    # and differs from one full step (the substeps are really taken)
+    assert np.max(np.abs(np.asarray(method(_forced_pendulum, 0.1)(x0, u, t, k) - two_substeps))) > 1e-6
+
+
+def test_euler_is_the_paper_update(start, params):
+    x0, u = start
+    step = dj.model_step(0.05, "euler")
+    expected = x0 + 0.05 * dj.state_derivative(x0, u, params)
+    np.testing.assert_allclose(step(x0, u, 0.0, params), expected, rtol=1e-14, atol=1e-14)
+
+
+def test_generic_vector_field():
+    # On x' = -k x (params = k) one step multiplies x by the method's stability polynomial:
+    # 1 + z for Euler, 1 + z + z^2/2 + z^3/6 + z^4/24 for RK4 (z = -k h). This pins the RK4 weights.
+    def decay(x, u, t, k):
+        return -k * x + u
+
+    x0, k, h, steps = jnp.ones(3), 2.0, 0.05, 20
+    z = -k * h
+    for method, factor in ((dj.euler, 1 + z), (dj.rk4, 1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24)):
+        states = dj.rollout(method(decay, h), x0, jnp.zeros((steps, 3)), k)
+        np.testing.assert_allclose(states[:, 0], factor ** np.arange(steps + 1), rtol=1e-13)
+
+
+@pytest.mark.slow
+def test_linearize_matches_finite_differences(start, params):
+    # linearize is method-agnostic; Euler in a wind keeps the compilation short and covers the drag
+    x0, u = start
+    step = dj.model_step(0.05, "euler", wind=dj.constant_wind(5.0))
+    rng = np.random.default_rng(5)
+    controls = jnp.asarray(u + rng.normal(0.0, 1.0, (3, 4)) * np.array([100.0, 100.0, 0.05, 0.05]))
+    states = jnp.asarray(x0 + rng.normal(0.0, 0.1, (4, 14)))  # (N + 1, 14): the last state is not used
+    A, B = jax.jit(dj.linearize, static_argnums=0)(step, states, controls, params)
+    assert A.shape == (3, 14, 14) and B.shape == (3, 14, 4)
+
+    # central differences of the step, all states, inputs and both signs in one vmap
+    x_scale = np.ones(14)
+    u_scale = np.array([1e3, 1e3, 1.0, 1.0])  # thrusts in N, angles in rad
+    h = 1e-5
+    directions = np.eye(18) * (h * np.concatenate([x_scale, u_scale]))
+
+    def central(x, v, t):
+        def moved(d):
+            return step(x + d[:14], v + d[14:], t, params)
+
+        plus = jax.vmap(moved)(jnp.asarray(directions))
+        minus = jax.vmap(moved)(-jnp.asarray(directions))
+        return ((plus - minus) / (2 * np.diag(directions))[:, None]).T  # (14, 18)
+
+    times = 0.05 * jnp.arange(3.0)
+    fd = np.asarray(jax.jit(jax.vmap(central))(states[:3], controls, times))
+    A_fd, B_fd = fd[:, :, :14], fd[:, :, 14:]
+    # measured: relative differences 1e-10 (A) and 2e-11 (B)
+    np.testing.assert_allclose(A, A_fd, rtol=0, atol=1e-6 * np.max(np.abs(A_fd)))
+    np.testing.assert_allclose(B, B_fd, rtol=0, atol=1e-6 * np.max(np.abs(B_fd)))
+    # a transition matrix near the identity, and a control matrix that is not zero
+    assert np.max(np.abs(np.asarray(A) - np.eye(14))) < 1.0
+    assert np.min(np.max(np.abs(np.asarray(B)), axis=1)) > 0
+
+
+def test_linearize_uses_the_step_times():
+    # Euler on x' = -k x + sin(t) u: A_k = (1 - k h) I and B_k = h sin(t0 + k h) I exactly.
+    def field(x, u, t, k):
+        return -k * x + jnp.sin(t) * u
+
+    h, k, t0, n = 0.1, 2.0, 0.7, 5
+    step = dj.euler(field, h)
+    A, B = dj.linearize(step, jnp.ones((n + 1, 2)), jnp.ones((n, 2)), k, t0)
+    times = t0 + h * np.arange(n)
+    np.testing.assert_allclose(A, np.broadcast_to((1 - k * h) * np.eye(2), (n, 2, 2)), rtol=1e-15)
+    np.testing.assert_allclose(B, h * np.sin(times)[:, None, None] * np.eye(2), rtol=1e-14, atol=1e-16)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"method": "midpoint"}, "integrator 'midpoint' is unknown"),
+        ({"dt": 0.0}, "dt = 0.0 must be > 0"),
+        ({"dt": -0.1}, "dt = -0.1 must be > 0"),
+        ({"dt": float("nan")}, "must be > 0"),
+        ({"substeps": 0}, "substeps = 0"),
+        ({"substeps": 1.5}, "substeps = 1.5"),
+    ],
+)
+def test_bad_discretisation_raises(kwargs, match):
+    arguments = {"dt": 0.05, "method": "rk4", **kwargs}
+    with pytest.raises(ValueError, match=match):
+        dj.model_step(arguments.pop("dt"), **arguments)
+
+
+def test_discretisation_is_hashable():
+    assert hash(dj.model_step(0.05)) == hash(dj.model_step(0.05))
+    assert dj.model_step(0.05, wind=None) == dj.model_step(0.05)
+
+
+def test_float32_rollout(start, params):
+    x0, u = start
+    controls = jnp.tile(u, (12, 1))
+    states32 = rollout(SINE_STEP, x0.astype(jnp.float32), controls.astype(jnp.float32), params, 2.0)
+    states64 = rollout(SINE_STEP, x0, controls, params, 2.0)
+    assert states32.dtype == jnp.float32 and states64.dtype == jnp.float64
+    # measured: 1.3e-7 of the largest entry over 0.6 s
+    np.testing.assert_allclose(
+        states32, states64, rtol=1e-4, atol=1e-4 * np.max(np.abs(np.asarray(states64)))
+    )
