@@ -1,0 +1,148 @@
+"""Run the benchmark suite: `python -m benchmarks [--quick] [--horizons 500,1000] [--repeats 5] ...`.
+
+Writes `benchmarks/results/<name>.json` (every figure, with the machine, the
+library versions, dtype, horizon and batch size) and `<name>.png` (iteration
+time against horizon). Enables float64 itself; float32 figures come from
+problems built with dtype float32.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from . import bench_ilqr  # noqa: E402
+from .common import RESULTS_DIR, machine_info, plot_iteration_times, write_json  # noqa: E402
+
+SECTIONS = ("iteration", "solve", "throughput", "baselines")
+
+
+def _ints(text: str) -> list[int]:
+    return [int(v) for v in text.split(",") if v]
+
+
+def _names(text: str) -> list[str]:
+    return [v.strip() for v in text.split(",") if v.strip()]
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true",
+                        help="CI-sized smoke run: tiny horizons, 2 repeats, small batches, no Ipopt")
+    parser.add_argument("--horizons", type=_ints, help="iteration horizons (default 500,1000,2500,5000)")
+    parser.add_argument("--repeats", type=int, help="timed calls per figure after warm-up (default 5)")
+    parser.add_argument("--dtypes", type=_names, help="float64,float32 (default both)")
+    parser.add_argument("--integrators", type=_names, help="rk4,euler (default both)")
+    parser.add_argument("--solve-horizons", type=_ints, help="whole-solve horizons (default 500,1000,5000)")
+    parser.add_argument("--solve-repeats", type=int, help="timed solves per horizon (default 3)")
+    parser.add_argument("--sim-horizon", type=int, help="closed-loop simulation horizon (default 1000)")
+    parser.add_argument("--batch-sizes", type=_ints, help="simulation batch sizes (default 1,70,700)")
+    parser.add_argument("--baseline-horizon", type=int, help="NumPy/Ipopt baseline horizon (default 500)")
+    parser.add_argument("--baseline-solve", action="store_true", help="also time a whole NumPy iLQR solve")
+    parser.add_argument("--no-casadi", action="store_true", help="skip the CasADi/Ipopt baseline")
+    parser.add_argument("--sections", type=_names, default=list(SECTIONS),
+                        help=f"comma-separated subset of {','.join(SECTIONS)}")
+    parser.add_argument("--name", default=None, help="result file stem (default 'ilqr', or 'quick')")
+    parser.add_argument("--output-dir", type=Path, default=RESULTS_DIR)
+    parser.add_argument("--no-plot", action="store_true")
+    args = parser.parse_args(argv)
+    quick = args.quick
+    defaults = dict(
+        horizons=[10, 20] if quick else [500, 1000, 2500, 5000],
+        repeats=2 if quick else 5,
+        dtypes=["float64", "float32"],
+        integrators=["rk4", "euler"],
+        solve_horizons=[20] if quick else [500, 1000, 5000],
+        solve_repeats=2 if quick else 3,
+        sim_horizon=20 if quick else 1000,
+        batch_sizes=[1, 4] if quick else [1, 70, 700],
+        baseline_horizon=10 if quick else 500,
+        name="quick" if quick else "ilqr",
+    )
+    for key, value in defaults.items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    if quick:
+        args.no_casadi = True
+    unknown = set(args.sections) - set(SECTIONS)
+    if unknown:
+        parser.error(f"unknown sections {sorted(unknown)}: use {','.join(SECTIONS)}")
+    for d in args.dtypes:
+        if d not in bench_ilqr.DTYPES:
+            parser.error(f"dtype {d!r} is unknown: use float64 or float32")
+    return args
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    log = lambda text: print(text, flush=True)  # noqa: E731
+    started = time.perf_counter()
+    payload = {
+        "suite": "duhsls_jax iLQR benchmarks",
+        "command": "python -m benchmarks " + " ".join(sys.argv[1:] if argv is None else argv),
+        "date_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "machine": machine_info(),
+        "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+        "notes": "times in s: median/min/max over `repeats` calls after one warm-up call, "
+                 "block_until_ready; compile_s is lowering + XLA compilation, apart.",
+    }
+    log(f"machine: {payload['machine']['cpu_model']}, {payload['machine']['cpu_count']} cores, "
+        f"{payload['machine']['device_kind']}; jax {payload['machine']['jax_version']}")
+    solutions = {}
+    if "iteration" in args.sections:
+        payload["iteration"] = bench_ilqr.bench_iteration(args.horizons, args.dtypes, args.integrators,
+                                                          args.repeats, log=log)
+    if "solve" in args.sections:
+        payload["solve"], solutions = bench_ilqr.bench_solve(args.solve_horizons, args.dtypes,
+                                                             args.solve_repeats, log=log)
+    if "throughput" in args.sections:
+        payload["throughput"] = bench_ilqr.bench_throughput(args.sim_horizon, args.batch_sizes, args.dtypes,
+                                                            args.repeats, solutions, log=log)
+    if "baselines" in args.sections:
+        payload["baselines"] = bench_ilqr.bench_baselines(args.baseline_horizon, max(args.repeats, 2),
+                                                          args.baseline_solve, not args.no_casadi, log=log)
+        payload["baseline_ratios"] = _ratios(payload)
+        for line in payload["baseline_ratios"]:
+            log(f"ratio: {line}")
+    payload["total_wall_s"] = time.perf_counter() - started
+    out = args.output_dir / f"{args.name}.json"
+    write_json(out, payload)
+    log(f"wrote {out}")
+    if not args.no_plot and payload.get("iteration"):
+        png = out.with_suffix(".png")
+        plot_iteration_times(png, payload["iteration"],
+                             [b for b in payload.get("baselines", []) if b.get("benchmark") == "baseline"])
+        log(f"wrote {png}")
+    return payload
+
+
+def _ratios(payload) -> list[dict]:
+    """Baseline time / JAX time at the same horizon (float64, RK4), both from this run."""
+    ratios = []
+    jax_iterations = {r["horizon"]: r for r in payload.get("iteration", [])
+                      if r["dtype"] == "float64" and r["integrator"] == "rk4"}
+    jax_solves = {r["horizon"]: r for r in payload.get("solve", []) if r["dtype"] == "float64"}
+    for b in payload.get("baselines", []):
+        if "skipped" in b:
+            continue
+        n = b["horizon"]
+        if b["benchmark"] == "baseline" and n in jax_iterations:
+            ratios.append({"what": "iteration", "baseline": b["name"], "horizon": n,
+                           "baseline_over_jax": float(b["iteration"]["median_s"]
+                                                      / jax_iterations[n]["iteration"]["median_s"])})
+        if b["benchmark"] == "baseline_solve" and n in jax_solves:
+            ratios.append({"what": "solve", "baseline": b["name"], "horizon": n,
+                           "baseline_over_jax": float(b["solve_s"] / jax_solves[n]["solve"]["median_s"]),
+                           "baseline_cost": b["cost"], "jax_cost": jax_solves[n]["cost"]})
+    return ratios
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,151 @@
+"""Shared benchmark machinery: timing with compile time apart, machine description, JSON and plot output.
+
+Every timed function is jitted, lowered and compiled explicitly (the compile
+time is one figure), called once to warm up, then called `repeats` times with
+`block_until_ready`; a figure is the median, min and max of those calls
+(brax `test_utils.benchmark`). The machine is shared and noisy: compare
+figures only within one run, against the baseline measured in that run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+RESULTS_DIR = Path(__file__).parent / "results"
+
+
+def summary(samples: list[float]) -> dict[str, Any]:
+    """Median, min and max (s) of timing samples, with their count."""
+    return {
+        "median_s": statistics.median(samples),
+        "min_s": min(samples),
+        "max_s": max(samples),
+        "repeats": len(samples),
+    }
+
+
+def time_calls(call: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[str, Any]:
+    """Time `call()` (which must block until its result is ready) after `warmup` calls."""
+    for _ in range(warmup):
+        call()
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        call()
+        samples.append(time.perf_counter() - start)
+    return summary(samples)
+
+
+def time_jitted(fn: Callable, args: tuple, repeats: int, *, static_argnums=()) -> tuple[dict[str, Any], Any]:
+    """Compile `jax.jit(fn)` for `args`, then time it; returns (figures, one output).
+
+    The figures hold `compile_s` (lowering and XLA compilation) apart from
+    the run times of the compiled executable.
+    """
+    start = time.perf_counter()
+    compiled = jax.jit(fn, static_argnums=static_argnums).lower(*args).compile()
+    compile_s = time.perf_counter() - start
+    dynamic = [a for i, a in enumerate(args) if i not in static_argnums]
+    out = jax.block_until_ready(compiled(*dynamic))
+    figures = time_calls(lambda: jax.block_until_ready(compiled(*dynamic)), repeats, warmup=0)
+    figures["compile_s"] = compile_s
+    return figures, out
+
+
+def cpu_model() -> str:
+    """The CPU model name from /proc/cpuinfo (or the platform's processor string)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def machine_info() -> dict[str, Any]:
+    """What the figures were measured on: CPU, cores, devices, library versions."""
+    import jaxlib
+
+    devices = jax.devices()
+    try:
+        load = os.getloadavg()
+    except OSError:
+        load = None
+    return {
+        "cpu_model": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "load_average_at_start": load,
+        "platform": devices[0].platform,
+        "device_kind": devices[0].device_kind,
+        "num_devices": len(devices),
+        "jax_version": jax.__version__,
+        "jaxlib_version": jaxlib.__version__,
+        "numpy_version": np.__version__,
+        "python_version": platform.python_version(),
+        "x64_enabled": bool(jax.config.jax_enable_x64),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
+
+
+def write_json(path: Path, payload: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(payload, f, indent=2, default=_jsonable)
+        f.write("\n")
+
+
+def _jsonable(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return str(value)
+
+
+def plot_iteration_times(path: Path, records: list[dict[str, Any]], baseline: list[dict[str, Any]]) -> None:
+    """Median time of one iLQR iteration against horizon (log-log), one line per dtype and integrator."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    series: dict[tuple[str, str], list[tuple[int, float, float, float]]] = {}
+    for r in records:
+        fig_ = r["iteration"]
+        series.setdefault((r["dtype"], r["integrator"]), []).append(
+            (r["horizon"], fig_["median_s"], fig_["min_s"], fig_["max_s"])
+        )
+    for (dtype, integrator), points in sorted(series.items()):
+        points.sort()
+        n, med, lo, hi = (np.array(v) for v in zip(*points))
+        ax.errorbar(n, med * 1e3, yerr=[(med - lo) * 1e3, (hi - med) * 1e3], marker="o", capsize=3,
+                    label=f"JAX iLQR iteration, {dtype}, {integrator}")
+    for b in baseline:
+        if "iteration" in b:
+            ax.plot([b["horizon"]], [b["iteration"]["median_s"] * 1e3], "k^",
+                    label=f"{b['name']} iteration (float64, rk4)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("horizon N (steps, Ts = 0.01 s)")
+    ax.set_ylabel("median time per iteration (ms)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("iLQR iteration time, hover problem")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,44 @@
+"""The benchmark suite's quick mode runs end to end and writes well-formed JSON and a plot."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_quick_benchmark_run_writes_well_formed_results(tmp_path):
+    # The smallest run that still exercises every timing path once: Euler
+    # (cheaper to compile than RK4), one tiny horizon, the NumPy baseline.
+    command = [
+        sys.executable, "-m", "benchmarks", "--quick", "--sections", "iteration,baselines",
+        "--dtypes", "float64", "--integrators", "euler", "--horizons", "10", "--repeats", "2",
+        "--output-dir", str(tmp_path), "--name", "smoke",
+    ]
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-4000:]
+    payload = json.loads((tmp_path / "smoke.json").read_text())
+    assert (tmp_path / "smoke.png").stat().st_size > 0
+
+    machine = payload["machine"]
+    for key in ("cpu_model", "cpu_count", "device_kind", "num_devices", "jax_version", "jaxlib_version"):
+        assert machine[key] not in (None, ""), key
+    assert machine["x64_enabled"] is True
+
+    (record,) = payload["iteration"]
+    assert (record["horizon"], record["dtype"], record["integrator"], record["batch_size"]) == (
+        10, "float64", "euler", 1)
+    for part in ("jacobians", "backward", "feedback_rollout", "iteration"):
+        figures = record[part]
+        assert figures["repeats"] == 2
+        assert 0 < figures["min_s"] <= figures["median_s"] <= figures["max_s"]
+        assert figures["compile_s"] > 0
+    assert record["cost_after"] <= record["cost_before"]
+
+    baselines = {b["name"]: b for b in payload["baselines"]}
+    numpy_baseline = baselines["numpy_ilqr"]
+    assert "skipped" in numpy_baseline or numpy_baseline["iteration"]["median_s"] > 0
