@@ -1,0 +1,269 @@
+"""Monte Carlo sweep: batched = Python loop, statistics, determinism, device counts, divergence, resume."""
+
+import argparse
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from duhsls_jax import ilqr, metrics
+from duhsls_jax import monte_carlo as mc
+from duhsls_jax.params import Params
+from duhsls_jax.simulation import simulate
+
+# 2 s at Ts = 0.05 s (40 steps), 3 masses x 3 runs in chunks of 4: the last chunk is padded.
+SMALL = dict(masses=(200.0, 300.0, 520.0), runs_per_mass=3, duration=2.0, ts=0.05, design_init="hover",
+             chunk_size=4, marginal_window_s=0.5)
+FIELDS = mc.RunMetrics._fields
+
+
+@pytest.fixture(scope="module")
+def config():
+    return mc.SweepConfig(**SMALL)
+
+
+@pytest.fixture(scope="module")
+def design(config):
+    return mc.design_nominal(config)
+
+
+@pytest.fixture(scope="module")
+def sweep(config, tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep")
+    return mc.run_sweep(config, out, progress=False), out
+
+
+def _chunks(out):
+    files = sorted((out / "chunks").glob("chunk_*.npz"))
+    loaded = [dict(np.load(f)) for f in files]
+    return {k: np.concatenate([c[k] for c in loaded]) for k in FIELDS + ("run_index",)}
+
+
+def _loop_metrics(config, policy_for, states, masses):
+    """The reference: one unbatched `simulate` per run, metrics in NumPy."""
+    window = int(round(config.marginal_window_s / config.ts))
+    rows = []
+    for x0, m3 in zip(states, masses):
+        params = Params(m3=float(m3))
+        solution, policy = policy_for(x0, params)
+        run = simulate(policy, jnp.asarray(x0), params, steps=config.steps, dt=config.ts)
+        s, u = np.asarray(run.states), np.asarray(run.controls)
+        at_max = np.any(u[:, :2] >= params.thrust_max, axis=1)
+        rows.append(dict(
+            position_error_m=math.hypot(s[-1, 0] - 15.0, s[-1, 1] - 5.0),
+            theta1_error_deg=math.degrees(abs(s[-1, 3])),
+            max_thrust_N=u[:, :2].max(axis=0),
+            max_angle_deg=math.degrees(np.abs(s[:, 2:7]).max()),
+            saturation_fraction=at_max[-window:].mean(),
+            saturated=bool(np.any(at_max | np.any(u[:, :2] <= params.thrust_min, axis=1))),
+            diverged=not np.all(np.isfinite(s)),
+            converged=int(solution.status) == ilqr.CONVERGED,
+        ))
+    return {k: np.array([r[k] for r in rows]) for k in rows[0]}
+
+
+def _assert_runs_close(actual, expected, atol=1e-10):
+    for key, value in expected.items():
+        np.testing.assert_allclose(np.asarray(actual[key], float), np.asarray(value, float), rtol=1e-10,
+                                   atol=atol, err_msg=key)
+
+
+def test_config_and_draws(config):
+    assert mc.parse_masses("200:540:10") == mc.PAPER_MASSES and len(mc.PAPER_MASSES) == 35
+    assert mc.parse_masses("200, 510") == (200.0, 510.0)
+    assert config.num_runs == 9 and config.steps == 40
+    states = mc.initial_states(config)
+    offset = states - np.asarray(mc.scenarios.table4_state())
+    widths = mc.disturbance_half_widths(config)
+    assert np.all(np.abs(offset) <= widths) and np.all(offset[:, 7:] == 0.0)
+    assert np.all(np.abs(offset[:, :7]) > 0)
+    # A run's draw depends on (seed, mass, run) only, not on the rest of the grid.
+    other = mc.SweepConfig(**SMALL | dict(masses=(300.0,)))
+    np.testing.assert_array_equal(mc.initial_states(other), states[3:6])
+    assert not np.array_equal(mc.initial_states(mc.SweepConfig(**SMALL | dict(seed=1))), states)
+    for bad in (dict(mode="fast"), dict(masses=()), dict(runs_per_mass=0), dict(duration=0.01),
+                dict(angle_disturbance_deg=-1.0)):
+        with pytest.raises(ValueError):
+            mc.SweepConfig(**SMALL | bad)
+
+
+def test_batched_sweep_equals_python_loop(config, design, sweep):
+    _, out = sweep
+    runs = _chunks(out)
+    np.testing.assert_array_equal(runs["run_index"], np.arange(config.num_runs))
+    policy = ilqr.ilqr_policy(design)
+    expected = _loop_metrics(config, lambda x0, p: (design, policy), mc.initial_states(config),
+                             mc.run_masses(config))
+    _assert_runs_close(runs, expected)
+    # The 520 kg plant needs more thrust than the 300 kg ones.
+    assert runs["max_thrust_N"][6:].min() > runs["max_thrust_N"][3:6].max()
+
+
+def test_mesh_of_one_device_equals_plain_vmap(config, design):
+    states, masses = mc.initial_states(config), mc.run_masses(config)
+    plain = jax.jit(lambda *a: mc._batch(config, *a))(design, jnp.asarray(states), jnp.asarray(masses),
+                                                     config.params, mc.window_steps(config))
+    sharded = mc.evaluate_runs(config, states, masses, design=design, devices=jax.devices()[:1])
+    for key in FIELDS:
+        np.testing.assert_allclose(sharded[key], np.asarray(getattr(plain, key)), rtol=1e-10, atol=1e-10)
+    if len(jax.devices()) >= 2:
+        two = mc.evaluate_runs(config, states, masses, design=design, devices=jax.devices()[:2])
+        _assert_runs_close(two, sharded)
+
+
+def test_statistics_on_hand_made_runs():
+    config = mc.SweepConfig(**SMALL | dict(masses=(300.0,), runs_per_mass=4))
+    errors = np.array([0.1, 0.2, 0.3, np.nan])
+    runs = dict(position_error_m=errors, theta1_error_deg=np.array([1e-4, 3e-4, 2e-4, np.nan]),
+                max_thrust_N=np.array([[5000.0, 5100.0], [5200.0, 5050.0], [6500.0, 5000.0], [np.nan] * 2]),
+                max_angle_deg=np.array([10.0, 70.0, 10.0, np.nan]),
+                saturation_fraction=np.array([0.0, 0.0, 0.5, 0.0]), saturated=np.array([0, 0, 1, 0]),
+                diverged=np.array([False, False, False, True]), converged=np.ones(4, bool))
+    np.testing.assert_array_equal(mc.classify_runs(config, runs), [0, 2, 1, 2])
+    row = mc.summarise(config, runs)["300"]
+    finite = errors[:3]
+    half = 1.96 * finite.std() / math.sqrt(3)
+    assert row["position_error_m"]["mean"] == pytest.approx(0.2, abs=1e-15)
+    assert row["position_error_m"]["std"] == pytest.approx(math.sqrt(0.02 / 3), abs=1e-15)
+    assert row["position_error_m"]["ci95_low"] == pytest.approx(0.2 - half, abs=1e-15)
+    assert row["position_error_m"]["ci95_high"] == pytest.approx(0.2 + half, abs=1e-15)
+    assert (row["position_error_m"]["count"], row["position_error_m"]["excluded"]) == (3, 1)
+    assert row["theta1_error_deg"]["mean"] == pytest.approx(2e-4, abs=1e-18)
+    assert row["max_thrust_N"] == {"P1": 6500.0, "P2": 5100.0}
+    assert row["counts"] == {"stable": 1, "marginal": 1, "unstable": 2, "diverged": 1}
+    assert row["status"] == "unstable" and row["runs"] == 4 and row["saturated"] == 1
+    empty = mc.summarise(config, runs | dict(position_error_m=np.full(4, np.nan)))["300"]
+    assert empty["position_error_m"]["mean"] is None and empty["position_error_m"]["excluded"] == 4
+
+
+def test_report_files(config, sweep):
+    report, out = sweep
+    on_disk = json.loads((out / "montecarlo.json").read_text())
+    assert on_disk == report
+    assert set(report["masses"]) == {"200", "300", "520"}
+    assert set(report["timing_s"]) == {"design", "compile", "simulate", "total"}
+    assert report["settings"]["runs_per_mass"] == 3 and report["settings"]["devices"] == len(jax.devices())
+    assert report["design"]["status"] == "converged"
+    runs = _chunks(out)
+    for i, mass in enumerate(("200", "300", "520")):
+        stats = metrics.summary_statistics(runs["position_error_m"][3 * i:3 * i + 3])
+        assert report["masses"][mass]["position_error_m"]["mean"] == stats.mean
+        assert report["masses"][mass]["theta1_error_deg"]["std"] == pytest.approx(
+            np.std(runs["theta1_error_deg"][3 * i:3 * i + 3]), rel=1e-12)
+        assert sum(report["masses"][mass]["counts"][k] for k in ("stable", "marginal", "unstable")) == 3
+    lines = (out / "montecarlo_runs.csv").read_text().splitlines()
+    assert len(lines) == 1 + config.num_runs and lines[0].startswith("run_index,payload_mass_kg,run,")
+    assert (out / "figure12.png").stat().st_size > 10_000
+    table = mc.table6_markdown(report)
+    assert table.count("\n") == 3 and "| 200 |" in table and "| 300 |" in table and "0.042 ± 0.007" in table
+
+
+def test_same_seed_is_bit_identical(config, sweep, tmp_path):
+    _, out = sweep
+    mc.run_sweep(config, tmp_path, progress=False)
+    first, second = _chunks(out), _chunks(tmp_path)
+    for key in FIELDS:
+        np.testing.assert_array_equal(first[key], second[key], err_msg=key)
+
+
+def test_diverged_run_is_flagged_and_isolated(config, design):
+    states, masses = mc.initial_states(config)[:4], mc.run_masses(config)[:4]
+    clean = mc.evaluate_runs(config, states, masses, design=design)
+    states[1, 10] = 1e4  # theta1 rate, rad/s: the integration blows up
+    mixed = mc.evaluate_runs(config, states, masses, design=design)
+    np.testing.assert_array_equal(mixed["diverged"], [False, True, False, False])
+    assert np.isnan(mixed["position_error_m"][1])
+    keep = [0, 2, 3]
+    for key in FIELDS:
+        np.testing.assert_allclose(mixed[key][keep], clean[key][keep], rtol=1e-10, atol=1e-10, err_msg=key)
+    row = mc.summarise(mc.SweepConfig(**SMALL | dict(masses=(200.0, 300.0), runs_per_mass=2)), mixed)["200"]
+    assert row["counts"]["diverged"] == 1 and row["position_error_m"]["excluded"] == 1
+    assert row["position_error_m"]["mean"] == clean["position_error_m"][0]
+
+
+class _Interrupt(Exception):
+    pass
+
+
+def _interrupt_after_first(chunk):
+    raise _Interrupt(chunk)
+
+
+def test_interrupt_and_resume_lose_nothing(config, sweep, tmp_path):
+    report, _ = sweep
+    with pytest.raises(_Interrupt):
+        mc.run_sweep(config, tmp_path, progress=False, after_chunk=_interrupt_after_first)
+    assert [f.name for f in sorted((tmp_path / "chunks").iterdir())] == ["chunk_0000.npz"]
+    assert not (tmp_path / "montecarlo.json").exists()
+    first = np.load(tmp_path / "chunks" / "chunk_0000.npz")["position_error_m"].copy()
+    resumed = mc.run_sweep(config, tmp_path, progress=False)
+    assert resumed["timing_s"]["design"] == 0.0  # the design came back from design.npz
+    strip = lambda r: {k: v for k, v in r.items() if k != "timing_s"}  # noqa: E731
+    assert strip(resumed) == strip(report)
+    np.testing.assert_array_equal(np.load(tmp_path / "chunks" / "chunk_0000.npz")["position_error_m"], first)
+    # A deleted chunk is recomputed; a chunk from other settings is not trusted.
+    (tmp_path / "chunks" / "chunk_0001.npz").unlink()
+    shutil.copy(tmp_path / "chunks" / "chunk_0000.npz", tmp_path / "chunks" / "chunk_0002.npz")
+    assert strip(mc.run_sweep(config, tmp_path, progress=False)) == strip(report)
+    other = mc.SweepConfig(**SMALL | dict(seed=5))
+    assert mc.settings_hash(other, np.float64) != mc.settings_hash(config, np.float64)
+
+
+def test_two_cpu_devices_match_one(config, sweep, tmp_path):
+    """A fresh process with 2 CPU devices reuses the design file and must reproduce the 1-device runs."""
+    report, out = sweep
+    shutil.copytree(out, tmp_path / "two")
+    shutil.rmtree(tmp_path / "two" / "chunks")
+    script = textwrap.dedent(f"""
+        import jax
+        jax.config.update("jax_enable_x64", True)
+        jax.config.update("jax_num_cpu_devices", 2)
+        from duhsls_jax import monte_carlo as mc
+        report = mc.run_sweep(mc.SweepConfig(**{SMALL!r}), {str(tmp_path / "two")!r}, progress=False)
+        assert report["settings"]["devices"] == 2, report["settings"]["devices"]
+    """)
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,
+                            timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    one, two = _chunks(out), _chunks(tmp_path / "two")
+    _assert_runs_close(two, {k: one[k] for k in FIELDS})
+    np.testing.assert_array_equal(two["diverged"], one["diverged"])
+
+
+def test_cli_entry_point(tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    mc.add_arguments(parser)
+    args = parser.parse_args(["--masses", "300", "--runs-per-mass", "4", "--duration", "2", "--ts", "0.05",
+                              "--design-init", "hover", "--chunk-size", "4", "--out", str(tmp_path)])
+    assert args.devices == 2 and args.mode == "robust"
+    assert mc.run(args) == 0
+    report = json.loads((tmp_path / "montecarlo.json").read_text())
+    assert report["masses"]["300"]["runs"] == 4
+    assert "| 300 |" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_redesign_mode_equals_python_loop(tmp_path):
+    config = mc.SweepConfig(**SMALL | dict(masses=(250.0, 400.0), runs_per_mass=2, mode="redesign"))
+    report = mc.run_sweep(config, tmp_path, progress=False)
+    assert report["design"] is None and not (tmp_path / "design.npz").exists()
+    solver = ilqr.ILQRConfig(ts=config.ts)
+
+    def policy_for(x0, params):
+        problem = mc.scenarios.scenario_problem("hover", duration=config.duration, ts=config.ts,
+                                                params=params, initial_state=x0)
+        solution = ilqr.solve(problem, ilqr.initial_guess(problem, "hover", solver), solver)
+        return solution, ilqr.ilqr_policy(solution)
+
+    expected = _loop_metrics(config, policy_for, mc.initial_states(config), mc.run_masses(config))
+    _assert_runs_close(_chunks(tmp_path), expected)
+    assert report["masses"]["250"]["converged"] == 2
