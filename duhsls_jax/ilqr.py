@@ -15,7 +15,10 @@ check the relative cost decrease. Two update rules:
 
 Control limits are enforced in the backward pass (box QP, see `lqr`). The
 whole loop is a `lax.while_loop`, so `solve` jits and vmaps: a batch of
-problems solves in one call.
+problems solves in one call. With `ILQRConfig(differentiable=True)` every loop
+has a fixed trip count (iterations under `lax.scan`, all line-search step sizes
+tried at once, fixed box-QP steps), so `jax.grad` can differentiate through the
+unrolled solve; it costs more per iteration.
 """
 
 from __future__ import annotations
@@ -75,6 +78,8 @@ class ILQRConfig:
         dynamics: a custom discrete step `(state, control, t, params) -> next`
             with a `dt` attribute (e.g. a `Discretisation`); None means the
             DUH-SLS model at `ts` with `integrator`.
+        differentiable: fixed-count loops throughout, so reverse-mode
+            differentiation through `max_iterations` unrolled iterations works.
     """
 
     ts: float = 0.01
@@ -90,6 +95,7 @@ class ILQRConfig:
     line_search_steps: int = 10
     armijo: float = 1e-4
     dynamics: Discretisation | None = None
+    differentiable: bool = False
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -174,13 +180,27 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
     terminal_gradient = F @ (loop.states[-1] - problem.reference[-1])
     bounds = (low - loop.controls, high - loop.controls) if config.enforce_limits else (None, None)
     back = riccati_backward(A, B, lx, lu, problem.weights, terminal_gradient, loop.mu,
-                            *bounds, k_init=loop.feedforward)
+                            *bounds, k_init=loop.feedforward, differentiable=config.differentiable)
 
     if config.variant == "paper":
         new_states, new_controls = _linear_update(problem, loop.states, loop.controls, A, B,
                                                   back.K, back.k, low, high)
         new_cost = _cost(problem, new_states, new_controls)
         accept = back.success & (new_cost < loop.cost)
+    elif config.differentiable:
+        alphas = jnp.asarray(0.5, dtype) ** jnp.arange(config.line_search_steps, dtype=dtype)
+
+        def trial(alpha):
+            xs, us = _feedback_rollout(step, problem, loop.states, loop.controls, back.K, back.k,
+                                       alpha, low, high)
+            cost = _cost(problem, xs, us)
+            expected = -(alpha * back.expected_linear + alpha**2 * back.expected_quadratic)
+            return xs, us, cost, (cost < loop.cost) & ((loop.cost - cost) >= config.armijo * expected)
+
+        xs, us, costs, oks = jax.vmap(trial)(alphas)
+        first = jnp.argmax(oks)
+        accept = back.success & jnp.any(oks)
+        new_states, new_controls, new_cost = xs[first], us[first], costs[first]
     else:
         def try_alpha(carry):
             i, _, _, _, _ = carry
@@ -260,7 +280,14 @@ def _solve(problem: ILQRProblem, initial_controls, config: ILQRConfig) -> ILQRSo
         done=~jnp.isfinite(cost),
         mu=jnp.asarray(config.regularization_init, dtype),
     )
-    loop = jax.lax.while_loop(lambda s: ~s.done, functools.partial(_iteration, config, problem), loop)
+    iterate = functools.partial(_iteration, config, problem)
+    if config.differentiable:
+        def body(state, _):
+            return jax.lax.cond(state.done, lambda s: s, iterate, state), None
+
+        loop, _ = jax.lax.scan(body, loop, None, length=config.max_iterations)
+    else:
+        loop = jax.lax.while_loop(lambda s: ~s.done, iterate, loop)
     history = jnp.where(jnp.arange(config.max_iterations + 1) > loop.attempt, loop.cost, loop.history)
     finite = jnp.isfinite(loop.cost) & jnp.all(jnp.isfinite(loop.states)) & jnp.all(jnp.isfinite(loop.gains))
     status = jnp.where(finite, loop.status, DIVERGED)

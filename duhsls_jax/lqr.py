@@ -52,11 +52,13 @@ def _chol_solve(L, b):
     return jax.scipy.linalg.solve_triangular(L.T, y, lower=False)
 
 
-def box_qp(H, g, lower, upper, x0):
+def box_qp(H, g, lower, upper, x0, fixed_iterations=False):
     """min 1/2 x'Hx + g'x s.t. lower <= x <= upper, by projected Newton (H SPD, (m, m)).
 
     Returns (x, free): the minimiser and the mask of channels not clamped.
-    Converges in one Newton step when no bound is active.
+    Converges in one Newton step when no bound is active. `fixed_iterations`
+    runs exactly BOX_QP_ITERATIONS steps (a converged step changes nothing),
+    which reverse-mode differentiation can go through; the default stops early.
     """
     def clamped_set(x, grad):
         return ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
@@ -81,15 +83,18 @@ def box_qp(H, g, lower, upper, x0):
         return new_x, done, i + 1
 
     x = jnp.clip(x0, lower, upper)
-    x, _, _ = jax.lax.while_loop(
-        lambda c: (~c[1]) & (c[2] < BOX_QP_ITERATIONS), body, (x, jnp.array(False), 0)
-    )
+    if fixed_iterations:
+        x = jax.lax.fori_loop(0, BOX_QP_ITERATIONS, lambda i, x_: body((x_, False, i))[0], x)
+    else:
+        x, _, _ = jax.lax.while_loop(
+            lambda c: (~c[1]) & (c[2] < BOX_QP_ITERATIONS), body, (x, jnp.array(False), 0)
+        )
     free = ~clamped_set(x, g + H @ x)
     return x, free
 
 
 def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regularization,
-                     lower=None, upper=None, k_init=None) -> BackwardPass:
+                     lower=None, upper=None, k_init=None, *, differentiable=False) -> BackwardPass:
     """Backward recursion of a time-varying LQ problem with quadratic weights.
 
     Args:
@@ -100,6 +105,7 @@ def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regu
         regularization: mu >= 0, added to Q_uu (Levenberg-Marquardt).
         lower, upper: (N, m) bounds on du (control limits minus nominal), or None.
         k_init: (N, m) warm start of the box QP (the previous iteration's k).
+        differentiable: fixed-count box-QP loops, for reverse-mode differentiation.
 
     Returns:
         BackwardPass.
@@ -123,7 +129,7 @@ def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regu
         Qux = B_k.T @ VxxA
         Quu_reg = 0.5 * (Quu + Quu.T) + regularization * eye_m
         if constrained:
-            k, free = box_qp(Quu_reg, Qu, lo, hi, k0)
+            k, free = box_qp(Quu_reg, Qu, lo, hi, k0, differentiable)
         else:
             free = jnp.ones(m, bool)
             k = -_chol_solve(jnp.linalg.cholesky(Quu_reg), Qu)
