@@ -83,6 +83,9 @@ class ReproduceConfig:
         control_ref: "hover" (deviation cost) or "zero" (paper-literal).
         max_iterations, tolerance: iLQR stopping rule.
         wind_window_s: steady-state errors are means over the last window.
+        tracking_steady_s: t_s of Eq. (44): e_ss and var_ss average over
+            t >= t_s (the printed t in [0, 50] would average the 12 m start-up
+            transient too; that whole-run value is reported beside it).
         gust_reading: "literal" or "smooth" (model.md).
         montecarlo: also run the Monte Carlo sweep (Table 6).
     """
@@ -95,6 +98,7 @@ class ReproduceConfig:
     max_iterations: int = 100
     tolerance: float = 1e-6
     wind_window_s: float = 10.0
+    tracking_steady_s: float = 10.0
     gust_reading: str = "literal"
     montecarlo: bool = True
 
@@ -288,10 +292,13 @@ def stage_tracking(config, out, params):
         result[condition] = {"solver": _solver_summary(solution, solve_s)}
         for c, run in runs.items():
             e = metrics.tracking_error(run["states"], reference)
-            stats = metrics.steady_state_stats(run["times"], e)
+            stats = metrics.steady_state_stats(run["times"], e, config.tracking_steady_s)
+            whole = metrics.steady_state_stats(run["times"], e)
             result[condition][c] = {
                 "e_ss_m": stats.mean,
                 "var_ss_m2": stats.variance,
+                "e_ss_whole_run_m": whole.mean,
+                "var_ss_whole_run_m2": whole.variance,
                 "finite": bool(np.all(np.isfinite(run["states"]))),
             }
             errors[f"{c.upper()} {condition}"] = (run["times"], e)
@@ -344,7 +351,7 @@ def _settings(config: ReproduceConfig) -> dict:
         "drag": Params().to_dict() | {"note": "Cd, rho, S1..S3 are our defaults; the paper gives none"},
         "table5_kappa": "metrics.table5_peaks: |angle| at the last significant peak of the deviation "
         "from the final value (10 % of the largest peak after the first crossing)",
-        "tracking_e_ss": "Eq. (44) over the whole run, t in [0, duration]",
+        "tracking_e_ss": f"Eq. (44) over t >= t_s = {config.tracking_steady_s} s (whole run beside it)",
     }
 
 
@@ -491,14 +498,18 @@ def report_markdown(results: dict) -> str:
         lines += [
             "## Trajectory tracking (Section 4.2, Eq. 44, Figures 15-19)",
             "",
-            "| condition | controller | e_ss ours (m) | e_ss paper (m) | var_ss ours (m^2) |",
-            "|---|---|---|---|---|",
+            f"e_ss and var_ss: {s['tracking_e_ss']}.",
+            "",
+            "| condition | controller | e_ss ours (m) | e_ss paper (m) | var_ss ours (m^2) "
+            "| e_ss whole run (m) | var_ss whole run (m^2) |",
+            "|---|---|---|---|---|---|---|",
         ]
         for cond, v in results["tracking"].items():
             for c in CONTROLLERS:
                 lines.append(
                     f"| {cond} | {c} | {_fmt(v[c]['e_ss_m'], 3)} | {_fmt(PAPER_TRACKING_ESS[cond][c], 2)} | "
-                    f"{_fmt(v[c]['var_ss_m2'], 3)} |"
+                    f"{_fmt(v[c]['var_ss_m2'], 3)} | {_fmt(v[c]['e_ss_whole_run_m'], 3)} | "
+                    f"{_fmt(v[c]['var_ss_whole_run_m2'], 3)} |"
                 )
         lines += ["", "Paper: LMC variance 2.02 (condition 1) and 0.64 (condition 2); iLQR near zero.", ""]
     if "montecarlo" in results and isinstance(results["montecarlo"], dict):
