@@ -34,9 +34,11 @@ import numpy as np
 from ._checks import check_finite, check_shape
 from .cost import CostWeights, total_cost, validate_weights
 from .discretisation import Discretisation, linearize, model_step, rollout
+from .dynamics import hover_control, hover_state
 from .geometry import NUM_CONTROLS
-from .lqr import riccati_backward
+from .lqr import design_lqr, lqr_policy, riccati_backward
 from .params import Params
+from .simulation import simulate
 
 CONVERGED, MAX_ITERATIONS, DIVERGED, STALLED = 0, 1, 2, 3
 STATUS_NAMES = ("converged", "iteration_limit", "diverged", "stalled")
@@ -372,10 +374,6 @@ def initial_guess(problem: ILQRProblem, method: str = "lqr", config: ILQRConfig 
     Raises:
         ValueError: an unknown method.
     """
-    from .dynamics import hover_control, hover_state
-    from .lqr import design_lqr, lqr_policy
-    from .simulation import simulate
-
     n = problem.control_ref.shape[0]
     dtype = problem.initial_state.dtype
     hover = hover_control(problem.params, dtype)
