@@ -196,8 +196,16 @@ def cmd_reproduce(args) -> int:
     config = reproduce.QUICK if args.quick else reproduce.ReproduceConfig()
     overrides = {k: v for k, v in (("duration", args.duration), ("ts", args.ts)) if v is not None}
     config = dataclasses.replace(config, montecarlo=not args.skip_montecarlo, **overrides)
+    def montecarlo(out_dir):
+        from . import monte_carlo
+
+        sweep = monte_carlo.SweepConfig(duration=config.duration, ts=config.ts,
+                                        runs_per_mass=args.montecarlo_runs_per_mass)
+        report = monte_carlo.run_sweep(sweep, out_dir)
+        return report | {"table6_markdown": monte_carlo.table6_markdown(report)}
+
     try:
-        results = reproduce.run_reproduce(args.out, config)
+        results = reproduce.run_reproduce(args.out, config, montecarlo_runner=montecarlo)
     except RuntimeError as error:
         print(f"duhsls reproduce: {error}", file=sys.stderr)
         return 1
@@ -251,7 +259,15 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--duration", type=float, default=None, help="override the horizon, s")
     rep.add_argument("--ts", type=float, default=None, help="override the sampling time, s")
     rep.add_argument("--skip-montecarlo", action="store_true", help="leave out the Monte Carlo sweep")
+    rep.add_argument("--montecarlo-runs-per-mass", type=int, default=20, help="Monte Carlo runs per payload")
+    rep.add_argument("--devices", type=int, default=2, help="CPU cores exposed as XLA devices (CPU only)")
     rep.set_defaults(func=cmd_reproduce)
+
+    from . import monte_carlo
+
+    mc = sub.add_parser("montecarlo", help="the payload sweep of Table 6 / Figure 12 (batched, resumable)")
+    monte_carlo.add_arguments(mc)
+    mc.set_defaults(func=monte_carlo.run)
     return parser
 
 

@@ -22,12 +22,13 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .cost import CostWeights
 
 BOX_QP_ITERATIONS = 20
 _ARMIJO = 0.1
-_STEP_SIZES = 0.5 ** jnp.arange(10.0)
+_STEP_SIZES = 0.5 ** np.arange(10.0)  # NumPy: no JAX work at import
 
 
 class BackwardPass(NamedTuple):
