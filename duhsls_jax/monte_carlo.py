@@ -91,22 +91,28 @@ class SweepConfig:
     +-`velocity_disturbance_m_s` on the load velocity and
     +-`angular_rate_disturbance_deg_s` on the five angle rates.
 
-    Stability rule, per run (thresholds are fields):
-    - unstable: a non-finite state (`diverged`), or terminal position error
-      > `unstable_position_error_m`, or |eps|, |theta_i| or |eta_i| above
-      `unstable_angle_deg` at any time;
+    Stability rule, per run (thresholds are fields; the verdict is about
+    stability, the error statistics report accuracy):
+    - unstable: a non-finite state (`diverged`), or |eps|, |theta_i| or
+      |eta_i| above `unstable_angle_deg` (90: tumbled) at any time, or a
+      terminal position error above `unstable_position_error_m` (20 m: the
+      load is lost; the Table 4 start is 11.2 m from the command);
     - marginally stable: not unstable, and a thrust at P_max for more than
-      `marginal_saturation_fraction` of the samples of the last
-      `marginal_window_s` seconds, or terminal position error
-      > `marginal_position_error_m`;
+      `marginal_saturation_fraction` (5 %) of the samples of the last
+      `marginal_window_s` (10 s), or an angle above `marginal_angle_deg`
+      (60) at some time, or a terminal position error above
+      `marginal_position_error_m` (default inf: off; set e.g. 1 m to count a
+      steady offset as marginal);
     - stable otherwise.
     A mass's verdict is its worst run's.
 
     Attributes (others): `mode` "robust" or "redesign"; `nominal_mass` the
     robust design's payload; `design_init` the robust design's initial guess
-    ("lqr", "hover", "zero"); `redesign_init` the per-run guess ("hover" or
-    "lqr"); `max_iterations`, `tolerance` the iLQR's; `chunk_size` runs per
-    chunk (one compiled batch, one file); `params` the plant apart from m3.
+    ("lqr", "hover", "zero"); `redesign_init` the per-run guess ("lqr", the
+    paper's strategy, or "hover": cheaper, but from Table 4 the constant
+    hover thrust tumbles within 4 s and some solves then stall);
+    `max_iterations`, `tolerance` the iLQR's; `chunk_size` runs per chunk
+    (one compiled batch, one file); `params` the plant apart from m3.
     """
 
     masses: tuple[float, ...] = PAPER_MASSES
@@ -119,8 +125,8 @@ class SweepConfig:
     mode: str = "robust"
     nominal_mass: float = 300.0
     design_init: str = "lqr"
-    redesign_init: str = "hover"
-    max_iterations: int = 50
+    redesign_init: str = "lqr"
+    max_iterations: int = 100
     tolerance: float = 1e-6
     chunk_size: int = 100
     position_disturbance_m: float = 0.5
@@ -128,8 +134,9 @@ class SweepConfig:
     velocity_disturbance_m_s: float = 0.0
     angular_rate_disturbance_deg_s: float = 0.0
     unstable_position_error_m: float = 20.0
-    unstable_angle_deg: float = 60.0
-    marginal_position_error_m: float = 1.0
+    unstable_angle_deg: float = 90.0
+    marginal_angle_deg: float = 60.0
+    marginal_position_error_m: float = math.inf
     marginal_window_s: float = 10.0
     marginal_saturation_fraction: float = 0.05
     params: Params = Params()
@@ -149,8 +156,8 @@ class SweepConfig:
                 raise ValueError(f"{name} = {getattr(self, name)!r} must be a whole number >= 1")
         if not self.ts > 0 or self.steps < 1:
             raise ValueError(f"duration = {self.duration} s and ts = {self.ts} s give no whole step")
-        for name in ("unstable_position_error_m", "unstable_angle_deg", "marginal_position_error_m",
-                     "marginal_window_s", "nominal_mass"):
+        for name in ("unstable_position_error_m", "unstable_angle_deg", "marginal_angle_deg",
+                     "marginal_position_error_m", "marginal_window_s", "nominal_mass"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} = {getattr(self, name)!r} must be > 0")
         for name in ("position_disturbance_m", "angle_disturbance_deg", "velocity_disturbance_m_s",
@@ -340,11 +347,21 @@ def evaluate_runs(config: SweepConfig, initial_state, payload_mass, *, design=No
     return _evaluate(config, initial_state, payload_mass, design, mesh, padded)[0]
 
 
+_VERDICT_ONLY = ("unstable_position_error_m", "unstable_angle_deg", "marginal_angle_deg",
+                 "marginal_position_error_m", "marginal_saturation_fraction")
+
+
 def settings_hash(config: SweepConfig, dtype) -> str:
-    """Hash of everything that shapes the per-run results (not the device count)."""
+    """Hash of everything that shapes the per-run results.
+
+    Left out: the device count (results agree to rounding) and the verdict
+    thresholds (verdicts are made from the stored metrics, so changing a
+    threshold re-classifies a finished sweep without rerunning it).
+    """
     from . import __version__
 
-    text = json.dumps({"config": config.to_dict(), "dtype": str(np.dtype(dtype)), "version": __version__},
+    settings = {k: v for k, v in config.to_dict().items() if k not in _VERDICT_ONLY}
+    text = json.dumps({"config": settings, "dtype": str(np.dtype(dtype)), "version": __version__},
                       sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -466,8 +483,9 @@ def classify_runs(config: SweepConfig, runs: dict) -> np.ndarray:
     with np.errstate(invalid="ignore"):
         unstable = ~finite | (error > config.unstable_position_error_m) | ~(
             np.asarray(runs["max_angle_deg"]) <= config.unstable_angle_deg)
-        marginal = (np.asarray(runs["saturation_fraction"]) > config.marginal_saturation_fraction) | (
-            error > config.marginal_position_error_m)
+        marginal = ((np.asarray(runs["saturation_fraction"]) > config.marginal_saturation_fraction)
+                    | (error > config.marginal_position_error_m)
+                    | (np.asarray(runs["max_angle_deg"]) > config.marginal_angle_deg))
     return np.where(unstable, UNSTABLE, np.where(marginal, MARGINAL, STABLE))
 
 
@@ -587,6 +605,7 @@ def figure12(report: dict, path) -> Path:
         _, std = _per_mass_series(report, key, "std")
         ax.fill_between(x, mean - std, mean + std, alpha=0.2, label="mean +- std")
         ax.errorbar(x, mean, yerr=[mean - low, high - mean], fmt="o-", ms=3, capsize=2, label="mean, 95 % CI")
+        ax.set_yscale("log", nonpositive="clip")  # errors span orders of magnitude across masses
         ax.set_ylabel(label)
         ax.legend(fontsize=8)
     for channel in ("P1", "P2"):
@@ -602,8 +621,12 @@ def figure12(report: dict, path) -> Path:
     axes[1, 1].scatter(x, codes, s=12)
     axes[1, 1].set_yticks(range(3), ["stable", "marginal", "unstable"])
     axes[1, 1].set_ylim(-0.3, 2.3)
+    params = report["settings"]["params"]
+    limit_mass = 2.0 * (params["thrust_max"] / params["g"] - max(params["m1"], params["m2"]))
     for ax in axes.ravel():
+        ax.axvline(limit_mass, color="0.5", ls=":", lw=1)
         ax.grid(alpha=0.3)
+    axes[1, 1].text(limit_mass, 1.0, f" max payload {limit_mass:.1f} kg", fontsize=8, color="0.4")
     for ax in axes[1]:
         ax.set_xlabel("payload mass m3 (kg)")
     s = report["settings"]
@@ -617,22 +640,23 @@ def figure12(report: dict, path) -> Path:
     return path
 
 
-def _pm(mean, std, scale=1.0, digits=3):
+def _pm(mean, std, scale=1.0, spec=".3g"):
     if mean is None or std is None:
         return "n/a"
-    return f"{mean / scale:.{digits}f} ± {std / scale:.{digits}f}"
+    return f"{mean / scale:{spec}} ± {std / scale:{spec}}"
 
 
-def _ci(low, high, scale=1.0, digits=3):
+def _ci(low, high, scale=1.0, spec=".3g"):
     if low is None or high is None:
         return "n/a"
-    return f"[{low / scale:.{digits}f}, {high / scale:.{digits}f}]"
+    return f"[{low / scale:{spec}}, {high / scale:{spec}}]"
 
 
 def table6_markdown(report: dict, masses=TABLE6_MASSES) -> str:
     """Table 6's rows (the masses present in the report) as markdown, ours beside the paper's.
 
-    theta1 errors are shown in units of 1e-4 deg, like the paper's.
+    Ours to 3 significant digits, the paper's as printed; theta1 errors in
+    units of 1e-4 deg, like the paper's. A last line states our settings.
     """
     lines = ["| m3 (kg) | e_p ours (m) | 95 % CI ours | e_p paper | CI paper "
              "| theta1 ours (1e-4 deg) | CI ours | theta1 paper | CI paper | status ours | status paper |",
@@ -643,12 +667,17 @@ def table6_markdown(report: dict, masses=TABLE6_MASSES) -> str:
             continue
         p, t = row["position_error_m"], row["theta1_error_deg"]
         pm, ps, pci, tm, tsd, tci, status = PAPER_TABLE6.get(mass, (None,) * 7)
-        paper = [_pm(pm, ps), _ci(*pci) if pci else "n/a", _pm(tm, tsd, 1e-4, 2),
-                 _ci(*tci, 1e-4, 2) if tci else "n/a", status or "n/a"]
+        paper = [_pm(pm, ps, spec=".3f"), _ci(*pci, spec=".3f") if pci else "n/a",
+                 _pm(tm, tsd, 1e-4, ".2f"), _ci(*tci, 1e-4, ".2f") if tci else "n/a", status or "n/a"]
         ours = [_pm(p["mean"], p["std"]), _ci(p["ci95_low"], p["ci95_high"]),
-                _pm(t["mean"], t["std"], 1e-4, 2), _ci(t["ci95_low"], t["ci95_high"], 1e-4, 2)]
+                _pm(t["mean"], t["std"], 1e-4), _ci(t["ci95_low"], t["ci95_high"], 1e-4)]
         lines.append(f"| {mass:g} | {ours[0]} | {ours[1]} | {paper[0]} | {paper[1]} | {ours[2]} | {ours[3]} "
                      f"| {paper[2]} | {paper[3]} | {row['status']} | {paper[4]} |")
+    s = report["settings"]
+    lines.append(f"\nOurs: {s['mode']} mode, {s['runs_per_mass']} runs per mass, {s['duration']:g} s at "
+                 f"Ts = {s['ts']:g} s ({s['integrator']}), uniform initial offsets "
+                 f"+-{s['position_disturbance_m']:g} m on x_s, y_s and +-{s['angle_disturbance_deg']:g} deg "
+                 f"on eps, theta, eta (seed {s['seed']}).")
     return "\n".join(lines)
 
 

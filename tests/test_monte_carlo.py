@@ -107,6 +107,7 @@ def test_batched_sweep_equals_python_loop(config, design, sweep):
     assert runs["max_thrust_N"][6:].min() > runs["max_thrust_N"][3:6].max()
 
 
+@pytest.mark.slow  # one more compile; the Python-loop test already checks the sharded path
 def test_mesh_of_one_device_equals_plain_vmap(config, design):
     states, masses = mc.initial_states(config), mc.run_masses(config)
     plain = jax.jit(lambda *a: mc._batch(config, *a))(design, jnp.asarray(states), jnp.asarray(masses),
@@ -124,10 +125,12 @@ def test_statistics_on_hand_made_runs():
     errors = np.array([0.1, 0.2, 0.3, np.nan])
     runs = dict(position_error_m=errors, theta1_error_deg=np.array([1e-4, 3e-4, 2e-4, np.nan]),
                 max_thrust_N=np.array([[5000.0, 5100.0], [5200.0, 5050.0], [6500.0, 5000.0], [np.nan] * 2]),
-                max_angle_deg=np.array([10.0, 70.0, 10.0, np.nan]),
+                max_angle_deg=np.array([10.0, 95.0, 10.0, np.nan]),
                 saturation_fraction=np.array([0.0, 0.0, 0.5, 0.0]), saturated=np.array([0, 0, 1, 0]),
                 diverged=np.array([False, False, False, True]), converged=np.ones(4, bool))
     np.testing.assert_array_equal(mc.classify_runs(config, runs), [0, 2, 1, 2])
+    swung = runs | dict(max_angle_deg=np.array([70.0, 10.0, 10.0, 10.0]))  # past 60 deg, not 90: marginal
+    assert mc.classify_runs(config, swung)[0] == mc.MARGINAL
     row = mc.summarise(config, runs)["300"]
     finite = errors[:3]
     half = 1.96 * finite.std() / math.sqrt(3)
@@ -163,7 +166,9 @@ def test_report_files(config, sweep):
     assert len(lines) == 1 + config.num_runs and lines[0].startswith("run_index,payload_mass_kg,run,")
     assert (out / "figure12.png").stat().st_size > 10_000
     table = mc.table6_markdown(report)
-    assert table.count("\n") == 3 and "| 200 |" in table and "| 300 |" in table and "0.042 ± 0.007" in table
+    rows = [line for line in table.splitlines() if line.startswith("| ") and line[2].isdigit()]
+    assert [row.split("|")[1].strip() for row in rows] == ["200", "300"]
+    assert "0.042 ± 0.007" in table and "robust mode, 3 runs per mass" in table
 
 
 def test_same_seed_is_bit_identical(config, sweep, tmp_path):
@@ -215,6 +220,12 @@ def test_interrupt_and_resume_lose_nothing(config, sweep, tmp_path):
     assert strip(mc.run_sweep(config, tmp_path, progress=False)) == strip(report)
     other = mc.SweepConfig(**SMALL | dict(seed=5))
     assert mc.settings_hash(other, np.float64) != mc.settings_hash(config, np.float64)
+    # A new verdict threshold re-classifies the stored runs without recomputing them.
+    strict = mc.SweepConfig(**SMALL | dict(marginal_position_error_m=1e-9))
+    assert mc.settings_hash(strict, np.float64) == mc.settings_hash(config, np.float64)
+    reclassified = mc.run_sweep(strict, tmp_path, progress=False)
+    assert reclassified["timing_s"]["simulate"] == 0.0
+    assert all(row["counts"]["stable"] == 0 for row in reclassified["masses"].values())
 
 
 def test_two_cpu_devices_match_one(config, sweep, tmp_path):
@@ -253,15 +264,16 @@ def test_cli_entry_point(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_redesign_mode_equals_python_loop(tmp_path):
-    config = mc.SweepConfig(**SMALL | dict(masses=(250.0, 400.0), runs_per_mass=2, mode="redesign"))
+    config = mc.SweepConfig(**SMALL | dict(masses=(250.0, 400.0), runs_per_mass=2, mode="redesign",
+                                           redesign_init="lqr"))
     report = mc.run_sweep(config, tmp_path, progress=False)
     assert report["design"] is None and not (tmp_path / "design.npz").exists()
-    solver = ilqr.ILQRConfig(ts=config.ts)
+    solver = ilqr.ILQRConfig(ts=config.ts, max_iterations=config.max_iterations)
 
     def policy_for(x0, params):
         problem = mc.scenarios.scenario_problem("hover", duration=config.duration, ts=config.ts,
                                                 params=params, initial_state=x0)
-        solution = ilqr.solve(problem, ilqr.initial_guess(problem, "hover", solver), solver)
+        solution = ilqr.solve(problem, ilqr.initial_guess(problem, "lqr", solver), solver)
         return solution, ilqr.ilqr_policy(solution)
 
     expected = _loop_metrics(config, policy_for, mc.initial_states(config), mc.run_masses(config))
