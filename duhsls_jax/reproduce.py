@@ -102,6 +102,13 @@ class ReproduceConfig:
     gust_reading: str = "literal"
     montecarlo: bool = True
 
+    def __post_init__(self):
+        if not self.ts > 0 or self.steps < 1:
+            raise ValueError(f"duration = {self.duration} s and ts = {self.ts} s give no whole step")
+        for name in ("tracking_steady_s", "wind_window_s"):
+            if not 0 <= getattr(self, name) < self.duration:
+                raise ValueError(f"{name} = {getattr(self, name)} s must lie in [0, duration = {self.duration} s)")
+
     @property
     def steps(self) -> int:
         return int(round(self.duration / self.ts))

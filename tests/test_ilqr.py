@@ -9,8 +9,8 @@ import pytest
 
 import duhsls_jax as dj
 from duhsls_jax import ilqr, scenarios
-from duhsls_jax.simulation import simulate
 from duhsls_jax.cost import CostWeights, total_cost
+from duhsls_jax.simulation import simulate
 
 # A short hover problem keeps compilation fast: 5 s at Ts = 0.05 s (100 steps).
 SHORT = dict(duration=5.0, ts=0.05)
@@ -41,9 +41,13 @@ def _lq_problem(seed=0, n=4, m=2, steps=8):
     control_ref = rng.standard_normal((steps, m))
     big = np.full(m, np.inf)
     problem = ilqr.ILQRProblem(
-        jnp.asarray(x0), jnp.asarray(reference), jnp.asarray(control_ref),
-        CostWeights(jnp.asarray(Q), jnp.asarray(R), jnp.asarray(F)), (jnp.asarray(A), jnp.asarray(B)),
-        jnp.asarray(-big), jnp.asarray(big),
+        jnp.asarray(x0),
+        jnp.asarray(reference),
+        jnp.asarray(control_ref),
+        CostWeights(jnp.asarray(Q), jnp.asarray(R), jnp.asarray(F)),
+        (jnp.asarray(A), jnp.asarray(B)),
+        jnp.asarray(-big),
+        jnp.asarray(big),
     )
     return problem, (A, B, Q, R, F, x0, reference, control_ref)
 
@@ -68,15 +72,15 @@ def _kkt_solution(A, B, Q, R, F, x0, reference, control_ref):
     d = np.zeros(nx)
     for k in range(steps):
         rows = slice(k * n, (k + 1) * n)
-        C[rows, k * n:(k + 1) * n] = np.eye(n)  # x_{k+1}
+        C[rows, k * n : (k + 1) * n] = np.eye(n)  # x_{k+1}
         if k > 0:
-            C[rows, (k - 1) * n:k * n] = -A
-        C[rows, nx + k * m:nx + (k + 1) * m] = -B
+            C[rows, (k - 1) * n : k * n] = -A
+        C[rows, nx + k * m : nx + (k + 1) * m] = -B
         d[rows] = A @ x0 if k == 0 else 0.0
     kkt = np.block([[H, C.T], [C, np.zeros((nx, nx))]])
     z = np.linalg.solve(kkt, np.concatenate([-g, d]))
     states = np.vstack([x0, z[:nx].reshape(steps, n)])
-    return states, z[nx:nx + nu].reshape(steps, m)
+    return states, z[nx : nx + nu].reshape(steps, m)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -92,7 +96,9 @@ def test_one_iteration_solves_lq_problem_exactly(seed):
 
 def test_lq_problem_reports_converged_at_the_optimum():
     problem, _ = _lq_problem(2)
-    solution = ilqr.solve(problem, jnp.zeros_like(problem.control_ref), ilqr.ILQRConfig(dynamics=LinearStep()))
+    solution = ilqr.solve(
+        problem, jnp.zeros_like(problem.control_ref), ilqr.ILQRConfig(dynamics=LinearStep())
+    )
     assert ilqr.status_name(solution.status) == "converged"
     # The first step reaches the optimum; a second one may only shave round-off.
     assert int(solution.iterations) <= 2
@@ -221,6 +227,7 @@ def test_paper_variant_runs_and_reports_its_defect():
 def test_online_policy_reproduces_the_optimal_trajectory_on_the_nominal_plant(hover_solution):
     problem, config, _, solution = hover_solution
     steps = problem.control_ref.shape[0]
-    run = simulate(ilqr.ilqr_policy(solution), problem.initial_state, problem.params,
-                                 steps=steps, dt=config.ts)
+    run = simulate(
+        ilqr.ilqr_policy(solution), problem.initial_state, problem.params, steps=steps, dt=config.ts
+    )
     np.testing.assert_allclose(run.states, solution.states, atol=1e-8)
