@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import sys
 import time
 import traceback
 from pathlib import Path
@@ -107,7 +108,9 @@ class ReproduceConfig:
             raise ValueError(f"duration = {self.duration} s and ts = {self.ts} s give no whole step")
         for name in ("tracking_steady_s", "wind_window_s"):
             if not 0 <= getattr(self, name) < self.duration:
-                raise ValueError(f"{name} = {getattr(self, name)} s must lie in [0, duration = {self.duration} s)")
+                raise ValueError(
+                    f"{name} = {getattr(self, name)} s must lie in [0, duration = {self.duration} s)"
+                )
 
     @property
     def steps(self) -> int:
@@ -123,13 +126,12 @@ class ReproduceConfig:
 
 
 QUICK = ReproduceConfig(
-    duration=4.0, ts=0.05, max_iterations=15, tolerance=1e-4, wind_window_s=1.0, montecarlo=False
+    duration=4.0, ts=0.05, max_iterations=15, tolerance=1e-4, wind_window_s=1.0, tracking_steady_s=1.0,
+    montecarlo=False,
 )
 
 
 def _progress(message):
-    import sys
-
     print(f"reproduce: {message}", file=sys.stderr, flush=True)
 
 

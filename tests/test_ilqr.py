@@ -53,7 +53,10 @@ def _lq_problem(seed=0, n=4, m=2, steps=8):
 
 
 def _kkt_solution(A, B, Q, R, F, x0, reference, control_ref):
-    """Dense KKT solve in NumPy: variables [x_1..x_N, u_0..u_{N-1}], multipliers for x_{k+1} = A x_k + B u_k."""
+    """Dense KKT solve in NumPy.
+
+    Variables [x_1..x_N, u_0..u_{N-1}], multipliers for x_{k+1} = A x_k + B u_k.
+    """
     steps, m = control_ref.shape
     n = x0.size
     nx, nu = steps * n, steps * m
