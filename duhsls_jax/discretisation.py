@@ -15,26 +15,57 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-from .dynamics import _state_derivative
+from .dynamics import _state_derivative, closed_form_jacobians, closed_form_state_derivative
 from .params import Params
 from .wind import WindProfile
 
 VectorField = Callable[..., jnp.ndarray]
 INTEGRATORS = ("rk4", "euler")
+FORMS = ("closed", "autodiff")
+_LINEARIZE_CHUNK = 256  # time steps linearised together (vmapped) in one chunk
 
 
 @dataclasses.dataclass(frozen=True)
 class ModelVectorField:
     """The DUH-SLS vector field, optionally in a wind profile V_air(t).
 
-    `wind=None` is Eq. (10) with no aerodynamic force at all.
+    `wind=None` is Eq. (10) with no aerodynamic force at all. `form` picks the
+    implementation: "closed" (default, the fast path of the solver and the
+    simulator: hand-expanded M and h, Cholesky solve) or "autodiff" (the
+    reference model built from the geometry, as `state_derivative`). The two
+    agree to round-off (tests/test_fast_path.py).
     """
 
     wind: WindProfile | None = None
+    form: str = "closed"
+
+    def __post_init__(self):
+        if self.form not in FORMS:
+            raise ValueError(f"model form {self.form!r} is unknown: use one of {FORMS}")
 
     def __call__(self, state, control, t, params: Params):
         wind_speed = None if self.wind is None else self.wind(t)
+        if self.form == "closed":
+            return closed_form_state_derivative(state, control, params, wind_speed)
         return _state_derivative(state, control, params, wind_speed)
+
+    def jacobians(self, state, control, t, params: Params):
+        """(f, df/dstate (14, 14), df/dcontrol (14, 4)) at one point."""
+        if self.form == "closed":
+            wind_speed = None if self.wind is None else self.wind(t)
+            return closed_form_jacobians(state, control, params, wind_speed)
+        return _jacfwd_jacobians(self, state, control, t, params)
+
+
+def _jacfwd_jacobians(vector_field, state, control, t, params):
+    A, B = jax.jacfwd(vector_field, argnums=(0, 1))(state, control, t, params)
+    return vector_field(state, control, t, params), A, B
+
+
+def _vector_field_jacobians(vector_field, state, control, t, params):
+    if hasattr(vector_field, "jacobians"):
+        return vector_field.jacobians(state, control, t, params)
+    return _jacfwd_jacobians(vector_field, state, control, t, params)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +91,82 @@ class Discretisation:
             raise ValueError(f"time step dt = {self.dt!r} must be > 0")
         if int(self.substeps) != self.substeps or self.substeps < 1:
             raise ValueError(f"substeps = {self.substeps!r} must be a whole number >= 1")
+
+    def _stage_points(self, state, control, t, params):
+        """The (state, time) of every vector-field evaluation of one step, in order: (S, 14), (S,).
+
+        The RK4 stages run under a `lax.scan` (one copy of the vector field
+        to compile instead of four); this is only used vectorised over many
+        steps, where the loop costs nothing.
+        """
+        h = self.dt / self.substeps
+        f = self.vector_field
+        dtype = state.dtype
+        if self.method == "euler":
+            points, times = [], []
+            for i in range(self.substeps):
+                points.append(state), times.append(t + i * h)
+                state = state + h * f(state, control, t + i * h, params)
+            return jnp.stack(points), jnp.stack([jnp.asarray(v, dtype) for v in times])
+        offsets = jnp.asarray([0.0, 0.5, 0.5, 1.0], dtype)  # stage times, in steps
+        next_offsets = jnp.asarray([0.5, 0.5, 1.0, 0.0], dtype)  # where the next stage point lies
+        weights = jnp.asarray([1.0, 2.0, 2.0, 1.0], dtype) / 6.0
+
+        def stage(carry, coefficients):
+            start, point, increment, s = carry
+            offset, next_offset, weight = coefficients
+            k = f(point, control, s + offset * h, params)
+            return (start, start + (next_offset * h) * k, increment + weight * k, s), point
+
+        points, times = [], []
+        for i in range(self.substeps):
+            s = jnp.asarray(t + i * h, dtype)
+            carry = (state, state, jnp.zeros_like(state), s)
+            (_, _, increment, _), substep_points = jax.lax.scan(stage, carry, (offsets, next_offsets, weights))
+            points.append(substep_points)
+            times.append(s + offsets * h)
+            state = state + h * increment
+        return jnp.concatenate(points), jnp.concatenate(times)
+
+    def jacobians(self, state, control, t, params: Params):
+        """A = d step / d state (14, 14) and B = d step / d control (14, 4) at one point.
+
+        The chain rule through the integrator's stages: the vector field's
+        Jacobians at all stage points at once (vmapped), then small products,
+        instead of forward-mode autodiff through the whole step. Equal to
+        `jax.jacfwd(step, argnums=(0, 1))` to round-off.
+        """
+        h = self.dt / self.substeps
+        points, times = self._stage_points(state, control, t, params)
+        _, Jx, Ju = jax.vmap(_vector_field_jacobians, in_axes=(None, 0, None, 0, None))(
+            self.vector_field, points, control, times, params
+        )
+        n, m = Jx.shape[-1], Ju.shape[-1]
+        dtype = Jx.dtype
+        A, B = jnp.eye(n, dtype=dtype), jnp.zeros((n, m), dtype)
+        per_substep = 1 if self.method == "euler" else 4
+        second_order = isinstance(self.vector_field, ModelVectorField)
+        for i in range(self.substeps):
+            J = [(Jx[per_substep * i + j], Ju[per_substep * i + j]) for j in range(per_substep)]
+            if self.method == "euler":
+                A, B = A + h * (J[0][0] @ A), B + h * (J[0][0] @ B + J[0][1])
+                continue
+            # [A B] is carried as one (n, n + m) block: one product per stage.
+            # The model is second order (d q / dt = qdot): the top half of its
+            # Jacobian is [0 I], so only the bottom half is multiplied.
+            AB = jnp.concatenate([A, B], axis=1)
+            stages = []
+            for j, c in enumerate((0.0, 0.5, 0.5, 1.0)):
+                point = AB if j == 0 else AB + (c * h) * stages[-1]
+                if second_order:
+                    half = n // 2
+                    stage = jnp.concatenate([point[half:], J[j][0][half:] @ point])
+                else:
+                    stage = J[j][0] @ point
+                stages.append(stage.at[:, n:].add(J[j][1]))
+            AB = AB + (h / 6.0) * (stages[0] + 2.0 * stages[1] + 2.0 * stages[2] + stages[3])
+            A, B = AB[:, :n], AB[:, n:]
+        return A, B
 
     def __call__(self, state, control, t, params: Params):
         h = self.dt / self.substeps
@@ -128,5 +235,20 @@ def linearize(step: Discretisation, states, controls, params: Params, t0=0.0):
     """
     n = controls.shape[0]
     times = t0 + step.dt * jnp.arange(n, dtype=controls.dtype)
-    jac = jax.jacfwd(step, argnums=(0, 1))
-    return jax.vmap(jac, in_axes=(0, 0, 0, None))(states[:n], controls, times, params)
+    # A Discretisation applies the chain rule through its stages; any other
+    # step (a custom `ILQRConfig.dynamics`) is differentiated as a whole.
+    jac = step.jacobians if isinstance(step, Discretisation) else jax.jacfwd(step, argnums=(0, 1))
+    if n <= _LINEARIZE_CHUNK:
+        return jax.vmap(jac, in_axes=(0, 0, 0, None))(states[:n], controls, times, params)
+    # Chunks of the horizon keep the intermediates in cache (measured 1.6x at
+    # N = 5000); padding to whole chunks compiles the body once.
+    chunks = -(-n // _LINEARIZE_CHUNK)
+    pad = chunks * _LINEARIZE_CHUNK - n
+
+    def padded(a):
+        a = jnp.concatenate([a, jnp.broadcast_to(a[-1:], (pad,) + a.shape[1:])])
+        return a.reshape((chunks, _LINEARIZE_CHUNK) + a.shape[1:])
+
+    inputs = (padded(states[:n]), padded(controls), padded(times))
+    A, B = jax.lax.map(lambda a: jax.vmap(jac, in_axes=(0, 0, 0, None))(*a, params), inputs)
+    return A.reshape((-1,) + A.shape[2:])[:n], B.reshape((-1,) + B.shape[2:])[:n]

@@ -14,6 +14,14 @@ where F_j are the forces at their points (gravity and drag at the centroids,
 thrust at the rotor hubs, paper Eq. 7-9) and dJ_i/dt qdot is the second
 directional derivative of r_i along qdot (a nested jvp). `paper_equations`
 holds the hand-expanded Eq. (10) as an independent check.
+
+Two forms of the vector field share this module. `state_derivative` (the
+public entry point) is the autodiff model above, the reference. The solver and
+the simulator use `closed_form_state_derivative`: the hand-expanded M and h of
+`paper_equations` with M qddot = h solved by an unrolled Cholesky
+factorisation (`spd_solve`), which vectorises over a batch instead of calling
+LAPACK once per matrix, and whose derivative reuses the factor. The tests hold
+the two forms together (tests/test_fast_path.py).
 """
 
 from __future__ import annotations
@@ -23,8 +31,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import geometry
+from . import geometry, paper_equations
 from ._checks import check_finite, check_shape
+from ._linalg import cholesky_factor, cholesky_solve
 from .geometry import NUM_CONTROLS, NUM_COORDINATES, NUM_STATES
 from .params import Params, hover_thrusts
 from .wind import airspeed, drag_force
@@ -115,6 +124,66 @@ def generalized_acceleration(state, control, params: Params, wind_speed=None):
 def _state_derivative(state, control, params, wind_speed):
     qddot = generalized_acceleration(state, control, params, wind_speed)
     return jnp.concatenate([state[NUM_COORDINATES:], qddot])
+
+
+@jax.custom_jvp
+def spd_solve(M, b):
+    """x = M^-1 b for a small symmetric positive definite M (n, n) and b (n,), by Cholesky.
+
+    Only the lower triangle of M is read. Its derivative, dx = M^-1 (db - dM x),
+    reuses the factor (one factorisation for the value and all tangents).
+    """
+    return cholesky_solve(cholesky_factor(M), b)
+
+
+@spd_solve.defjvp
+def _spd_solve_jvp(primals, tangents):
+    M, b = primals
+    dM, db = tangents
+    factor = cholesky_factor(M)
+    x = cholesky_solve(factor, b)
+    return x, cholesky_solve(factor, db - dM @ x)
+
+
+def closed_form_state_derivative(state, control, params: Params, wind_speed=None):
+    """d state / dt (14,) from the hand-expanded M and h, solved by Cholesky: the solver's fast path.
+
+    Same arguments and result as `state_derivative` (agreeing to round-off,
+    tests/test_fast_path.py), without the input checks; jittable, vmappable
+    and differentiable.
+    """
+    q = state[:NUM_COORDINATES]
+    mass_matrix = paper_equations.mass_matrix(q, params)
+    rhs = paper_equations.right_hand_side(state, control, params, wind_speed)
+    return jnp.concatenate([state[NUM_COORDINATES:], spd_solve(mass_matrix, rhs)])
+
+
+def closed_form_jacobians(state, control, params: Params, wind_speed=None):
+    """The closed-form vector field f and its Jacobians df/dstate (14, 14), df/dcontrol (14, 4).
+
+    With qddot = M^-1 h: d qddot = M^-1 (dh - (dM dq) qddot), so one Cholesky
+    factor of M serves the value and all 18 directions; only dh/d(state,
+    control) (7, 18) and d(M qddot)/dq at fixed qddot (7, 7) are taken by
+    forward-mode autodiff. (Splitting h further by argument measured slower.)
+
+    Returns:
+        (f (14,), A (14, 14), B (14, 4)).
+    """
+    q = state[:NUM_COORDINATES]
+    rhs = lambda x, u: paper_equations.right_hand_side(x, u, params, wind_speed)  # noqa: E731
+    dh_dstate, dh_dcontrol = jax.jacfwd(rhs, argnums=(0, 1))(state, control)
+    factor = cholesky_factor(paper_equations.mass_matrix(q, params))
+    qddot = cholesky_solve(factor, rhs(state, control))
+    dM_qddot = jax.jacfwd(lambda q_: paper_equations.mass_matrix(q_, params) @ qddot)(q)  # (7, 7)
+    dh_dstate = dh_dstate.at[:, :NUM_COORDINATES].add(-dM_qddot)
+    dqddot = cholesky_solve(factor, jnp.concatenate([dh_dstate, dh_dcontrol], axis=1))  # (7, 18)
+    dtype = dqddot.dtype
+    top_state = jnp.concatenate(
+        [jnp.zeros((NUM_COORDINATES, NUM_COORDINATES), dtype), jnp.eye(NUM_COORDINATES, dtype=dtype)], axis=1
+    )
+    A = jnp.concatenate([top_state, dqddot[:, :NUM_STATES]])
+    B = jnp.concatenate([jnp.zeros((NUM_COORDINATES, NUM_CONTROLS), dtype), dqddot[:, NUM_STATES:]])
+    return jnp.concatenate([state[NUM_COORDINATES:], qddot]), A, B
 
 
 def state_derivative(state, control, params: Params, wind_speed=None):

@@ -1,0 +1,64 @@
+"""Small symmetric positive definite solves, unrolled: the 7 x 7 mass matrix and the 4 x 4 Q_uu.
+
+`jnp.linalg.cholesky` and `solve_triangular` call LAPACK once per matrix on
+CPU, which costs microseconds of dispatch for a few dozen flops, inside every
+step of a scan and every point of a vmap. Unrolled over the entries of a
+matrix this small, a factorisation is a few dozen scalar operations that XLA
+fuses, and under vmap each one is a single vector operation over the batch.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def cholesky_factor(M):
+    """Lower Cholesky factor of an SPD (n, n) M, as nested lists of scalars, with 1 / diag.
+
+    Only the lower triangle of M is read. A matrix that is not positive
+    definite gives NaN entries (as `jnp.linalg.cholesky` does).
+
+    Returns:
+        (L, inverse_diagonal): L[i][j] for j <= i (None above the diagonal).
+    """
+    n = M.shape[-1]
+    L = [[None] * n for _ in range(n)]
+    inverse_diagonal = [None] * n
+    for j in range(n):
+        pivot = M[j, j]
+        for k in range(j):
+            pivot = pivot - L[j][k] * L[j][k]
+        L[j][j] = jnp.sqrt(pivot)
+        inverse_diagonal[j] = 1.0 / L[j][j]
+        for i in range(j + 1, n):
+            entry = M[i, j]
+            for k in range(j):
+                entry = entry - L[i][k] * L[j][k]
+            L[i][j] = entry * inverse_diagonal[j]
+    return L, inverse_diagonal
+
+
+def cholesky_solve(factor, b):
+    """Solve L L' x = b for b (n,) or (n, k), by forward and back substitution."""
+    L, inverse_diagonal = factor
+    n = len(L)
+    y = [None] * n
+    for i in range(n):
+        value = b[i]
+        for k in range(i):
+            value = value - L[i][k] * y[k]
+        y[i] = value * inverse_diagonal[i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        value = y[i]
+        for k in range(i + 1, n):
+            value = value - L[k][i] * x[k]
+        x[i] = value * inverse_diagonal[i]
+    return jnp.stack(x)
+
+
+def factor_is_finite(factor):
+    """True when every entry of the factor is finite (False for a matrix that is not positive definite)."""
+    L, _ = factor
+    entries = [v for row in L for v in row if v is not None]
+    return jnp.all(jnp.isfinite(jnp.stack(entries)))

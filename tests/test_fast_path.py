@@ -1,0 +1,124 @@
+"""The fast path (closed-form M and h, Cholesky solve, chain-rule Jacobians) against the autodiff reference.
+
+Tolerances, stated once: the vector field agrees to 1e-12 of its scale, the
+Jacobians of the vector field and of the RK4/Euler step to 1e-11 of theirs
+(both are round-off: measured about 1e-15); a solved short hover problem
+agrees in cost to 1e-9 relative and in controls to 1e-6 of their scale (the
+solvers take the same steps; the difference is round-off carried through
+about 20 iterations).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+import duhsls_jax as dj
+from duhsls_jax import ilqr, scenarios
+from duhsls_jax.discretisation import Discretisation, ModelVectorField, linearize
+from duhsls_jax.dynamics import closed_form_jacobians, closed_form_state_derivative, spd_solve
+
+
+def _scaled_error(actual, expected):
+    actual, expected = np.asarray(actual), np.asarray(expected)
+    return np.max(np.abs(actual - expected)) / max(np.max(np.abs(expected)), 1.0)
+
+
+@pytest.mark.parametrize("wind_speed", [None, 0.0, 7.5])
+def test_closed_form_derivative_matches_autodiff_model(random_batch, params, wind_speed):
+    states, controls = jnp.asarray(random_batch.states), jnp.asarray(random_batch.controls)
+    fast = jax.vmap(lambda x, u: closed_form_state_derivative(x, u, params, wind_speed))(states, controls)
+    reference = jax.vmap(lambda x, u: dj.state_derivative(x, u, params, wind_speed))(states, controls)
+    assert _scaled_error(fast, reference) < 1e-12
+
+
+@pytest.mark.parametrize("wind_speed", [None, 7.5])
+def test_closed_form_jacobians_match_jacfwd_of_autodiff_model(random_batch, params, wind_speed):
+    states, controls = jnp.asarray(random_batch.states[:50]), jnp.asarray(random_batch.controls[:50])
+    f, A, B = jax.vmap(lambda x, u: closed_form_jacobians(x, u, params, wind_speed))(states, controls)
+    A_ref, B_ref = jax.vmap(jax.jacfwd(lambda x, u: dj.state_derivative(x, u, params, wind_speed), (0, 1)))(
+        states, controls
+    )
+    f_ref = jax.vmap(lambda x, u: dj.state_derivative(x, u, params, wind_speed))(states, controls)
+    assert _scaled_error(f, f_ref) < 1e-12
+    assert _scaled_error(A, A_ref) < 1e-11
+    assert _scaled_error(B, B_ref) < 1e-11
+
+
+@pytest.mark.parametrize("method, substeps, wind", [
+    ("rk4", 1, None), ("euler", 1, None),
+    ("rk4", 2, dj.sinusoidal_wind()), ("euler", 3, dj.constant_wind(5.0)),
+])
+def test_step_jacobians_match_jacfwd_of_the_reference_step(random_batch, params, method, substeps, wind):
+    states, controls = jnp.asarray(random_batch.states[:30]), jnp.asarray(random_batch.controls[:30])
+    fast = Discretisation(ModelVectorField(wind), 0.05, method, substeps)
+    reference = Discretisation(ModelVectorField(wind, form="autodiff"), 0.05, method, substeps)
+    times = 0.05 * jnp.arange(30.0)
+    A, B = linearize(fast, states, controls, params)
+    A_ref, B_ref = jax.vmap(jax.jacfwd(reference, argnums=(0, 1)), in_axes=(0, 0, 0, None))(
+        states, controls, times, params
+    )
+    assert _scaled_error(A, A_ref) < 1e-11
+    assert _scaled_error(B, B_ref) < 1e-11
+    next_fast = jax.vmap(fast, in_axes=(0, 0, 0, None))(states, controls, times, params)
+    next_ref = jax.vmap(reference, in_axes=(0, 0, 0, None))(states, controls, times, params)
+    assert _scaled_error(next_fast, next_ref) < 1e-12
+
+
+def test_chunked_linearize_equals_one_vmap(params):
+    # Longer than one chunk and not a whole number of chunks: exercises the padding.
+    rng = np.random.default_rng(3)
+    n = 600
+    states = jnp.asarray(scenarios.table4_state()) + 0.01 * jnp.asarray(rng.standard_normal((n + 1, 14)))
+    controls = jnp.tile(dj.hover_control(params), (n, 1))
+    step = dj.model_step(0.01)
+    A, B = linearize(step, states, controls, params)
+    times = 0.01 * jnp.arange(n, dtype=controls.dtype)
+    A_ref, B_ref = jax.vmap(step.jacobians, in_axes=(0, 0, 0, None))(states[:n], controls, times, params)
+    assert A.shape == (n, 14, 14) and B.shape == (n, 14, 4)
+    # Equal up to the round-off of differently fused code.
+    assert _scaled_error(A, A_ref) < 1e-14
+    assert _scaled_error(B, B_ref) < 1e-14
+
+
+def test_spd_solve_matches_linalg_solve_and_finite_differences():
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((7, 7))
+    M = jnp.asarray(X @ X.T + 7.0 * np.eye(7))
+    b = jnp.asarray(rng.standard_normal(7))
+    np.testing.assert_allclose(spd_solve(M, b), jnp.linalg.solve(M, b), rtol=1e-12)
+    # Symmetric perturbations only: the solve reads the lower triangle.
+    check_grads(lambda S, v: spd_solve(S + S.T, v), (0.5 * M, b), order=2, modes=["fwd", "rev"])
+
+
+def test_unknown_form_is_refused():
+    with pytest.raises(ValueError, match="form"):
+        ModelVectorField(form="symbolic")
+
+
+def test_closed_form_runs_in_float32(random_batch, params):
+    states, controls = random_batch.states[:20], random_batch.controls[:20]
+    f32 = jax.vmap(lambda x, u: closed_form_state_derivative(x, u, params))(
+        jnp.asarray(states, jnp.float32), jnp.asarray(controls, jnp.float32)
+    )
+    f64 = jax.vmap(lambda x, u: closed_form_state_derivative(x, u, params))(
+        jnp.asarray(states), jnp.asarray(controls)
+    )
+    assert f32.dtype == jnp.float32
+    assert _scaled_error(f32, f64) < 1e-4
+
+
+@pytest.mark.slow
+def test_solved_hover_matches_the_autodiff_reference_solver():
+    problem = scenarios.scenario_problem("hover", duration=3.0, ts=0.05)
+    fast = ilqr.ILQRConfig(ts=0.05, tolerance=1e-9, max_iterations=60)
+    reference = ilqr.ILQRConfig(ts=0.05, tolerance=1e-9, max_iterations=60,
+                                dynamics=Discretisation(ModelVectorField(form="autodiff"), 0.05, "rk4"))
+    initial = ilqr.initial_guess(problem, "lqr", fast)
+    a, b = ilqr.solve(problem, initial, fast), ilqr.solve(problem, initial, reference)
+    assert ilqr.status_name(a.status) == ilqr.status_name(b.status) == "converged"
+    np.testing.assert_allclose(a.cost, b.cost, rtol=1e-9)
+    assert _scaled_error(a.controls, b.controls) < 1e-6
+    assert _scaled_error(a.states, b.states) < 1e-6
+    assert _scaled_error(a.gains, b.gains) < 1e-6
