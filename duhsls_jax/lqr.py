@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._linalg import cholesky_factor, cholesky_solve, factor_is_finite
 from .cost import CostWeights
 
 BOX_QP_ITERATIONS = 20
@@ -43,14 +44,10 @@ class BackwardPass(NamedTuple):
 
 
 def _masked_cholesky(H, free):
+    """Factor of H restricted to the free channels (identity on the clamped ones)."""
     eye = jnp.eye(H.shape[-1], dtype=H.dtype)
     both = free[:, None] & free[None, :]
-    return jnp.linalg.cholesky(jnp.where(both, H, eye))
-
-
-def _chol_solve(L, b):
-    y = jax.scipy.linalg.solve_triangular(L, b, lower=True)
-    return jax.scipy.linalg.solve_triangular(L.T, y, lower=False)
+    return cholesky_factor(jnp.where(both, H, eye))
 
 
 def box_qp(H, g, lower, upper, x0, fixed_iterations=False):
@@ -72,7 +69,7 @@ def box_qp(H, g, lower, upper, x0, fixed_iterations=False):
         grad = g + H @ x
         free = ~clamped_set(x, grad)
         L = _masked_cholesky(H, free)
-        direction = -_chol_solve(L, jnp.where(free, grad, 0.0))
+        direction = -cholesky_solve(L, jnp.where(free, grad, 0.0))
         direction = jnp.where(free, direction, 0.0)
         candidates = jnp.clip(x[None] + _STEP_SIZES.astype(x.dtype)[:, None] * direction[None], lower, upper)
         values = jax.vmap(objective)(candidates)
@@ -92,6 +89,37 @@ def box_qp(H, g, lower, upper, x0, fixed_iterations=False):
         )
     free = ~clamped_set(x, g + H @ x)
     return x, free
+
+
+def _clamped_gains(Quu_reg, Qu, Qux, lo, hi, k0, differentiable):
+    k, free = box_qp(Quu_reg, Qu, lo, hi, k0, differentiable)
+    L = _masked_cholesky(Quu_reg, free)
+    K = jnp.where(free[:, None], -cholesky_solve(L, Qux), 0.0)
+    return k, K, free, factor_is_finite(L)
+
+
+def _step_gains(Quu_reg, Qu, Qux, lo, hi, k0, constrained, differentiable):
+    """k, K, the free mask and the positive-definiteness flag of one backward step.
+
+    One factor of Q_uu gives the unconstrained k and K. When that k lies
+    strictly inside the bounds it is the box QP's unique minimiser with every
+    channel free, so the projected-Newton loop runs only at steps where a
+    bound is active (or Q_uu is not positive definite: a NaN k is not inside).
+    """
+    factor = cholesky_factor(Quu_reg)
+    gains = -cholesky_solve(factor, jnp.concatenate([Qu[:, None], Qux], axis=1))
+    k_free, K_free = gains[:, 0], gains[:, 1:]
+    all_free = jnp.ones(Qu.shape, bool)
+    if not constrained:
+        return k_free, K_free, all_free, factor_is_finite(factor)
+    if differentiable:
+        return _clamped_gains(Quu_reg, Qu, Qux, lo, hi, k0, True)
+    inside = jnp.all((k_free > lo) & (k_free < hi))
+    return jax.lax.cond(
+        inside,
+        lambda: (k_free, K_free, all_free, factor_is_finite(factor)),
+        lambda: _clamped_gains(Quu_reg, Qu, Qux, lo, hi, k0, False),
+    )
 
 
 def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regularization,
@@ -129,14 +157,7 @@ def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regu
         Quu = weights.R + B_k.T @ Vxx @ B_k
         Qux = B_k.T @ VxxA
         Quu_reg = 0.5 * (Quu + Quu.T) + regularization * eye_m
-        if constrained:
-            k, free = box_qp(Quu_reg, Qu, lo, hi, k0, differentiable)
-        else:
-            free = jnp.ones(m, bool)
-            k = -_chol_solve(jnp.linalg.cholesky(Quu_reg), Qu)
-        L = _masked_cholesky(Quu_reg, free)
-        K = jnp.where(free[:, None], -_chol_solve(L, Qux), 0.0)
-        ok = jnp.all(jnp.isfinite(L))
+        k, K, free, ok = _step_gains(Quu_reg, Qu, Qux, lo, hi, k0, constrained, differentiable)
         Vx_new = Qx + K.T @ Quu @ k + K.T @ Qu + Qux.T @ k
         Vxx_new = Qxx + K.T @ Quu @ K + K.T @ Qux + Qux.T @ K
         Vxx_new = 0.5 * (Vxx_new + Vxx_new.T)
