@@ -139,8 +139,9 @@ def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regu
     Returns:
         BackwardPass.
     """
-    n_steps, _, m = B.shape
+    n_steps, n, m = B.shape
     eye_m = jnp.eye(m, dtype=B.dtype)
+    weights_block = jax.scipy.linalg.block_diag(weights.Q, weights.R)
     constrained = lower is not None
     if not constrained:
         lower = upper = k_init = jnp.zeros((n_steps, m), B.dtype)
@@ -150,17 +151,21 @@ def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regu
     def step(carry, inputs):
         Vx, Vxx = carry
         A_k, B_k, lx_k, lu_k, lo, hi, k0 = inputs
-        VxxA = Vxx @ A_k
-        Qx = lx_k + A_k.T @ Vx
-        Qu = lu_k + B_k.T @ Vx
-        Qxx = weights.Q + A_k.T @ VxxA
-        Quu = weights.R + B_k.T @ Vxx @ B_k
-        Qux = B_k.T @ VxxA
+        # [A B] in one block: the Q-function's Hessian blocks and gradient in
+        # three products instead of eight (each product is a separate kernel
+        # inside the scan, and their dispatch dominates at these sizes).
+        AB = jnp.concatenate([A_k, B_k], axis=1)  # (n, n + m)
+        hessian = AB.T @ (Vxx @ AB) + weights_block  # [[Qxx, Qxu], [Qux, Quu]]
+        gradient = jnp.concatenate([lx_k, lu_k]) + AB.T @ Vx  # [Qx, Qu]
+        Qu = gradient[n:]
+        Quu, Qux = hessian[n:, n:], hessian[n:, :n]
         Quu_reg = 0.5 * (Quu + Quu.T) + regularization * eye_m
         k, K, free, ok = _step_gains(Quu_reg, Qu, Qux, lo, hi, k0, constrained, differentiable)
-        Vx_new = Qx + K.T @ Quu @ k + K.T @ Qu + Qux.T @ k
-        Vxx_new = Qxx + K.T @ Quu @ K + K.T @ Qux + Qux.T @ K
+        # With G = [I; K] and du = k + K dx: Vxx' = G' H G, Vx' = G' (g + H [0; k]).
+        G = jnp.concatenate([jnp.eye(n, dtype=K.dtype), K])  # (n + m, n)
+        Vxx_new = G.T @ (hessian @ G)
         Vxx_new = 0.5 * (Vxx_new + Vxx_new.T)
+        Vx_new = G.T @ (gradient + hessian[:, n:] @ k)
         return (Vx_new, Vxx_new), (K, k, k @ Qu, 0.5 * k @ Quu @ k, ok, free)
 
     _, (K, k, d1, d2, ok, free) = jax.lax.scan(
