@@ -1,0 +1,214 @@
+"""Weight tuning: log-weights, the outer objective, gradients through the solve, the optax loop.
+
+The gradient tests share one small problem (hover, 1 s at Ts 0.1, a plant
+with m3 = 330 kg so the gains matter) and two compiled functions, one per
+gradient path; FD is central differences in float64.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from duhsls_jax import ilqr, scenarios, tuning
+from duhsls_jax.cost import paper_weights
+from duhsls_jax.params import Params
+
+TS, DURATION = 0.1, 1.0
+FD_RTOL = 1e-4  # central differences of a solve converged to ~1e-12 relative cost decrease
+
+
+# ---------------------------------------------------------------------------- fast tests
+
+
+def test_log_weights_round_trip():
+    lw = tuning.paper_log_weights()
+    w = lw.to_weights()
+    for a, b in zip(w, paper_weights()):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-14)
+    again = tuning.LogWeights.from_dict(lw.to_dict())
+    for a, b in zip(again, lw):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-14, atol=1e-14)
+
+
+def test_closed_loop_terms_by_hand():
+    n = 4
+    reference = jnp.zeros((n + 1, 14))
+    states = reference.at[:, 0].set(3.0).at[:, 1].set(4.0).at[:, 3].set(0.1)
+    hover = jnp.array([5000.0, 5000.0])
+    controls = jnp.zeros((n, 4)).at[:, :2].set(5000.0).at[1, 0].set(6000.0)
+    controls = controls.at[:, 2].set(jnp.array([0.0, 0.1, 0.2, 0.3]))
+    terms = tuning.closed_loop_terms(states, controls, reference, hover, 0.1, 1e-4)
+    assert float(terms.tracking) == pytest.approx(25.0)
+    assert float(terms.swing) == pytest.approx(0.01)
+    assert float(terms.peak_thrust) == pytest.approx(0.2, abs=1e-4 * math.log(8) + 1e-9)
+    assert float(terms.thrust_angle_rate) == pytest.approx(1.0)
+    value = tuning.weighted_objective(terms, tuning.ObjectiveCoefficients(1.0, 2.0, 3.0, 4.0, 1e-4))
+    assert float(value) == pytest.approx(25.0 + 0.02 + 3 * float(terms.peak_thrust) + 4.0)
+
+
+def _quadratic(target):
+    def value_and_grad(lw):
+        value = sum(jnp.sum((a - b) ** 2) for a, b in zip(lw, target))
+        return value, jax.tree.map(lambda a, b: 2 * (a - b), lw, target)
+
+    return value_and_grad
+
+
+def test_optimise_lowers_a_quadratic_and_checkpoints():
+    start = tuning.paper_log_weights()
+    target = jax.tree.map(lambda v: v + 0.5, start)
+    saved = []
+    best, history = tuning.optimise(_quadratic(target), start, steps=20, learning_rate=0.02, patience=5,
+                                    checkpoint=lambda step, w, h: saved.append(step), checkpoint_every=5)
+    assert len(history) == 20 and not any(r.skipped for r in history)
+    assert history[-1].objective < 0.2 * history[0].objective
+    assert saved == [4, 9, 14, 19, 19]
+    assert isinstance(best, tuning.LogWeights)
+
+
+def test_optimise_skips_and_records_a_non_finite_gradient():
+    start = tuning.paper_log_weights()
+    target = jax.tree.map(lambda v: v + 0.5, start)
+    good, calls = _quadratic(target), []
+
+    def flagged(lw):
+        calls.append(lw)
+        value, grad = good(lw)
+        if len(calls) == 3:  # the flagged input: a NaN gradient
+            grad = grad._replace(log_r=grad.log_r.at[1].set(jnp.nan))
+        return value, grad
+
+    _, history = tuning.optimise(flagged, start, steps=5, learning_rate=0.1, patience=10)
+    assert [r.skipped for r in history] == [False, False, True, False, False]
+    assert history[2].reason == "non-finite gradient"
+    assert history[2].to_dict()["grad_norm"] is None
+    # The skipped step made no update: the next call sees the same weights.
+    for a, b in zip(calls[2], calls[3]):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.all(np.isfinite(np.concatenate([np.asarray(v) for v in calls[-1]])))
+
+
+def test_optimise_stops_early_without_improvement():
+    start = tuning.paper_log_weights()
+    _, history = tuning.optimise(lambda lw: (jnp.asarray(1.0), jax.tree.map(jnp.zeros_like, lw)), start,
+                                 steps=50, learning_rate=0.1, patience=3)
+    assert len(history) == 4
+
+
+def test_config_rejects_unknown_gradient():
+    with pytest.raises(ValueError, match="gradient"):
+        tuning.TuningConfig(gradient="magic")
+
+
+# ---------------------------------------------------------------------------- through the solver
+
+
+class Setup:
+    def __init__(self):
+        self.params = Params()
+        problem = scenarios.scenario_problem("hover", duration=DURATION, ts=TS)
+        self.problems = tuning._stack([problem])
+        self.implicit = ilqr.ILQRConfig(ts=TS, max_iterations=40, tolerance=1e-12)
+        self.unrolled = ilqr.ILQRConfig(ts=TS, max_iterations=10, tolerance=1e-12)
+        self.u0 = ilqr.initial_guess(problem, "hover", self.implicit)[None]
+        self.payloads = jnp.array([330.0])
+        self.coefficients = tuning.ObjectiveCoefficients()
+        self.log_weights = tuning.paper_log_weights()
+
+    def value(self, lw=None, params=None, problems=None):
+        value, _ = tuning.objective_value(lw or self.log_weights, params or self.params,
+                                          self.problems if problems is None else problems, self.u0,
+                                          self.payloads, self.coefficients, config=self.implicit)
+        return float(value)
+
+    def grad(self, gradient, lw=None):
+        config = self.implicit if gradient == "implicit" else self.unrolled
+        return tuning.objective_and_grad(lw or self.log_weights, self.params, self.problems, self.u0,
+                                         self.payloads, self.coefficients, config=config, gradient=gradient)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return Setup()
+
+
+@pytest.fixture(scope="module")
+def implicit(setup):
+    return setup.grad("implicit")
+
+
+@pytest.fixture(scope="module")
+def unrolled(setup):
+    return setup.grad("unrolled")
+
+
+WEIGHT_ENTRIES = [("log_q", 0), ("log_q", 3), ("log_q", 9), ("log_r", 0), ("log_r", 2), ("log_f", 1)]
+
+
+def _fd_weights(setup, field, i, h=1e-5):
+    lw = setup.log_weights
+    plus = lw._replace(**{field: getattr(lw, field).at[i].add(h)})
+    minus = lw._replace(**{field: getattr(lw, field).at[i].add(-h)})
+    return (setup.value(plus) - setup.value(minus)) / (2 * h)
+
+
+@pytest.mark.slow
+def test_gradients_agree_with_finite_differences_and_each_other(setup, implicit, unrolled):
+    (value_i, aux), grads_i = implicit
+    (value_u, aux_u), grads_u = unrolled
+    assert int(aux["status"][0]) == ilqr.CONVERGED
+    assert value_i == pytest.approx(setup.value(), rel=1e-12)
+    assert float(value_u) == pytest.approx(float(value_i), rel=1e-8)
+    scale = max(float(jnp.max(jnp.abs(g))) for g in grads_i[0])
+    for field, i in WEIGHT_ENTRIES:
+        fd = _fd_weights(setup, field, i)
+        gi, gu = float(getattr(grads_i[0], field)[i]), float(getattr(grads_u[0], field)[i])
+        print(f"d/d {field}[{i}]: FD {fd:.10g}  implicit {gi:.10g}  unrolled {gu:.10g}")
+        assert gi == pytest.approx(fd, rel=FD_RTOL, abs=1e-6 * scale)
+        assert gu == pytest.approx(fd, rel=FD_RTOL, abs=1e-6 * scale)
+    for a, b in zip(grads_i[0], grads_u[0]):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=FD_RTOL, atol=1e-6 * scale)
+
+
+@pytest.mark.slow
+def test_gradients_wrt_initial_state_and_payload_mass(setup, implicit, unrolled):
+    _, (_, params_i, problems_i) = implicit
+    _, (_, params_u, problems_u) = unrolled
+    h = 1e-3
+    fd_m3 = (setup.value(params=setup.params.replace(m3=300.0 + h))
+             - setup.value(params=setup.params.replace(m3=300.0 - h))) / (2 * h)
+    print(f"d/d m3: FD {fd_m3:.10g}  implicit {float(params_i.m3):.10g}  unrolled {float(params_u.m3):.10g}")
+    assert float(params_i.m3) == pytest.approx(fd_m3, rel=FD_RTOL)
+    assert float(params_u.m3) == pytest.approx(fd_m3, rel=FD_RTOL)
+    for index, h in ((0, 1e-5), (2, 1e-6), (10, 1e-6)):
+        x0 = setup.problems.initial_state
+        plus = setup.problems._replace(initial_state=x0.at[0, index].add(h))
+        minus = setup.problems._replace(initial_state=x0.at[0, index].add(-h))
+        fd = (setup.value(problems=plus) - setup.value(problems=minus)) / (2 * h)
+        gi, gu = float(problems_i.initial_state[0, index]), float(problems_u.initial_state[0, index])
+        print(f"d/d x0[{index}]: FD {fd:.10g}  implicit {gi:.10g}  unrolled {gu:.10g}")
+        assert gi == pytest.approx(fd, rel=FD_RTOL, abs=1e-8)
+        assert gu == pytest.approx(fd, rel=FD_RTOL, abs=1e-8)
+
+
+@pytest.mark.slow
+def test_new_weights_do_not_recompile_and_adam_lowers_the_objective(setup, implicit):
+    size = tuning.objective_and_grad._cache_size()
+    state = {"u0": setup.u0}
+
+    def value_and_grad(lw):
+        (value, aux), grads = tuning.objective_and_grad(lw, setup.params, setup.problems, state["u0"],
+                                                        setup.payloads, setup.coefficients,
+                                                        config=setup.implicit, gradient="implicit")
+        state["u0"] = aux["controls"]
+        return value, grads[0]
+
+    _, history = tuning.optimise(value_and_grad, setup.log_weights, steps=3, learning_rate=0.05, patience=5)
+    assert tuning.objective_and_grad._cache_size() == size
+    assert not any(r.skipped for r in history)
+    assert history[-1].objective < history[0].objective
