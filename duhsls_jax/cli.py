@@ -268,6 +268,12 @@ def build_parser() -> argparse.ArgumentParser:
     mc = sub.add_parser("montecarlo", help="the payload sweep of Table 6 / Figure 12 (batched, resumable)")
     monte_carlo.add_arguments(mc)
     mc.set_defaults(func=monte_carlo.run)
+
+    from . import tuning
+
+    tune = sub.add_parser("tune", help="gradient-based tuning of Q, R, F through iLQR and the closed loop")
+    tuning.add_arguments(tune)
+    tune.set_defaults(func=tuning.run)
     return parser
 
 
