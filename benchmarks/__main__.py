@@ -96,15 +96,21 @@ def main(argv=None) -> dict:
     log(f"machine: {payload['machine']['cpu_model']}, {payload['machine']['cpu_count']} cores, "
         f"{payload['machine']['device_kind']}; jax {payload['machine']['jax_version']}")
     solutions = {}
+    out = args.output_dir / f"{args.name}.json"
+    # Written after every section too, so a long or interrupted run keeps what it measured.
+    checkpoint = lambda: write_json(out, payload)  # noqa: E731
     if "iteration" in args.sections:
         payload["iteration"] = bench_ilqr.bench_iteration(args.horizons, args.dtypes, args.integrators,
                                                           args.repeats, log=log)
+        checkpoint()
     if "solve" in args.sections:
         payload["solve"], solutions = bench_ilqr.bench_solve(args.solve_horizons, args.dtypes,
                                                              args.solve_repeats, log=log)
+        checkpoint()
     if "throughput" in args.sections:
         payload["throughput"] = bench_ilqr.bench_throughput(args.sim_horizon, args.batch_sizes, args.dtypes,
                                                             args.repeats, solutions, log=log)
+        checkpoint()
     if "baselines" in args.sections:
         payload["baselines"] = bench_ilqr.bench_baselines(args.baseline_horizon, max(args.repeats, 2),
                                                           args.baseline_solve, not args.no_casadi, log=log)
@@ -112,7 +118,6 @@ def main(argv=None) -> dict:
         for line in payload["baseline_ratios"]:
             log(f"ratio: {line}")
     payload["total_wall_s"] = time.perf_counter() - started
-    out = args.output_dir / f"{args.name}.json"
     write_json(out, payload)
     log(f"wrote {out}")
     if not args.no_plot and payload.get("iteration"):
