@@ -640,8 +640,11 @@ def run_tuning(config: TuningConfig, out_dir, *, progress=None) -> dict:
         value = float(value)
         state["step_s"].append(time.perf_counter() - t0)
         state["status"] = [ilqr.status_name(s) for s in np.asarray(aux["status"]).round().astype(int)]
-        if math.isfinite(value) and bool(jnp.all(jnp.isfinite(aux["controls"]))):
-            state["controls"] = aux["controls"]  # warm start the next solve
+        # Warm start the next solve, implicit path only: an unrolled solve started at its optimum stops
+        # after one Gauss-Newton step, and its derivative is then that step's, not the optimum's.
+        finite = math.isfinite(value) and bool(jnp.all(jnp.isfinite(aux["controls"])))
+        if config.gradient == "implicit" and finite:
+            state["controls"] = aux["controls"]
         return value, grads[0]
 
     def checkpoint(step, best, history):
