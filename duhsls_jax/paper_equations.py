@@ -2,7 +2,10 @@
 
 An independent second implementation of the model, written term by term from
 the printed equations (docs: model.md), used by the tests to check
-`dynamics`, which derives the same equations from the geometry. Fixes:
+`dynamics`, which derives the same equations from the geometry. Being closed
+form, it is also the fast path of the solver and simulator
+(`ModelVectorField(form="closed")`); the public `state_derivative` stays on
+the geometry-derived model. Fixes:
 
 - rows are in q order (x_s, y_s, eps, theta1, theta2, eta1, eta2); the paper
   prints the eps row last, which makes its "M" look unsymmetric;
