@@ -18,10 +18,12 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from . import bench_ilqr  # noqa: E402
+from . import bench_batch, bench_ilqr  # noqa: E402
 from .common import RESULTS_DIR, machine_info, plot_iteration_times, write_json  # noqa: E402
 
-SECTIONS = ("iteration", "solve", "throughput", "baselines")
+SECTIONS = ("iteration", "solve", "throughput", "baselines", "batch_solve", "monte_carlo", "tuning")
+# Run only when named in --sections: minutes of compilation.
+OPT_IN = ("tuning",)
 
 
 def _ints(text: str) -> list[int]:
@@ -47,8 +49,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--baseline-horizon", type=int, help="NumPy/Ipopt baseline horizon (default 500)")
     parser.add_argument("--baseline-solve", action="store_true", help="also time a whole NumPy iLQR solve")
     parser.add_argument("--no-casadi", action="store_true", help="skip the CasADi/Ipopt baseline")
-    parser.add_argument("--sections", type=_names, default=list(SECTIONS),
-                        help=f"comma-separated subset of {','.join(SECTIONS)}")
+    parser.add_argument("--devices", type=int, default=None,
+                        help="number of CPU devices (sets jax_num_cpu_devices before any JAX computation); "
+                             "the default result name gets a _devicesN suffix")
+    parser.add_argument("--batch-solve-horizon", type=int, help="batched full-solve horizon (default 200)")
+    parser.add_argument("--batch-solve-ts", type=float, help="batched full-solve step, s (default 0.05)")
+    parser.add_argument("--batch-solve-sizes", type=_ints, help="batched solve batch sizes (default 1,70)")
+    parser.add_argument("--mc-steps", type=int, help="Monte Carlo steps of 0.01 s (default 5000)")
+    parser.add_argument("--mc-robust-batches", type=_ints, help="robust batch sizes (default 70,350,700)")
+    parser.add_argument("--mc-redesign-batches", type=_ints, help="redesign-mode batch sizes (default 4)")
+    parser.add_argument("--tuning-duration", type=float, help="tuning problem duration, s (default 1)")
+    parser.add_argument("--tuning-ts", type=float, help="tuning hover problem step, s (default 0.1)")
+    parser.add_argument("--sections", type=_names, default=[s for s in SECTIONS if s not in OPT_IN],
+                        help=f"comma-separated subset of {','.join(SECTIONS)} (default all but "
+                             f"{','.join(OPT_IN)})")
     parser.add_argument("--name", default=None, help="result file stem (default 'ilqr', or 'quick')")
     parser.add_argument("--output-dir", type=Path, default=RESULTS_DIR)
     parser.add_argument("--no-plot", action="store_true")
@@ -64,7 +78,15 @@ def parse_args(argv=None) -> argparse.Namespace:
         sim_horizon=20 if quick else 1000,
         batch_sizes=[1, 4] if quick else [1, 70, 700],
         baseline_horizon=10 if quick else 500,
-        name="quick" if quick else "ilqr",
+        batch_solve_horizon=10 if quick else 200,
+        batch_solve_ts=0.05,
+        batch_solve_sizes=[1, 2] if quick else [1, 70],
+        mc_steps=20 if quick else 5000,
+        mc_robust_batches=[2, 4] if quick else [70, 350, 700],
+        mc_redesign_batches=[2] if quick else [4],
+        tuning_duration=1.0,
+        tuning_ts=0.1,
+        name=("quick" if quick else "ilqr") + (f"_devices{args.devices}" if args.devices else ""),
     )
     for key, value in defaults.items():
         if getattr(args, key) is None:
@@ -82,13 +104,16 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    if args.devices:
+        # Before anything builds an array: the CPU backend reads it once, when it starts.
+        jax.config.update("jax_num_cpu_devices", args.devices)
     log = lambda text: print(text, flush=True)  # noqa: E731
     started = time.perf_counter()
     payload = {
         "suite": "duhsls_jax iLQR benchmarks",
         "command": "python -m benchmarks " + " ".join(sys.argv[1:] if argv is None else argv),
         "date_utc": datetime.now(UTC).isoformat(timespec="seconds"),
-        "machine": machine_info(),
+        "machine": {**machine_info(), "jax_num_cpu_devices_requested": args.devices},
         "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
         "notes": "times in s: median/min/max over `repeats` calls after one warm-up call, "
                  "block_until_ready; compile_s is lowering + XLA compilation, apart.",
@@ -117,6 +142,20 @@ def main(argv=None) -> dict:
         payload["baseline_ratios"] = _ratios(payload)
         for line in payload["baseline_ratios"]:
             log(f"ratio: {line}")
+    if "batch_solve" in args.sections:
+        payload["batch_solve"] = bench_batch.bench_batch_solve(
+            args.batch_solve_horizon, args.batch_solve_ts, args.batch_solve_sizes, args.solve_repeats,
+            log=log)
+        checkpoint()
+    if "monte_carlo" in args.sections:
+        payload["monte_carlo"] = bench_batch.bench_monte_carlo(
+            args.mc_steps, bench_ilqr.TS, args.mc_robust_batches, args.mc_redesign_batches,
+            args.solve_repeats, log=log)
+        checkpoint()
+    if "tuning" in args.sections:
+        payload["tuning"] = bench_batch.bench_tuning(args.tuning_duration, args.tuning_ts, args.repeats,
+                                                     log=log)
+        checkpoint()
     payload["total_wall_s"] = time.perf_counter() - started
     write_json(out, payload)
     log(f"wrote {out}")

@@ -42,3 +42,15 @@ def test_quick_benchmark_run_writes_well_formed_results(tmp_path):
     baselines = {b["name"]: b for b in payload["baselines"]}
     numpy_baseline = baselines["numpy_ilqr"]
     assert "skipped" in numpy_baseline or numpy_baseline["iteration"]["median_s"] > 0
+
+
+def test_options_devices_name_and_opt_in_sections():
+    # Parsing only: no JAX computation, so this stays cheap.
+    from benchmarks.__main__ import OPT_IN, parse_args
+
+    args = parse_args(["--quick", "--devices", "2"])
+    assert args.devices == 2 and args.name == "quick_devices2"
+    assert "tuning" in OPT_IN and "tuning" not in args.sections
+    assert {"batch_solve", "monte_carlo"} <= set(args.sections)
+    assert args.batch_solve_sizes == [1, 2] and args.batch_solve_horizon == 10
+    assert parse_args([]).name == "ilqr" and parse_args(["--sections", "tuning"]).sections == ["tuning"]
