@@ -87,7 +87,7 @@ class ILQRConfig:
     ts: float = 0.01
     integrator: str = "rk4"
     variant: str = "robust"
-    max_iterations: int = 50
+    max_iterations: int = 100
     tolerance: float = 1e-6
     enforce_limits: bool = True
     regularization_init: float = 0.0
