@@ -124,7 +124,7 @@ def cmd_solve(args) -> int:
     )
     initial = jax.block_until_ready(ilqr.initial_guess(problem, args.init, config))
     start = time.perf_counter()
-    compiled = jax.jit(ilqr._solve, static_argnames=("config",)).lower(problem, initial, config).compile()
+    compiled = ilqr._solve.lower(problem, initial, config).compile()  # compile timed apart
     compile_s = time.perf_counter() - start
     start = time.perf_counter()
     solution = jax.block_until_ready(compiled(problem, initial))
