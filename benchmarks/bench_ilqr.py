@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from duhsls_jax import ilqr, lqr, scenarios, simulation
-from duhsls_jax.discretisation import linearize, rollout
+from duhsls_jax.discretisation import linearize
 from duhsls_jax.dynamics import hover_control, hover_state
 
 from .common import summary, time_calls, time_jitted
@@ -40,22 +40,6 @@ DTYPES = {"float64": jnp.float64, "float32": jnp.float32}
 def hover_problem(n: int, dtype) -> ilqr.ILQRProblem:
     """The hover scenario over n steps of Ts = 0.01 s."""
     return scenarios.scenario_problem("hover", duration=n * TS, ts=TS, dtype=dtype)
-
-
-def _initial_loop(config: ilqr.ILQRConfig, problem: ilqr.ILQRProblem, controls) -> ilqr._Loop:
-    """The solver's loop state before its first iteration (as `ilqr._solve` builds it)."""
-    dtype = problem.initial_state.dtype
-    low, high = problem.control_lower.astype(dtype), problem.control_upper.astype(dtype)
-    controls = jnp.clip(controls.astype(dtype), low, high)
-    states = rollout(config.step, problem.initial_state, controls, problem.params)
-    cost = ilqr._cost(problem, states, controls)
-    return ilqr._Loop(
-        states=states, controls=controls,
-        gains=jnp.zeros(controls.shape + states.shape[-1:], dtype), feedforward=jnp.zeros_like(controls),
-        cost=cost, history=jnp.full(config.max_iterations + 1, cost), attempt=jnp.array(0),
-        accepted=jnp.array(0), status=jnp.array(ilqr.MAX_ITERATIONS), done=jnp.array(False),
-        mu=jnp.asarray(config.regularization_init, dtype),
-    )
 
 
 def _lqr_guess(problem, config):
@@ -104,7 +88,7 @@ def bench_iteration(horizons, dtypes, integrators, repeats: int, log=print) -> l
             for n in horizons:
                 problem = hover_problem(n, DTYPES[dtype_name])
                 guess, guess_s = _lqr_guess(problem, config)
-                loop = jax.block_until_ready(_initial_loop(config, problem, guess))
+                loop = jax.block_until_ready(ilqr.initial_loop(problem, guess, config))
                 jac, (A, B) = time_jitted(jacobians, (problem, loop), repeats)
                 back, bp = time_jitted(backward, (problem, loop, A, B), repeats)
                 roll, _ = time_jitted(feedback_rollout, (problem, loop, bp.K, bp.k), repeats)

@@ -5,11 +5,23 @@ CPU, which costs microseconds of dispatch for a few dozen flops, inside every
 step of a scan and every point of a vmap. Unrolled over the entries of a
 matrix this small, a factorisation is a few dozen scalar operations that XLA
 fuses, and under vmap each one is a single vector operation over the batch.
+
+`stack` materialises such separately computed entries before stacking them:
+XLA's CPU backend fuses a concatenate with its operands' producers and
+re-emits the producer graph inside each operand's branch, so a stack of the
+seven entries of a triangular solve recomputes the factorisation and the
+substitutions once per entry (measured 25x slower on 5000 7 x 7 solves).
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+
+
+def stack(values, axis=0):
+    """`jnp.stack(values, axis)` of entries computed apart, each materialised first (module doc)."""
+    return jnp.stack(jax.lax.optimization_barrier(list(values)), axis)
 
 
 def cholesky_factor(M):
@@ -38,8 +50,13 @@ def cholesky_factor(M):
     return L, inverse_diagonal
 
 
-def cholesky_solve(factor, b):
-    """Solve L L' x = b for b (n,) or (n, k), by forward and back substitution."""
+def cholesky_solve(factor, b, materialise=True):
+    """Solve L L' x = b for b (n,) or (n, k), by forward and back substitution.
+
+    `materialise` stacks the entries of x with `stack` (module doc); False
+    uses a plain `jnp.stack`, which measured faster for the 4 x 4 solves of
+    the backward pass, where XLA recomputes little.
+    """
     L, inverse_diagonal = factor
     n = len(L)
     y = [None] * n
@@ -54,7 +71,7 @@ def cholesky_solve(factor, b):
         for k in range(i + 1, n):
             value = value - L[k][i] * x[k]
         x[i] = value * inverse_diagonal[i]
-    return jnp.stack(x)
+    return stack(x) if materialise else jnp.stack(x)
 
 
 def factor_is_finite(factor):

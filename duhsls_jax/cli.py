@@ -162,7 +162,9 @@ def solution_report(problem, config, solution, compile_s, solve_s) -> dict:
         "status": ilqr.status_name(solution.status),
         "iterations": iterations,
         "cost": float(solution.cost),
-        "cost_history": [float(c) for c in np.asarray(solution.cost_history)[: int(iterations) + 1]],
+        # J after each attempt (rejected ones repeat the last value), padded with the final J.
+        "cost_history": [float(c) for c in np.asarray(solution.cost_history)],
+        "line_search_rollouts": int(solution.rollouts),
         "terminal_position_error_m": float(np.hypot(*(states[-1, :2] - command))),
         "dynamics_defect": float(solution.defect),
         "compile_s": compile_s,

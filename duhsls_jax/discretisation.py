@@ -92,12 +92,14 @@ class Discretisation:
         if int(self.substeps) != self.substeps or self.substeps < 1:
             raise ValueError(f"substeps = {self.substeps!r} must be a whole number >= 1")
 
-    def _stage_points(self, state, control, t, params):
-        """The (state, time) of every vector-field evaluation of one step, in order: (S, 14), (S,).
+    def _substeps(self, state, control, t, params):
+        """One sampling interval: the next state, and the (state, time) of every vector-field evaluation.
 
-        The RK4 stages run under a `lax.scan` (one copy of the vector field
-        to compile instead of four); this is only used vectorised over many
-        steps, where the loop costs nothing.
+        Returns the next state (14,), the stage points (S, 14) and their times
+        (S,), in order (S = substeps for Euler, 4 substeps for RK4). The RK4
+        stages run under a `lax.scan`: one copy of the vector field to compile
+        instead of four at every call site (rollouts, line search,
+        linearisation).
         """
         h = self.dt / self.substeps
         f = self.vector_field
@@ -107,7 +109,7 @@ class Discretisation:
             for i in range(self.substeps):
                 points.append(state), times.append(t + i * h)
                 state = state + h * f(state, control, t + i * h, params)
-            return jnp.stack(points), jnp.stack([jnp.asarray(v, dtype) for v in times])
+            return state, jnp.stack(points), jnp.stack([jnp.asarray(v, dtype) for v in times])
         offsets = jnp.asarray([0.0, 0.5, 0.5, 1.0], dtype)  # stage times, in steps
         next_offsets = jnp.asarray([0.5, 0.5, 1.0, 0.0], dtype)  # where the next stage point lies
         weights = jnp.asarray([1.0, 2.0, 2.0, 1.0], dtype) / 6.0
@@ -126,7 +128,7 @@ class Discretisation:
             points.append(substep_points)
             times.append(s + offsets * h)
             state = state + h * increment
-        return jnp.concatenate(points), jnp.concatenate(times)
+        return state, jnp.concatenate(points), jnp.concatenate(times)
 
     def jacobians(self, state, control, t, params: Params):
         """A = d step / d state (14, 14) and B = d step / d control (14, 4) at one point.
@@ -137,7 +139,7 @@ class Discretisation:
         `jax.jacfwd(step, argnums=(0, 1))` to round-off.
         """
         h = self.dt / self.substeps
-        points, times = self._stage_points(state, control, t, params)
+        _, points, times = self._substeps(state, control, t, params)
         _, Jx, Ju = jax.vmap(_vector_field_jacobians, in_axes=(None, 0, None, 0, None))(
             self.vector_field, points, control, times, params
         )
@@ -169,19 +171,7 @@ class Discretisation:
         return A, B
 
     def __call__(self, state, control, t, params: Params):
-        h = self.dt / self.substeps
-        f = self.vector_field
-        for i in range(self.substeps):
-            s = t + i * h
-            if self.method == "euler":
-                state = state + h * f(state, control, s, params)
-            else:
-                k1 = f(state, control, s, params)
-                k2 = f(state + 0.5 * h * k1, control, s + 0.5 * h, params)
-                k3 = f(state + 0.5 * h * k2, control, s + 0.5 * h, params)
-                k4 = f(state + h * k3, control, s + h, params)
-                state = state + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        return state
+        return self._substeps(state, control, t, params)[0]
 
 
 def euler(vector_field: VectorField, dt: float, substeps: int = 1) -> Discretisation:

@@ -123,9 +123,10 @@ class ILQRSolution(NamedTuple):
     cost: jnp.ndarray  # J at the solution
     cost_history: jnp.ndarray  # (max_iterations + 1,): J after each attempt, padded with the last value
     iterations: jnp.ndarray  # accepted updates
+    rollouts: jnp.ndarray  # nonlinear line-search rollouts tried, all iterations together (0 for "paper")
     status: jnp.ndarray  # CONVERGED, MAX_ITERATIONS, DIVERGED or STALLED
     regularization: jnp.ndarray  # final mu
-    defect: jnp.ndarray  # max |X_{k+1} - F_d(X_k, u_k)| (0 for "robust", > 0 for "paper")
+    defect: jnp.ndarray  # max |X_{k+1} - F_d(X_k, u_k)|: > 0 for "paper"; 0 for "robust", whose states are a rollout
 
 
 class _Loop(NamedTuple):
@@ -137,6 +138,7 @@ class _Loop(NamedTuple):
     history: jnp.ndarray
     attempt: jnp.ndarray
     accepted: jnp.ndarray
+    rollouts: jnp.ndarray
     status: jnp.ndarray
     done: jnp.ndarray
     mu: jnp.ndarray
@@ -189,6 +191,7 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
                                                   back.K, back.k, low, high)
         new_cost = _cost(problem, new_states, new_controls)
         accept = back.success & (new_cost < loop.cost)
+        trials = jnp.zeros_like(loop.rollouts)
     elif config.differentiable:
         alphas = jnp.asarray(0.5, dtype) ** jnp.arange(config.line_search_steps, dtype=dtype)
 
@@ -203,6 +206,7 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
         first = jnp.argmax(oks)
         accept = back.success & jnp.any(oks)
         new_states, new_controls, new_cost = xs[first], us[first], costs[first]
+        trials = jnp.full_like(loop.rollouts, config.line_search_steps)
     else:
         def try_alpha(carry):
             i, _, _, _, _ = carry
@@ -215,7 +219,7 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
             return i + 1, ok, xs, us, cost
 
         init = (jnp.array(0), jnp.array(False), loop.states, loop.controls, loop.cost)
-        _, accept, new_states, new_controls, new_cost = jax.lax.while_loop(
+        trials, accept, new_states, new_controls, new_cost = jax.lax.while_loop(
             lambda c: back.success & ~c[1] & (c[0] < config.line_search_steps), try_alpha, init
         )
         accept = accept & back.success
@@ -249,6 +253,7 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
         history=loop.history.at[attempt].set(cost),
         attempt=attempt,
         accepted=loop.accepted + accept.astype(loop.accepted.dtype),
+        rollouts=loop.rollouts + trials.astype(loop.rollouts.dtype),
         status=status,
         done=converged | stalled | (attempt >= config.max_iterations),
         mu=mu,
@@ -261,15 +266,14 @@ def _defect(step, problem, states, controls):
     return jnp.max(jnp.abs(predicted - states[1:]))
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
-def _solve(problem: ILQRProblem, initial_controls, config: ILQRConfig) -> ILQRSolution:
-    step = config.step
+def initial_loop(problem: ILQRProblem, initial_controls, config: ILQRConfig) -> _Loop:
+    """The solver's state before its first iteration: the rollout of the clipped initial controls."""
     dtype = problem.initial_state.dtype
     low, high = problem.control_lower.astype(dtype), problem.control_upper.astype(dtype)
     controls = jnp.clip(initial_controls.astype(dtype), low, high)
-    states = rollout(step, problem.initial_state, controls, problem.params)
+    states = rollout(config.step, problem.initial_state, controls, problem.params)
     cost = _cost(problem, states, controls)
-    loop = _Loop(
+    return _Loop(
         states=states,
         controls=controls,
         gains=jnp.zeros(controls.shape + states.shape[-1:], dtype),
@@ -278,10 +282,16 @@ def _solve(problem: ILQRProblem, initial_controls, config: ILQRConfig) -> ILQRSo
         history=jnp.full(config.max_iterations + 1, cost),
         attempt=jnp.array(0),
         accepted=jnp.array(0),
+        rollouts=jnp.array(0),
         status=jnp.array(MAX_ITERATIONS),
         done=~jnp.isfinite(cost),
         mu=jnp.asarray(config.regularization_init, dtype),
     )
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _solve(problem: ILQRProblem, initial_controls, config: ILQRConfig) -> ILQRSolution:
+    loop = initial_loop(problem, initial_controls, config)
     iterate = functools.partial(_iteration, config, problem)
     if config.differentiable:
         def body(state, _):
@@ -301,9 +311,13 @@ def _solve(problem: ILQRProblem, initial_controls, config: ILQRConfig) -> ILQRSo
         cost=loop.cost,
         cost_history=history,
         iterations=loop.accepted,
+        rollouts=loop.rollouts,
         status=status,
         regularization=loop.mu,
-        defect=_defect(step, problem, loop.states, loop.controls),
+        # A "robust" trajectory is a rollout of its controls by construction
+        # (tested): evaluating the defect would compile a fourth copy of the model.
+        defect=(_defect(config.step, problem, loop.states, loop.controls) if config.variant == "paper"
+                else jnp.zeros((), loop.cost.dtype)),
     )
 
 

@@ -107,7 +107,7 @@ def _step_gains(Quu_reg, Qu, Qux, lo, hi, k0, constrained, differentiable):
     bound is active (or Q_uu is not positive definite: a NaN k is not inside).
     """
     factor = cholesky_factor(Quu_reg)
-    gains = -cholesky_solve(factor, jnp.concatenate([Qu[:, None], Qux], axis=1))
+    gains = -cholesky_solve(factor, jnp.concatenate([Qu[:, None], Qux], axis=1), materialise=False)
     k_free, K_free = gains[:, 0], gains[:, 1:]
     all_free = jnp.ones(Qu.shape, bool)
     if not constrained:

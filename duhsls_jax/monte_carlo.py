@@ -390,7 +390,8 @@ def _design(config, out: Path, digest, dtype, writer, progress):
     path = out / "design.npz"
     if path.exists():
         with np.load(path) as data:
-            if str(data["settings_hash"]) == digest:
+            # A design saved by an older version may lack a field: solve again.
+            if str(data["settings_hash"]) == digest and set(ilqr.ILQRSolution._fields) <= set(data.files):
                 fields = {name: jnp.asarray(data[name]) for name in ilqr.ILQRSolution._fields}
                 return ilqr.ILQRSolution(**fields), 0.0
     if progress:

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from ._linalg import stack
+
 from .params import Params
 from .wind import airspeed, drag_force
 
@@ -95,7 +97,7 @@ def mass_matrix(q, params: Params):
             params.I2 + m2 * b**2,
         ],
     ]
-    return jnp.stack([jnp.stack([jnp.asarray(v) + zero for v in row]) for row in rows])
+    return jnp.stack([stack([jnp.asarray(v) + zero for v in row]) for row in rows])
 
 
 def _velocity_terms(q, qdot, params):
@@ -104,7 +106,7 @@ def _velocity_terms(q, qdot, params):
     _, _, deps, dth1, dth2, deta1, deta2 = (qdot[i] for i in range(7))
     m1, m2, b, l1, l2 = params.m1, params.m2, params.b, params.l1, params.l2
     s = params.L / 2
-    return jnp.stack(
+    return stack(
         [
             m1 * (s * deps**2 * jnp.cos(eps) + l1 * dth1**2 * jnp.sin(th1) + b * deta1**2 * jnp.sin(eta1))
             + m2 * (-s * deps**2 * jnp.cos(eps) + l2 * dth2**2 * jnp.sin(th2) + b * deta2**2 * jnp.sin(eta2)),
@@ -128,7 +130,7 @@ def _gravity_terms(q, params):
     m1, m2, m3, b, l1, l2, g = params.m1, params.m2, params.m3, params.b, params.l1, params.l2, params.g
     s = params.L / 2
     zero = jnp.zeros_like(eps)
-    return jnp.stack(
+    return stack(
         [
             zero,
             (m1 + m2 + m3) * g + zero,
@@ -146,7 +148,7 @@ def generalized_thrust(q, control, params: Params):
     _, _, eps, th1, th2, eta1, eta2 = (q[i] for i in range(7))
     P1, P2, lam1, lam2 = (control[i] for i in range(4))
     s, hub = params.L / 2, params.a + params.b
-    return jnp.stack(
+    return stack(
         [
             -P1 * jnp.sin(eta1 + lam1) - P2 * jnp.sin(eta2 + lam2),
             P1 * jnp.cos(eta1 + lam1) + P2 * jnp.cos(eta2 + lam2),
@@ -181,7 +183,7 @@ def _drag_terms(q, qdot, params, wind_speed):
     f1x, f1y = drag_force(airspeed(v_uah1, wind_speed), params.Cd, params.rho, params.S1)
     f2x, f2y = drag_force(airspeed(v_uah2, wind_speed), params.Cd, params.rho, params.S2)
     fsx, fsy = drag_force(airspeed(v_load, wind_speed), params.Cd, params.rho, params.S3)
-    return jnp.stack(
+    return stack(
         [
             f1x + f2x + fsx,
             f1y + f2y + fsy,

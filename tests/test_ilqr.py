@@ -10,6 +10,7 @@ import pytest
 import duhsls_jax as dj
 from duhsls_jax import ilqr, scenarios
 from duhsls_jax.cost import CostWeights, total_cost
+from duhsls_jax.discretisation import rollout
 from duhsls_jax.simulation import simulate
 
 # A short hover problem keeps compilation fast: 5 s at Ts = 0.05 s (100 steps).
@@ -160,7 +161,11 @@ def test_limits_hold_and_saturated_channels_have_no_feedback(hover_solution):
     saturated = (controls <= low + 1e-9) | (controls >= high - 1e-9)
     assert saturated.any()
     np.testing.assert_array_equal(gains[saturated], 0.0)
-    assert float(solution.defect) < 1e-10
+    # A robust solution is a rollout of its controls (its reported defect is 0 by construction).
+    _, config, _, _ = hover_solution
+    replay = rollout(config.step, problem.initial_state, solution.controls, problem.params)
+    np.testing.assert_allclose(replay, solution.states, rtol=0, atol=1e-9)
+    assert float(solution.defect) == 0.0
 
 
 @pytest.mark.slow
