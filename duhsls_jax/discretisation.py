@@ -124,7 +124,8 @@ class Discretisation:
         for i in range(self.substeps):
             s = jnp.asarray(t + i * h, dtype)
             carry = (state, state, jnp.zeros_like(state), s)
-            (_, _, increment, _), substep_points = jax.lax.scan(stage, carry, (offsets, next_offsets, weights))
+            coefficients = (offsets, next_offsets, weights)
+            (_, _, increment, _), substep_points = jax.lax.scan(stage, carry, coefficients)
             points.append(substep_points)
             times.append(s + offsets * h)
             state = state + h * increment

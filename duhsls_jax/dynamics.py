@@ -187,9 +187,8 @@ def closed_form_jacobians(state, control, params: Params, wind_speed=None):
         _, column = jax.jvp(lambda v: rhs(replace(v, inputs)), (value,), (one,))
         if j < NUM_COORDINATES:  # minus (dM/dq_j) qddot at fixed qddot
             coordinates = inputs[:NUM_COORDINATES]
-            _, dM_qddot = jax.jvp(
-                lambda v: paper_equations.mass_matrix(replace(v, coordinates), params) @ qddot, (value,), (one,)
-            )
+            moved = lambda v: paper_equations.mass_matrix(replace(v, coordinates), params) @ qddot  # noqa: E731
+            _, dM_qddot = jax.jvp(moved, (value,), (one,))
             column = column - dM_qddot
         columns.append(column)
     dqddot = cholesky_solve(factor, stack(columns, axis=1))  # (7, 18)

@@ -126,7 +126,7 @@ class ILQRSolution(NamedTuple):
     rollouts: jnp.ndarray  # nonlinear line-search rollouts tried, all iterations together (0 for "paper")
     status: jnp.ndarray  # CONVERGED, MAX_ITERATIONS, DIVERGED or STALLED
     regularization: jnp.ndarray  # final mu
-    defect: jnp.ndarray  # max |X_{k+1} - F_d(X_k, u_k)|: > 0 for "paper"; 0 for "robust", whose states are a rollout
+    defect: jnp.ndarray  # max |X_{k+1} - F_d(X_k, u_k)|: > 0 for "paper", 0 for "robust" (a rollout)
 
 
 class _Loop(NamedTuple):

@@ -20,7 +20,6 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from ._linalg import stack
-
 from .params import Params
 from .wind import airspeed, drag_force
 
