@@ -19,6 +19,7 @@ are timed on purpose: they are the units the solver is made of.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from typing import Any
@@ -112,36 +113,59 @@ def bench_iteration(horizons, dtypes, integrators, repeats: int, log=print) -> l
     return records
 
 
+def _timed_solve(problem, guess, config, repeats):
+    """Compile `ilqr._solve` for this problem, then time it: (compile_s, run figures, solution)."""
+    start = time.perf_counter()
+    compiled = ilqr._solve.lower(problem, guess, config).compile()
+    compile_s = time.perf_counter() - start
+    solution = jax.block_until_ready(compiled(problem, guess))
+    run = time_calls(lambda: jax.block_until_ready(compiled(problem, guess)), repeats, warmup=0)
+    return compile_s, run, solution
+
+
 def bench_solve(horizons, dtypes, repeats: int, max_iterations: int = 100, log=print):
-    """A whole solve from the LQR guess: compile time, run time, iterations, cost."""
+    """A whole solve from the LQR guess: compile time, run time, iterations, rollouts, cost.
+
+    In float64 the same solve with the classical line search (alpha0 = 1 at
+    every iteration, `line_search_warm_start=False`) is timed beside it.
+    """
     records, solutions = [], {}
     config = ilqr.ILQRConfig(ts=TS, max_iterations=max_iterations)
+    classical = dataclasses.replace(config, line_search_warm_start=False)
     for dtype_name in dtypes:
         for n in horizons:
             problem = hover_problem(n, DTYPES[dtype_name])
             guess, guess_s = _lqr_guess(problem, config)
             guess_run = time_calls(lambda: jax.block_until_ready(ilqr.initial_guess(problem, "lqr", config)),
                                    repeats, warmup=0)
-            start = time.perf_counter()
-            compiled = ilqr._solve.lower(problem, guess, config).compile()
-            compile_s = time.perf_counter() - start
-            solution = jax.block_until_ready(compiled(problem, guess))
-            run = time_calls(lambda: jax.block_until_ready(compiled(problem, guess)), repeats, warmup=0)
+            compile_s, run, solution = _timed_solve(problem, guess, config, repeats)
             iterations = int(solution.iterations)
             record = {
                 "benchmark": "solve",
                 "scenario": "hover", "ts": TS, "horizon": n, "dtype": dtype_name, "integrator": "rk4",
                 "batch_size": 1, "max_iterations": max_iterations,
                 "compile_s": compile_s, "solve": run,
-                "iterations": iterations, "status": ilqr.status_name(solution.status),
+                "iterations": iterations, "line_search_rollouts": int(solution.rollouts),
+                "status": ilqr.status_name(solution.status),
                 "cost": float(solution.cost), "initial_cost": float(solution.cost_history[0]),
                 "time_per_accepted_iteration_s": run["median_s"] / max(iterations, 1),
                 "initial_guess_s_with_compile": guess_s, "initial_guess": guess_run,
             }
+            message = (f"solve {dtype_name} N={n}: {run['median_s']:.2f} s, {iterations} iterations, "
+                       f"{record['line_search_rollouts']} rollouts ({record['status']}), "
+                       f"compile {compile_s:.1f} s, J = {record['cost']:.6g}")
+            if dtype_name == "float64":
+                _, run_c, solution_c = _timed_solve(problem, guess, classical, repeats)
+                record["classical_line_search"] = {
+                    "solve": run_c, "iterations": int(solution_c.iterations),
+                    "line_search_rollouts": int(solution_c.rollouts),
+                    "status": ilqr.status_name(solution_c.status), "cost": float(solution_c.cost),
+                }
+                message += (f"; classical line search {run_c['median_s']:.2f} s, "
+                            f"{int(solution_c.iterations)} it., {int(solution_c.rollouts)} rollouts")
             records.append(record)
             solutions[(dtype_name, n)] = (problem, guess, solution)
-            log(f"solve {dtype_name} N={n}: {run['median_s']:.2f} s, {iterations} iterations "
-                f"({record['status']}), compile {compile_s:.1f} s, J = {record['cost']:.6g}")
+            log(message)
     return records, solutions
 
 

@@ -75,7 +75,13 @@ class ILQRConfig:
         enforce_limits: box-constrained backward pass at the control limits.
         regularization_init, regularization_min, regularization_max: mu schedule.
         regularization_factor: mu is multiplied/divided by this on failure/success.
-        line_search_steps: alpha = 1, 1/2, ..., 2^-(steps - 1).
+        line_search_steps: step sizes tried per iteration, halving: alpha0, alpha0 / 2, ...
+        line_search_warm_start: alpha0 = the previous iteration's accepted
+            alpha, doubled (at most 1) when it was accepted at the first
+            trial; after a rejection, and when False, alpha0 = 1 (the
+            classical schedule). On the hover problem the accepted alpha
+            settles at 1/8, so the classical schedule spends four rollouts per
+            iteration where the warm start spends one or two.
         armijo: accept when actual decrease >= armijo * expected decrease.
         dynamics: a custom discrete step `(state, control, t, params) -> next`
             with a `dt` attribute (e.g. a `Discretisation`); None means the
@@ -95,6 +101,7 @@ class ILQRConfig:
     regularization_max: float = 1e10
     regularization_factor: float = 10.0
     line_search_steps: int = 10
+    line_search_warm_start: bool = True
     armijo: float = 1e-4
     dynamics: Discretisation | None = None
     differentiable: bool = False
@@ -139,6 +146,7 @@ class _Loop(NamedTuple):
     attempt: jnp.ndarray
     accepted: jnp.ndarray
     rollouts: jnp.ndarray
+    alpha0: jnp.ndarray  # the next line search's first step size
     status: jnp.ndarray
     done: jnp.ndarray
     mu: jnp.ndarray
@@ -210,7 +218,7 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
     else:
         def try_alpha(carry):
             i, _, _, _, _ = carry
-            alpha = jnp.asarray(0.5, dtype) ** i
+            alpha = loop.alpha0 * jnp.asarray(0.5, dtype) ** i
             xs, us = _feedback_rollout(step, problem, loop.states, loop.controls, back.K, back.k,
                                        alpha, low, high)
             cost = _cost(problem, xs, us)
@@ -223,6 +231,10 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
             lambda c: back.success & ~c[1] & (c[0] < config.line_search_steps), try_alpha, init
         )
         accept = accept & back.success
+        accepted_alpha = loop.alpha0 * jnp.asarray(0.5, dtype) ** (trials - 1)
+        if config.line_search_warm_start:
+            grown = jnp.where(trials == 1, jnp.minimum(2.0 * accepted_alpha, 1.0), accepted_alpha)
+            alpha0 = jnp.where(accept, grown, jnp.ones_like(loop.alpha0))
 
     scale = jnp.maximum(jnp.abs(loop.cost), jnp.finfo(dtype).tiny)
     relative_decrease = (loop.cost - new_cost) / scale
@@ -234,6 +246,8 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
     mu_up = jnp.maximum(loop.mu * config.regularization_factor, config.regularization_min)
     mu_down = jnp.maximum(loop.mu / config.regularization_factor, config.regularization_min)
     mu = jnp.where(accept, mu_down, mu_up)
+    if config.variant == "paper" or config.differentiable or not config.line_search_warm_start:
+        alpha0 = loop.alpha0
     if config.variant == "paper":
         # No regularisation schedule in the paper: a cost increase ends the iteration.
         mu = loop.mu
@@ -254,6 +268,7 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
         attempt=attempt,
         accepted=loop.accepted + accept.astype(loop.accepted.dtype),
         rollouts=loop.rollouts + trials.astype(loop.rollouts.dtype),
+        alpha0=alpha0,
         status=status,
         done=converged | stalled | (attempt >= config.max_iterations),
         mu=mu,
@@ -283,6 +298,7 @@ def initial_loop(problem: ILQRProblem, initial_controls, config: ILQRConfig) -> 
         attempt=jnp.array(0),
         accepted=jnp.array(0),
         rollouts=jnp.array(0),
+        alpha0=jnp.ones((), dtype),
         status=jnp.array(MAX_ITERATIONS),
         done=~jnp.isfinite(cost),
         mu=jnp.asarray(config.regularization_init, dtype),

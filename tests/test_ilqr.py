@@ -168,16 +168,38 @@ def test_limits_hold_and_saturated_channels_have_no_feedback(hover_solution):
     assert float(solution.defect) == 0.0
 
 
-@pytest.mark.slow
-def test_hover_problem_converges_near_the_command():
-    # 20 s at Ts = 0.05 s (RK4): long enough for the load to settle at (15, 5) m.
+@pytest.fixture(scope="module")
+def settled_hover():
+    """20 s at Ts = 0.05 s (RK4): long enough for the load to settle at (15, 5) m.
+
+    Solved with the warm-started line search (default) and the classical one.
+    """
     problem = scenarios.scenario_problem("hover", duration=20.0, ts=0.05)
     config = ilqr.ILQRConfig(ts=0.05, tolerance=1e-7, max_iterations=80)
-    solution = ilqr.solve(problem, ilqr.initial_guess(problem, "lqr", config), config)
+    initial = ilqr.initial_guess(problem, "lqr", config)
+    classical = dataclasses.replace(config, line_search_warm_start=False)
+    return problem, ilqr.solve(problem, initial, config), ilqr.solve(problem, initial, classical)
+
+
+@pytest.mark.slow
+def test_hover_problem_converges_near_the_command(settled_hover):
+    _, solution, _ = settled_hover
     assert ilqr.status_name(solution.status) == "converged"
     terminal = np.asarray(solution.states[-1])
     error = np.hypot(terminal[0] - 15.0, terminal[1] - 5.0)
     assert error < 0.05, error  # measured: see README (about 1e-3 m)
+
+
+@pytest.mark.slow
+def test_warm_started_line_search_reaches_the_same_optimum(settled_hover):
+    # Here alpha = 1 is accepted throughout, so both spend one rollout per iteration; at
+    # N = 5000, Ts = 0.01 s the classical schedule needs 4 (benchmarks: solve section).
+    _, warm, classical = settled_hover
+    assert ilqr.status_name(classical.status) == "converged"
+    # Both stop on a relative decrease below 1e-7 per iteration of a linearly converging solve.
+    np.testing.assert_allclose(warm.cost, classical.cost, rtol=1e-5)
+    np.testing.assert_allclose(warm.states[-1, :2], classical.states[-1, :2], atol=1e-2)
+    assert int(warm.iterations) <= int(warm.rollouts) <= int(classical.rollouts)
 
 
 @pytest.mark.slow
