@@ -87,10 +87,12 @@ def scenario_problem(
     """One of the paper's problems: "hover", "tracking1" or "tracking2".
 
     Raises:
-        ValueError: an unknown scenario or a duration shorter than one step.
+        ValueError: an unknown scenario, ts <= 0 or a duration shorter than one step.
     """
     if name not in SCENARIOS:
         raise ValueError(f"scenario {name!r} is unknown: use one of {SCENARIOS}")
+    if not ts > 0:
+        raise ValueError(f"time step ts = {ts!r} s must be > 0")
     steps = int(round(duration / ts))
     if steps < 1:
         raise ValueError(f"duration = {duration} s is shorter than one step of ts = {ts} s")
