@@ -194,6 +194,7 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
     back = riccati_backward(A, B, lx, lu, problem.weights, terminal_gradient, loop.mu,
                             *bounds, k_init=loop.feedforward, differentiable=config.differentiable)
 
+    alpha0 = loop.alpha0  # changed only by the warm-started line search below
     if config.variant == "paper":
         new_states, new_controls = _linear_update(problem, loop.states, loop.controls, A, B,
                                                   back.K, back.k, low, high)
@@ -231,8 +232,8 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
             lambda c: back.success & ~c[1] & (c[0] < config.line_search_steps), try_alpha, init
         )
         accept = accept & back.success
-        accepted_alpha = loop.alpha0 * jnp.asarray(0.5, dtype) ** (trials - 1)
         if config.line_search_warm_start:
+            accepted_alpha = loop.alpha0 * jnp.asarray(0.5, dtype) ** (trials - 1)
             grown = jnp.where(trials == 1, jnp.minimum(2.0 * accepted_alpha, 1.0), accepted_alpha)
             alpha0 = jnp.where(accept, grown, jnp.ones_like(loop.alpha0))
 
@@ -246,8 +247,6 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
     mu_up = jnp.maximum(loop.mu * config.regularization_factor, config.regularization_min)
     mu_down = jnp.maximum(loop.mu / config.regularization_factor, config.regularization_min)
     mu = jnp.where(accept, mu_down, mu_up)
-    if config.variant == "paper" or config.differentiable or not config.line_search_warm_start:
-        alpha0 = loop.alpha0
     if config.variant == "paper":
         # No regularisation schedule in the paper: a cost increase ends the iteration.
         mu = loop.mu
