@@ -33,7 +33,7 @@ import jax.numpy as jnp
 
 from . import geometry, paper_equations
 from ._checks import check_finite, check_shape
-from ._linalg import cholesky_factor, cholesky_solve, stack
+from ._linalg import cholesky_factor, cholesky_solve
 from .geometry import NUM_CONTROLS, NUM_COORDINATES, NUM_STATES
 from .params import Params, hover_thrusts
 from .wind import airspeed, drag_force
@@ -162,37 +162,46 @@ def closed_form_jacobians(state, control, params: Params, wind_speed=None):
     """The closed-form vector field f and its Jacobians df/dstate (14, 14), df/dcontrol (14, 4).
 
     With qddot = M^-1 h: d qddot = M^-1 (dh - (dM dq) qddot), so one Cholesky
-    factor of M serves the value and all 18 directions. The columns of dh and
-    of (dM dq) qddot are taken one scalar input at a time: `paper_equations`
-    accepts lists of scalars, so a jvp along one state or control entry
-    carries symbolic zero tangents for the other 17 and only touches the
-    terms that depend on it (x_s and y_s, on which nothing depends, cost
-    nothing). Measured 2.7x faster than `jax.jacfwd` of the whole h, which
-    pushes all 18 dense tangents through every term.
+    factor of M serves the value and all 18 directions. The columns of
+    dh - (dM dq) qddot come from three jvps, one per group of inputs (the
+    angles eps..eta2, the rates, the controls), each vmapped over its group's
+    unit tangents: `paper_equations` accepts lists of scalars, so the other
+    groups carry symbolic zero tangents (the rates and the controls never
+    touch M). The x_s and y_s columns are zero: the model is translation
+    invariant (tests/test_fast_path.py holds the result to `jax.jacfwd` of the
+    autodiff model). Against one jvp per scalar input the three groups trace
+    and compile in about 60 % and 80 % of the time and run as fast; against
+    `jax.jacfwd` of the whole h they run 2.7x faster.
 
     Returns:
         (f (14,), A (14, 14), B (14, 4)).
     """
     inputs = [state[i] for i in range(NUM_STATES)] + [control[i] for i in range(NUM_CONTROLS)]
+    dtype = state.dtype
 
     def rhs(values):
         return paper_equations.right_hand_side(values[:NUM_STATES], values[NUM_STATES:], params, wind_speed)
 
     factor = cholesky_factor(paper_equations.mass_matrix(inputs[:NUM_COORDINATES], params))
     qddot = cholesky_solve(factor, rhs(inputs))
-    one = jnp.ones((), state.dtype)
-    columns = []
-    for j, value in enumerate(inputs):
-        replace = lambda v, values, j=j: values[:j] + [v] + values[j + 1:]  # noqa: E731
-        _, column = jax.jvp(lambda v: rhs(replace(v, inputs)), (value,), (one,))
-        if j < NUM_COORDINATES:  # minus (dM/dq_j) qddot at fixed qddot
-            coordinates = inputs[:NUM_COORDINATES]
-            moved = lambda v: paper_equations.mass_matrix(replace(v, coordinates), params) @ qddot  # noqa: E731
-            _, dM_qddot = jax.jvp(moved, (value,), (one,))
-            column = column - dM_qddot
-        columns.append(column)
-    dqddot = cholesky_solve(factor, stack(columns, axis=1))  # (7, 18)
-    dtype = dqddot.dtype
+
+    def residual(values):  # h - M qddot at fixed qddot: its derivative is dh - (dM dq) qddot
+        return rhs(values) - paper_equations.mass_matrix(values[:NUM_COORDINATES], params) @ qddot
+
+    def group_columns(group):
+        def moved(*values):
+            return residual([values[group.index(i)] if i in group else v for i, v in enumerate(inputs)])
+
+        def along(tangent):
+            return jax.jvp(moved, tuple(inputs[i] for i in group), tuple(tangent))[1]
+
+        return jax.vmap(along, out_axes=1)(jnp.eye(len(group), dtype=dtype))  # (7, len(group))
+
+    groups = (range(2, NUM_COORDINATES), range(NUM_COORDINATES, NUM_STATES), range(NUM_STATES, len(inputs)))
+    columns = jnp.concatenate(
+        [jnp.zeros((NUM_COORDINATES, 2), dtype)] + [group_columns(list(group)) for group in groups], axis=1
+    )
+    dqddot = cholesky_solve(factor, columns)  # (7, 18)
     top_state = jnp.concatenate(
         [jnp.zeros((NUM_COORDINATES, NUM_COORDINATES), dtype), jnp.eye(NUM_COORDINATES, dtype=dtype)], axis=1
     )
