@@ -4,7 +4,9 @@ Sections (each returns a list of JSON-ready records):
 
 - `bench_batch_solve`: a vmap of `ilqr._solve` over a batch of hover problems
   (payload masses m3 spread over 270-330 kg, seeded initial-state offsets),
-  each from its own LQR guess: full solves per second at every batch size;
+  each from its own LQR guess, split over every device of the process with
+  `jax.shard_map` (each device runs its own solver loops, no collective):
+  full solves per second at every batch size;
 - `bench_monte_carlo`: `monte_carlo.evaluate_runs` (sharded over every
   device of the process) in robust mode (one nominal design) and redesign
   mode (one iLQR solve per run): Monte Carlo runs per second;
@@ -25,6 +27,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from duhsls_jax import ilqr, monte_carlo, scenarios, tuning
 from duhsls_jax.params import Params
@@ -58,36 +61,49 @@ def batch_problems(batch: int, n: int, ts: float, dtype, seed: int = 0):
 
 def bench_batch_solve(n: int, ts: float, batch_sizes, repeats: int, dtype_name: str = "float64",
                       max_iterations: int = 100, log=print) -> list[dict[str, Any]]:
-    """Full solves per second: `jax.vmap(ilqr._solve)` over stacked problems and LQR guesses."""
+    """Full solves per second: `jax.vmap(ilqr._solve)` over stacked problems and LQR guesses.
+
+    The batch is split over every device (padded to a multiple of the device
+    count by repeating its last problem; the padding is not counted).
+    """
     dtype = {"float64": jnp.float64, "float32": jnp.float32}[dtype_name]
     config = ilqr.ILQRConfig(ts=ts, max_iterations=max_iterations)
-    guess_fn = jax.jit(jax.vmap(lambda p: ilqr.initial_guess(p, "lqr", config)))
-    solve_fn = jax.jit(jax.vmap(lambda p, u: ilqr._solve(p, u, config)))
+    mesh = Mesh(np.array(jax.devices()), ("batch",))
+    sharded = NamedSharding(mesh, PartitionSpec("batch"))
+
+    def per_device(fn):
+        return jax.jit(jax.shard_map(jax.vmap(fn), mesh=mesh, in_specs=PartitionSpec("batch"),
+                                     out_specs=PartitionSpec("batch"), check_vma=False))
+
+    guess_fn = per_device(lambda p: ilqr.initial_guess(p, "lqr", config))
+    solve_fn = per_device(lambda a: ilqr._solve(a[0], a[1], config))
     records = []
     for batch in batch_sizes:
         problems, masses = batch_problems(batch, n, ts, dtype)
-        stacked = _stack(problems)
+        padded = -(-batch // mesh.size) * mesh.size
+        stacked = jax.device_put(_stack(problems + problems[-1:] * (padded - batch)), sharded)
         guesses = jax.block_until_ready(guess_fn(stacked))
         start = time.perf_counter()
-        compiled = solve_fn.lower(stacked, guesses).compile()
+        compiled = solve_fn.lower((stacked, guesses)).compile()
         compile_s = time.perf_counter() - start
-        solution = jax.block_until_ready(compiled(stacked, guesses))
-        run = time_calls(lambda: jax.block_until_ready(compiled(stacked, guesses)), repeats, warmup=0)
-        iterations = np.asarray(solution.iterations)
-        status = np.asarray(solution.status)
+        solution = jax.block_until_ready(compiled((stacked, guesses)))
+        run = time_calls(lambda: jax.block_until_ready(compiled((stacked, guesses))), repeats, warmup=0)
+        iterations = np.asarray(solution.iterations)[:batch]
+        status = np.asarray(solution.status)[:batch]
         record = {
             "benchmark": "batch_solve", "scenario": "hover", "ts": ts, "horizon": n, "dtype": dtype_name,
             "integrator": config.integrator, "batch_size": batch, "max_iterations": max_iterations,
-            **_devices(), "sharding": "none (one jit on the default device)",
+            **_devices(), "sharding": f"shard_map over {mesh.size} device(s), padded to {padded}",
             "payload_mass_range_kg": [float(masses.min()), float(masses.max())],
             "compile_s": compile_s, "solve": run, "solves_per_s": batch / run["median_s"],
             "iterations_mean": float(iterations.mean()), "iterations_max": int(iterations.max()),
             "converged_fraction": float(np.mean(status == ilqr.CONVERGED)),
-            "cost_mean": float(np.mean(np.asarray(solution.cost))),
+            "cost_mean": float(np.mean(np.asarray(solution.cost)[:batch])),
         }
         records.append(record)
-        log(f"batch_solve {dtype_name} N={n} batch={batch}: {record['solves_per_s']:.2f} solves/s "
-            f"({run['median_s']:.2f} s; compile {compile_s:.1f} s; mean {iterations.mean():.1f} it)")
+        log(f"batch_solve {dtype_name} N={n} batch={batch} devices={mesh.size}: "
+            f"{record['solves_per_s']:.2f} solves/s ({run['median_s']:.2f} s; compile {compile_s:.1f} s; "
+            f"mean {iterations.mean():.1f} it)")
     return records
 
 
