@@ -15,7 +15,8 @@ Sections (each returns a list of JSON-ready records):
   and unrolled gradients, and their ratio (opt-in: minutes of compilation).
 
 Every record holds the device count, batch size, horizon and dtype. The
-figures are median/min/max over `repeats` calls after one warm-up call, with
+figures are median/min/max over `repeats` calls after one warm-up call (none
+for the batched solves), with
 `block_until_ready` (or a host copy of the results); compile time is apart.
 """
 
@@ -32,7 +33,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from duhsls_jax import ilqr, monte_carlo, scenarios, tuning
 from duhsls_jax.params import Params
 
-from .common import time_calls
+from .common import summary, time_calls
 
 
 def _devices() -> dict[str, Any]:
@@ -64,7 +65,9 @@ def bench_batch_solve(n: int, ts: float, batch_sizes, repeats: int, dtype_name: 
     """Full solves per second: `jax.vmap(ilqr._solve)` over stacked problems and LQR guesses.
 
     The batch is split over every device (padded to a multiple of the device
-    count by repeating its last problem; the padding is not counted).
+    count by repeating its last problem; the padding is not counted). All
+    `repeats` calls are timed, with no warm-up call (compilation is timed
+    apart, ahead of time).
     """
     dtype = {"float64": jnp.float64, "float32": jnp.float32}[dtype_name]
     config = ilqr.ILQRConfig(ts=ts, max_iterations=max_iterations)
@@ -86,8 +89,14 @@ def bench_batch_solve(n: int, ts: float, batch_sizes, repeats: int, dtype_name: 
         start = time.perf_counter()
         compiled = solve_fn.lower((stacked, guesses)).compile()
         compile_s = time.perf_counter() - start
-        solution = jax.block_until_ready(compiled((stacked, guesses)))
-        run = time_calls(lambda: jax.block_until_ready(compiled((stacked, guesses))), repeats, warmup=0)
+        # Every call is timed, the first one too (compilation is done above):
+        # a batch of 2800 solves takes many minutes per call.
+        samples = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            solution = jax.block_until_ready(compiled((stacked, guesses)))
+            samples.append(time.perf_counter() - start)
+        run = summary(samples)
         iterations = np.asarray(solution.iterations)[:batch]
         status = np.asarray(solution.status)[:batch]
         record = {
