@@ -27,8 +27,10 @@ accelerators, call `jax.distributed.initialize()` (coordinator address,
 process count and id from the environment or arguments) before anything else,
 then call `run_sweep` with the same config and output directory in every
 process: the mesh spans every host's devices, each process builds the same
-inputs (the draws are deterministic), XLA splits each chunk across all
-devices and gathers the per-run metrics to every process, and only process 0
+inputs (the draws are deterministic), each chunk is split across all
+devices (`jax.shard_map`: each device runs its share, its iLQR loops
+included, independently) and the per-run metrics are gathered to every
+process, and only process 0
 writes files. The output directory must be on a shared file system so that
 a restarted job resumes from the chunks already written. On one machine with
 several GPUs nothing changes; on CPU, expose cores as devices with
@@ -300,7 +302,13 @@ def _compiled_batch(config, mesh, args):
         return _COMPILED[key], 0.0
     start = time.perf_counter()
     batch, replicated = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
-    fn = jax.jit(lambda *a: _batch(config, *a), out_shardings=replicated,
+    # shard_map: every device runs its own runs' loops (a redesign's iLQR
+    # while loop included) with no collective until the final gather.
+    per_device = jax.shard_map(lambda *a: _batch(config, *a), mesh=mesh, check_vma=False,
+                               in_specs=(PartitionSpec(), PartitionSpec("batch"), PartitionSpec("batch"),
+                                         PartitionSpec(), PartitionSpec()),
+                               out_specs=PartitionSpec("batch"))
+    fn = jax.jit(per_device, out_shardings=replicated,
                  in_shardings=(replicated, batch, batch, replicated, replicated))
     _COMPILED[key] = fn.lower(*args).compile()
     return _COMPILED[key], time.perf_counter() - start
