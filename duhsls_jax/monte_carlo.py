@@ -114,7 +114,12 @@ class SweepConfig:
     paper's strategy, or "hover": cheaper, but from Table 4 the constant
     hover thrust tumbles within 4 s and some solves then stall);
     `max_iterations`, `tolerance` the iLQR's; `chunk_size` runs per chunk
-    (one compiled batch, one file); `params` the plant apart from m3.
+    (one compiled batch, one file); `redesign_batch_size` the redesign
+    solves vmapped together on each device (`lax.map` with that batch size:
+    1, the default, solves one after another, fastest on CPU, where a
+    vmapped batch of solves runs every member to the slowest one's
+    iterations and measured 1.58 solves/s at batch 700 against 2.42 one by
+    one; raise it on a GPU); `params` the plant apart from m3.
     """
 
     masses: tuple[float, ...] = PAPER_MASSES
@@ -128,6 +133,7 @@ class SweepConfig:
     nominal_mass: float = 300.0
     design_init: str = "lqr"
     redesign_init: str = "lqr"
+    redesign_batch_size: int = 1
     max_iterations: int = 100
     tolerance: float = 1e-6
     chunk_size: int = 100
@@ -153,7 +159,7 @@ class SweepConfig:
             raise ValueError(f"redesign_init {self.redesign_init!r} is unknown: use 'hover' or 'lqr'")
         if not self.masses or any(not m > 0 for m in self.masses):
             raise ValueError(f"masses = {self.masses!r} must be a non-empty list of positive kg")
-        for name in ("runs_per_mass", "chunk_size", "max_iterations"):
+        for name in ("runs_per_mass", "chunk_size", "max_iterations", "redesign_batch_size"):
             if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
                 raise ValueError(f"{name} = {getattr(self, name)!r} must be a whole number >= 1")
         if not self.ts > 0 or self.steps < 1:
@@ -260,7 +266,10 @@ def window_steps(config: SweepConfig) -> int:
 
 
 def _batch(config: SweepConfig, design, initial_state, payload_mass, base_params, window):
-    """Metrics of a batch of runs: vmapped over initial_state (B, 14) and payload_mass (B,).
+    """Metrics of a batch of runs: mapped over initial_state (B, 14) and payload_mass (B,).
+
+    Robust mode vmaps the runs; redesign mode maps them in batches of
+    `config.redesign_batch_size` (`SweepConfig`).
 
     `window` (traced, so a new threshold does not recompile) is `window_steps(config)`.
     """
@@ -278,7 +287,10 @@ def _batch(config: SweepConfig, design, initial_state, payload_mass, base_params
                         substeps=1, method=config.integrator)
         return _run_metrics(run, p, problem.reference[-1, :2], window, solution)
 
-    return jax.vmap(one, in_axes=(0, in_axes))(initial_state, params)
+    if config.mode == "robust":
+        return jax.vmap(one, in_axes=(0, in_axes))(initial_state, params)
+    return jax.lax.map(lambda run: one(run[0], base_params.replace(m3=run[1])), (initial_state, payload_mass),
+                       batch_size=config.redesign_batch_size)
 
 
 _COMPILED: dict = {}
@@ -295,8 +307,8 @@ def _compiled_batch(config, mesh, args):
     devices = tuple(d.id for d in mesh.devices.flat)
     shapes = jax.tree.map(lambda x: (x.shape, str(x.dtype)), args)
     # The fields `_batch` reads; the others leave the compiled code alone.
-    traced = ("mode", "scenario", "duration", "ts", "integrator", "redesign_init", "max_iterations",
-              "tolerance")
+    traced = ("mode", "scenario", "duration", "ts", "integrator", "redesign_init", "redesign_batch_size",
+              "max_iterations", "tolerance")
     key = (tuple(getattr(config, name) for name in traced), devices, str(shapes))
     if key in _COMPILED:
         return _COMPILED[key], 0.0
@@ -722,6 +734,8 @@ def add_arguments(parser) -> None:
                         help="initial guess of the robust mode's nominal design")
     parser.add_argument("--redesign-init", choices=("hover", "lqr"), default=d.redesign_init,
                         help="initial guess of each run's design in redesign mode")
+    parser.add_argument("--redesign-batch-size", type=int, default=d.redesign_batch_size,
+                        help="redesign solves vmapped together per device (1: one by one, best on CPU)")
     parser.add_argument("--max-iterations", type=int, default=d.max_iterations)
     parser.add_argument("--out", required=True)
 
@@ -733,7 +747,7 @@ def run(args) -> int:
         duration=args.duration, ts=args.ts, mode=args.mode, chunk_size=args.chunk_size,
         position_disturbance_m=args.position_disturbance, angle_disturbance_deg=args.angle_disturbance,
         design_init=args.design_init, redesign_init=args.redesign_init,
-        max_iterations=args.max_iterations,
+        redesign_batch_size=args.redesign_batch_size, max_iterations=args.max_iterations,
     )
     report = run_sweep(config, args.out)
     t = report["timing_s"]

@@ -1,6 +1,7 @@
 """Monte Carlo sweep: batched = Python loop, statistics, determinism, device counts, divergence, resume."""
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -279,3 +280,18 @@ def test_redesign_mode_equals_python_loop(tmp_path):
     expected = _loop_metrics(config, policy_for, mc.initial_states(config), mc.run_masses(config))
     _assert_runs_close(_chunks(tmp_path), expected)
     assert report["masses"]["250"]["converged"] == 2
+
+
+@pytest.mark.slow
+def test_redesign_batch_size_changes_speed_only():
+    """Redesign solves mapped one by one and vmapped three at a time (with a remainder of one) agree."""
+    config = mc.SweepConfig(**SMALL | dict(masses=(250.0, 400.0), runs_per_mass=2, mode="redesign",
+                                           max_iterations=15))
+    states, masses = mc.initial_states(config), mc.run_masses(config)
+    one_by_one = mc.evaluate_runs(config, states, masses)
+    vmapped = mc.evaluate_runs(dataclasses.replace(config, redesign_batch_size=3), states, masses)
+    for name in FIELDS:
+        np.testing.assert_allclose(np.asarray(vmapped[name], float), np.asarray(one_by_one[name], float),
+                                   rtol=1e-9, atol=1e-9, err_msg=name)
+    with pytest.raises(ValueError, match="redesign_batch_size = 0"):
+        dataclasses.replace(config, redesign_batch_size=0)
