@@ -55,6 +55,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--batch-solve-horizon", type=int, help="batched full-solve horizon (default 200)")
     parser.add_argument("--batch-solve-ts", type=float, help="batched full-solve step, s (default 0.05)")
     parser.add_argument("--batch-solve-sizes", type=_ints, help="batched solve batch sizes (default 1,70)")
+    parser.add_argument("--batch-solve-map", type=int, default=1,
+                        help="solves vmapped together per device, the groups mapped in sequence "
+                             "(default 1, the Monte Carlo redesign mode's; 0 vmaps the whole batch)")
     parser.add_argument("--mc-steps", type=int, help="Monte Carlo steps of 0.01 s (default 5000)")
     parser.add_argument("--mc-robust-batches", type=_ints, help="robust batch sizes (default 70,350,700)")
     parser.add_argument("--mc-redesign-batches", type=_ints, help="redesign-mode batch sizes (default 4)")
@@ -96,6 +99,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     unknown = set(args.sections) - set(SECTIONS)
     if unknown:
         parser.error(f"unknown sections {sorted(unknown)}: use {','.join(SECTIONS)}")
+    if args.batch_solve_map < 0:
+        parser.error(f"--batch-solve-map {args.batch_solve_map} must be >= 0 (0 vmaps the whole batch)")
     for d in args.dtypes:
         if d not in bench_ilqr.DTYPES:
             parser.error(f"dtype {d!r} is unknown: use float64 or float32")
@@ -145,7 +150,7 @@ def main(argv=None) -> dict:
     if "batch_solve" in args.sections:
         payload["batch_solve"] = bench_batch.bench_batch_solve(
             args.batch_solve_horizon, args.batch_solve_ts, args.batch_solve_sizes, args.solve_repeats,
-            log=log)
+            map_batch=args.batch_solve_map or None, log=log)
         checkpoint()
     if "monte_carlo" in args.sections:
         payload["monte_carlo"] = bench_batch.bench_monte_carlo(

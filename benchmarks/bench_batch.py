@@ -2,10 +2,12 @@
 
 Sections (each returns a list of JSON-ready records):
 
-- `bench_batch_solve`: a vmap of `ilqr._solve` over a batch of hover problems
+- `bench_batch_solve`: `ilqr._solve` over a batch of hover problems
   (payload masses m3 spread over 270-330 kg, seeded initial-state offsets),
   each from its own LQR guess, split over every device of the process with
-  `jax.shard_map` (each device runs its own solver loops, no collective):
+  `jax.shard_map` (each device runs its own solver loops, no collective),
+  and on each device either mapped `map_batch` at a time (`lax.map`, the
+  Monte Carlo redesign mode's way; 1 by default) or vmapped whole:
   full solves per second at every batch size;
 - `bench_monte_carlo`: `monte_carlo.evaluate_runs` (sharded over every
   device of the process) in robust mode (one nominal design) and redesign
@@ -61,25 +63,33 @@ def batch_problems(batch: int, n: int, ts: float, dtype, seed: int = 0):
 
 
 def bench_batch_solve(n: int, ts: float, batch_sizes, repeats: int, dtype_name: str = "float64",
-                      max_iterations: int = 100, log=print) -> list[dict[str, Any]]:
-    """Full solves per second: `jax.vmap(ilqr._solve)` over stacked problems and LQR guesses.
+                      max_iterations: int = 100, map_batch: int | None = 1, log=print) -> list[dict[str, Any]]:
+    """Full solves per second of `ilqr._solve` over stacked problems and LQR guesses.
 
     The batch is split over every device (padded to a multiple of the device
-    count by repeating its last problem; the padding is not counted). All
-    `repeats` calls are timed, with no warm-up call (compilation is timed
-    apart, ahead of time).
+    count by repeating its last problem; the padding is not counted). On each
+    device the solves run `map_batch` at a time (`lax.map(..., batch_size=
+    map_batch)`: each group vmapped, the groups in sequence, as the Monte
+    Carlo redesign mode does), or all vmapped together when `map_batch` is
+    None. All `repeats` calls are timed, with no warm-up call (compilation is
+    timed apart, ahead of time).
     """
     dtype = {"float64": jnp.float64, "float32": jnp.float32}[dtype_name]
     config = ilqr.ILQRConfig(ts=ts, max_iterations=max_iterations)
     mesh = Mesh(np.array(jax.devices()), ("batch",))
     sharded = NamedSharding(mesh, PartitionSpec("batch"))
 
-    def per_device(fn):
-        return jax.jit(jax.shard_map(jax.vmap(fn), mesh=mesh, in_specs=PartitionSpec("batch"),
+    def per_device(fn, batched):
+        return jax.jit(jax.shard_map(batched(fn), mesh=mesh, in_specs=PartitionSpec("batch"),
                                      out_specs=PartitionSpec("batch"), check_vma=False))
 
-    guess_fn = per_device(lambda p: ilqr.initial_guess(p, "lqr", config))
-    solve_fn = per_device(lambda a: ilqr._solve(a[0], a[1], config))
+    if map_batch is None:
+        strategy, mapped = "vmap", jax.vmap
+    else:
+        strategy = f"lax.map batch_size={map_batch}"
+        mapped = lambda fn: (lambda a: jax.lax.map(fn, a, batch_size=map_batch))  # noqa: E731
+    guess_fn = per_device(lambda p: ilqr.initial_guess(p, "lqr", config), jax.vmap)
+    solve_fn = per_device(lambda a: ilqr._solve(a[0], a[1], config), mapped)
     records = []
     for batch in batch_sizes:
         problems, masses = batch_problems(batch, n, ts, dtype)
@@ -103,6 +113,7 @@ def bench_batch_solve(n: int, ts: float, batch_sizes, repeats: int, dtype_name: 
             "benchmark": "batch_solve", "scenario": "hover", "ts": ts, "horizon": n, "dtype": dtype_name,
             "integrator": config.integrator, "batch_size": batch, "max_iterations": max_iterations,
             **_devices(), "sharding": f"shard_map over {mesh.size} device(s), padded to {padded}",
+            "per_device": strategy,
             "payload_mass_range_kg": [float(masses.min()), float(masses.max())],
             "compile_s": compile_s, "solve": run, "solves_per_s": batch / run["median_s"],
             "iterations_mean": float(iterations.mean()), "iterations_max": int(iterations.max()),
@@ -110,7 +121,7 @@ def bench_batch_solve(n: int, ts: float, batch_sizes, repeats: int, dtype_name: 
             "cost_mean": float(np.mean(np.asarray(solution.cost)[:batch])),
         }
         records.append(record)
-        log(f"batch_solve {dtype_name} N={n} batch={batch} devices={mesh.size}: "
+        log(f"batch_solve {dtype_name} N={n} batch={batch} devices={mesh.size} {strategy}: "
             f"{record['solves_per_s']:.2f} solves/s ({run['median_s']:.2f} s; compile {compile_s:.1f} s; "
             f"mean {iterations.mean():.1f} it)")
     return records
