@@ -40,7 +40,6 @@ class BackwardPass(NamedTuple):
     expected_linear: jnp.ndarray  # sum k' Q_u (scalar)
     expected_quadratic: jnp.ndarray  # sum 1/2 k' Q_uu k (scalar)
     success: jnp.ndarray  # bool: every Q_uu (regularised) was positive definite
-    free: jnp.ndarray  # (N, 4) bool: channels not clamped at a limit
 
 
 def _masked_cholesky(H, free):
@@ -91,35 +90,37 @@ def box_qp(H, g, lower, upper, x0, fixed_iterations=False):
     return x, free
 
 
-def _clamped_gains(Quu_reg, Qu, Qux, lo, hi, k0, differentiable):
+def _clamped_gains(Quu_reg, Qu, Qux, bounds, differentiable):
+    """[k | K] (m, 1 + n) of the box QP, clamped rows of K zero, and whether the free block's factor is finite."""
+    lo, hi, k0 = bounds
     k, free = box_qp(Quu_reg, Qu, lo, hi, k0, differentiable)
     L = _masked_cholesky(Quu_reg, free)
     K = jnp.where(free[:, None], -cholesky_solve(L, Qux), 0.0)
-    return k, K, free, factor_is_finite(L)
+    return jnp.concatenate([k[:, None], K], axis=1), factor_is_finite(L)
 
 
-def _step_gains(Quu_reg, Qu, Qux, lo, hi, k0, constrained, differentiable):
-    """k, K, the free mask and the positive-definiteness flag of one backward step.
+def _step_gains(Quu_reg, Qu, Qux, bounds, differentiable):
+    """[k | K] (m, 1 + n) of one backward step, and the positive-definiteness flag.
 
-    One factor of Q_uu gives the unconstrained k and K. When that k lies
-    strictly inside the bounds it is the box QP's unique minimiser with every
-    channel free, so the projected-Newton loop runs only at steps where a
-    bound is active (or Q_uu is not positive definite: a NaN k is not inside).
+    One factor of Q_uu gives the unconstrained k and K; a Q_uu that is not
+    positive definite makes them NaN (a NaN pivot reaches the last entry of
+    every column), so "all finite" is the flag. When that k lies strictly
+    inside `bounds` (lower, upper, warm start; None: no limits) it is the box
+    QP's unique minimiser with every channel free, so the projected-Newton
+    loop runs only at steps where a bound is active or the factor failed.
+    The factor stays out of the `lax.cond`: as an operand it would be
+    materialised entry by entry, one kernel per scalar.
     """
-    factor = cholesky_factor(Quu_reg)
-    gains = -cholesky_solve(factor, jnp.concatenate([Qu[:, None], Qux], axis=1), materialise=False)
-    k_free, K_free = gains[:, 0], gains[:, 1:]
-    all_free = jnp.ones(Qu.shape, bool)
-    if not constrained:
-        return k_free, K_free, all_free, factor_is_finite(factor)
+    gains = -cholesky_solve(cholesky_factor(Quu_reg), jnp.concatenate([Qu[:, None], Qux], axis=1),
+                            materialise=False)
+    finite = lambda: (gains, jnp.all(jnp.isfinite(gains)))  # noqa: E731
+    if bounds is None:
+        return finite()
     if differentiable:
-        return _clamped_gains(Quu_reg, Qu, Qux, lo, hi, k0, True)
-    inside = jnp.all((k_free > lo) & (k_free < hi))
-    return jax.lax.cond(
-        inside,
-        lambda: (k_free, K_free, all_free, factor_is_finite(factor)),
-        lambda: _clamped_gains(Quu_reg, Qu, Qux, lo, hi, k0, False),
-    )
+        return _clamped_gains(Quu_reg, Qu, Qux, bounds, True)
+    lo, hi, _ = bounds
+    inside = jnp.all((gains[:, 0] > lo) & (gains[:, 0] < hi))
+    return jax.lax.cond(inside, finite, lambda: _clamped_gains(Quu_reg, Qu, Qux, bounds, False))
 
 
 def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regularization,
@@ -140,38 +141,44 @@ def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regu
         BackwardPass.
     """
     n_steps, n, m = B.shape
-    eye_m = jnp.eye(m, dtype=B.dtype)
+    dtype = B.dtype
+    eye_m = jnp.eye(m, dtype=dtype)
     weights_block = jax.scipy.linalg.block_diag(weights.Q, weights.R)
-    constrained = lower is not None
-    if not constrained:
-        lower = upper = k_init = jnp.zeros((n_steps, m), B.dtype)
-    elif k_init is None:
-        k_init = jnp.zeros((n_steps, m), B.dtype)
+    # Every per-step input and output of the scan is one dynamic slice or
+    # update per step, a kernel each: stacked here, they are two of each.
+    l = jnp.concatenate([lx, lu], axis=1)  # (N, n + m)
+    bounds = None  # no limits (None is an empty pytree: the scan passes None to every step)
+    if lower is not None:
+        k_init = jnp.zeros((n_steps, m), dtype) if k_init is None else k_init
+        bounds = jnp.stack([lower, upper, k_init], axis=1)  # (N, 3, m)
 
     def step(carry, inputs):
-        Vx, Vxx = carry
-        A_k, B_k, lx_k, lu_k, lo, hi, k0 = inputs
+        Vx, Vxx, linear, quadratic, ok = carry
+        A_k, B_k, l_k, bounds_k = inputs
         # [A B] in one block: the Q-function's Hessian blocks and gradient in
         # three products instead of eight (each product is a separate kernel
         # inside the scan, and their dispatch dominates at these sizes).
         AB = jnp.concatenate([A_k, B_k], axis=1)  # (n, n + m)
         hessian = AB.T @ (Vxx @ AB) + weights_block  # [[Qxx, Qxu], [Qux, Quu]]
-        gradient = jnp.concatenate([lx_k, lu_k]) + AB.T @ Vx  # [Qx, Qu]
+        gradient = l_k + AB.T @ Vx  # [Qx, Qu]
         Qu = gradient[n:]
         Quu, Qux = hessian[n:, n:], hessian[n:, :n]
         Quu_reg = 0.5 * (Quu + Quu.T) + regularization * eye_m
-        k, K, free, ok = _step_gains(Quu_reg, Qu, Qux, lo, hi, k0, constrained, differentiable)
+        gains, ok_k = _step_gains(Quu_reg, Qu, Qux, None if bounds_k is None else tuple(bounds_k),
+                                  differentiable)
+        k, K = gains[:, 0], gains[:, 1:]
         # With G = [I; K] and du = k + K dx: Vxx' = G' H G, Vx' = G' (g + H [0; k]).
-        G = jnp.concatenate([jnp.eye(n, dtype=K.dtype), K])  # (n + m, n)
+        G = jnp.concatenate([jnp.eye(n, dtype=dtype), K])  # (n + m, n)
         Vxx_new = G.T @ (hessian @ G)
         Vxx_new = 0.5 * (Vxx_new + Vxx_new.T)
         Vx_new = G.T @ (gradient + hessian[:, n:] @ k)
-        return (Vx_new, Vxx_new), (K, k, k @ Qu, 0.5 * k @ Quu @ k, ok, free)
+        return (Vx_new, Vxx_new, linear + k @ Qu, quadratic + 0.5 * k @ Quu @ k, ok & ok_k), gains
 
-    _, (K, k, d1, d2, ok, free) = jax.lax.scan(
-        step, (terminal_gradient, weights.F), (A, B, lx, lu, lower, upper, k_init), reverse=True
+    zero = jnp.zeros((), dtype)
+    (_, _, linear, quadratic, ok), gains = jax.lax.scan(
+        step, (terminal_gradient, weights.F, zero, zero, jnp.array(True)), (A, B, l, bounds), reverse=True
     )
-    return BackwardPass(K, k, jnp.sum(d1), jnp.sum(d2), jnp.all(ok), free)
+    return BackwardPass(gains[:, :, 1:], gains[:, :, 0], linear, quadratic, ok)
 
 
 class LQRController(NamedTuple):

@@ -1,0 +1,87 @@
+"""The backward Riccati recursion: against a step-by-step NumPy recursion, its bounds, its failure flag."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from duhsls_jax.cost import CostWeights
+from duhsls_jax.lqr import riccati_backward
+
+N_STEPS, N_STATES, N_CONTROLS = 6, 5, 3
+
+
+def _random_lq(seed):
+    rng = np.random.default_rng(seed)
+    A = np.eye(N_STATES) + 0.2 * rng.standard_normal((N_STEPS, N_STATES, N_STATES))
+    B = rng.standard_normal((N_STEPS, N_STATES, N_CONTROLS))
+    Qh, Rh = rng.standard_normal((2, N_STATES, N_STATES))
+    weights = CostWeights(jnp.asarray(Qh @ Qh.T + 0.1 * np.eye(N_STATES)),
+                          jnp.asarray(Rh[:N_CONTROLS, :N_CONTROLS] @ Rh[:N_CONTROLS, :N_CONTROLS].T
+                                      + 0.5 * np.eye(N_CONTROLS)),
+                          jnp.asarray(2.0 * (Qh @ Qh.T) + np.eye(N_STATES)))
+    lx = rng.standard_normal((N_STEPS, N_STATES))
+    lu = rng.standard_normal((N_STEPS, N_CONTROLS))
+    terminal = rng.standard_normal(N_STATES)
+    return A, B, lx, lu, weights, terminal
+
+
+def _numpy_recursion(A, B, lx, lu, weights, terminal, mu):
+    """The textbook unconstrained recursion, one step at a time (lqr module doc)."""
+    Q, R, _ = (np.asarray(w) for w in weights)
+    Vx, Vxx = terminal, np.asarray(weights.F)
+    K, k, linear, quadratic = [], [], 0.0, 0.0
+    for t in reversed(range(N_STEPS)):
+        Qx, Qu = lx[t] + A[t].T @ Vx, lu[t] + B[t].T @ Vx
+        Qxx, Quu, Qux = Q + A[t].T @ Vxx @ A[t], R + B[t].T @ Vxx @ B[t], B[t].T @ Vxx @ A[t]
+        Quu_reg = Quu + mu * np.eye(N_CONTROLS)
+        K_t, k_t = -np.linalg.solve(Quu_reg, Qux), -np.linalg.solve(Quu_reg, Qu)
+        Vx = Qx + K_t.T @ Quu @ k_t + K_t.T @ Qu + Qux.T @ k_t
+        Vxx = Qxx + K_t.T @ Quu @ K_t + K_t.T @ Qux + Qux.T @ K_t
+        K.insert(0, K_t), k.insert(0, k_t)
+        linear += k_t @ Qu
+        quadratic += 0.5 * k_t @ Quu @ k_t
+    return np.array(K), np.array(k), linear, quadratic
+
+
+@pytest.mark.parametrize("mu", [0.0, 0.3])
+def test_backward_pass_matches_numpy_recursion(mu):
+    A, B, lx, lu, weights, terminal = _random_lq(0)
+    K, k, linear, quadratic = _numpy_recursion(A, B, lx, lu, weights, terminal, mu)
+    back = riccati_backward(*map(jnp.asarray, (A, B, lx, lu)), weights, jnp.asarray(terminal),
+                            jnp.asarray(mu))
+    np.testing.assert_allclose(back.K, K, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(back.k, k, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose([back.expected_linear, back.expected_quadratic], [linear, quadratic], rtol=1e-9)
+    assert bool(back.success)
+    # Bounds that no k reaches leave every step on the unconstrained path.
+    wide = jnp.full((N_STEPS, N_CONTROLS), 1e6)
+    bounded = riccati_backward(*map(jnp.asarray, (A, B, lx, lu)), weights, jnp.asarray(terminal),
+                               jnp.asarray(mu), -wide, wide)
+    np.testing.assert_allclose(bounded.K, K, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(bounded.k, k, rtol=1e-9, atol=1e-12)
+
+
+def test_active_bounds_clamp_k_and_zero_the_rows_of_K():
+    A, B, lx, lu, weights, terminal = _random_lq(1)
+    args = (*map(jnp.asarray, (A, B, 50.0 * lx, 50.0 * lu)), weights, jnp.asarray(terminal), jnp.asarray(0.0))
+    free = riccati_backward(*args)
+    limit = 0.5 * float(np.max(np.abs(free.k)))
+    bound = jnp.full((N_STEPS, N_CONTROLS), limit)
+    back = riccati_backward(*args, -bound, bound)
+    assert bool(back.success)
+    assert np.all(np.abs(back.k) <= limit * (1 + 1e-12))
+    clamped = np.isclose(np.abs(back.k), limit, rtol=1e-9)
+    assert clamped.any()
+    np.testing.assert_array_equal(np.asarray(back.K)[clamped], 0.0)
+
+
+def test_indefinite_control_hessian_is_reported_and_regularisation_recovers():
+    A, B, lx, lu, weights, terminal = _random_lq(2)
+    indefinite = weights._replace(R=-weights.R)  # with B = 0, Q_uu = -R
+    args = (*map(jnp.asarray, (A, 0.0 * B, lx, lu)), indefinite, jnp.asarray(terminal))
+    wide = jnp.full((N_STEPS, N_CONTROLS), 1e6)
+    shift = 2.0 * float(np.max(np.linalg.eigvalsh(np.asarray(weights.R))))
+    for bounds in ((), (-wide, wide)):
+        assert not bool(riccati_backward(*args, jnp.asarray(0.0), *bounds).success)
+        recovered = riccati_backward(*args, jnp.asarray(shift), *bounds)
+        assert bool(recovered.success) and np.all(np.isfinite(recovered.K))
