@@ -54,3 +54,12 @@ def test_options_devices_name_and_opt_in_sections():
     assert {"batch_solve", "monte_carlo"} <= set(args.sections)
     assert args.batch_solve_sizes == [1, 2] and args.batch_solve_horizon == 10
     assert parse_args([]).name == "ilqr" and parse_args(["--sections", "tuning"]).sections == ["tuning"]
+
+
+def test_batch_solve_map_option():
+    from benchmarks.__main__ import parse_args
+
+    assert parse_args([]).batch_solve_map == 1  # one solve at a time per device, as the redesign mode
+    assert parse_args(["--batch-solve-map", "0"]).batch_solve_map == 0  # 0: vmap the whole batch
+    with pytest.raises(SystemExit):
+        parse_args(["--batch-solve-map", "-1"])
