@@ -63,7 +63,8 @@ def batch_problems(batch: int, n: int, ts: float, dtype, seed: int = 0):
 
 
 def bench_batch_solve(n: int, ts: float, batch_sizes, repeats: int, dtype_name: str = "float64",
-                      max_iterations: int = 100, map_batch: int | None = 1, log=print) -> list[dict[str, Any]]:
+                      max_iterations: int = 100, map_batch: int | None = 1,
+                      log=print) -> list[dict[str, Any]]:
     """Full solves per second of `ilqr._solve` over stacked problems and LQR guesses.
 
     The batch is split over every device (padded to a multiple of the device

@@ -91,7 +91,7 @@ def box_qp(H, g, lower, upper, x0, fixed_iterations=False):
 
 
 def _clamped_gains(Quu_reg, Qu, Qux, bounds, differentiable):
-    """[k | K] (m, 1 + n) of the box QP, clamped rows of K zero, and whether the free block's factor is finite."""
+    """[k | K] (m, 1 + n) of the box QP (clamped rows of K zero); is the free block's factor finite."""
     lo, hi, k0 = bounds
     k, free = box_qp(Quu_reg, Qu, lo, hi, k0, differentiable)
     L = _masked_cholesky(Quu_reg, free)
@@ -146,7 +146,7 @@ def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regu
     weights_block = jax.scipy.linalg.block_diag(weights.Q, weights.R)
     # Every per-step input and output of the scan is one dynamic slice or
     # update per step, a kernel each: stacked here, they are two of each.
-    l = jnp.concatenate([lx, lu], axis=1)  # (N, n + m)
+    lxu = jnp.concatenate([lx, lu], axis=1)  # (N, n + m)
     bounds = None  # no limits (None is an empty pytree: the scan passes None to every step)
     if lower is not None:
         k_init = jnp.zeros((n_steps, m), dtype) if k_init is None else k_init
@@ -154,13 +154,13 @@ def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regu
 
     def step(carry, inputs):
         Vx, Vxx, linear, quadratic, ok = carry
-        A_k, B_k, l_k, bounds_k = inputs
+        A_k, B_k, lxu_k, bounds_k = inputs
         # [A B] in one block: the Q-function's Hessian blocks and gradient in
         # three products instead of eight (each product is a separate kernel
         # inside the scan, and their dispatch dominates at these sizes).
         AB = jnp.concatenate([A_k, B_k], axis=1)  # (n, n + m)
         hessian = AB.T @ (Vxx @ AB) + weights_block  # [[Qxx, Qxu], [Qux, Quu]]
-        gradient = l_k + AB.T @ Vx  # [Qx, Qu]
+        gradient = lxu_k + AB.T @ Vx  # [Qx, Qu]
         Qu = gradient[n:]
         Quu, Qux = hessian[n:, n:], hessian[n:, :n]
         Quu_reg = 0.5 * (Quu + Quu.T) + regularization * eye_m
@@ -176,7 +176,7 @@ def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regu
 
     zero = jnp.zeros((), dtype)
     (_, _, linear, quadratic, ok), gains = jax.lax.scan(
-        step, (terminal_gradient, weights.F, zero, zero, jnp.array(True)), (A, B, l, bounds), reverse=True
+        step, (terminal_gradient, weights.F, zero, zero, jnp.array(True)), (A, B, lxu, bounds), reverse=True
     )
     return BackwardPass(gains[:, :, 1:], gains[:, :, 0], linear, quadratic, ok)
 

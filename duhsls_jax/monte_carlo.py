@@ -273,10 +273,8 @@ def _batch(config: SweepConfig, design, initial_state, payload_mass, base_params
 
     `window` (traced, so a new threshold does not recompile) is `window_steps(config)`.
     """
-    params = base_params.replace(m3=payload_mass)
-    in_axes = Params.tree_unflatten(None, [0 if f.name == "m3" else None for f in dataclasses.fields(Params)])
-
-    def one(x0, p):
+    def one(x0, m3):
+        p = base_params.replace(m3=m3)
         problem = _problem(config, p, x0, x0.dtype)
         if config.mode == "robust":
             solution = design
@@ -288,8 +286,8 @@ def _batch(config: SweepConfig, design, initial_state, payload_mass, base_params
         return _run_metrics(run, p, problem.reference[-1, :2], window, solution)
 
     if config.mode == "robust":
-        return jax.vmap(one, in_axes=(0, in_axes))(initial_state, params)
-    return jax.lax.map(lambda run: one(run[0], base_params.replace(m3=run[1])), (initial_state, payload_mass),
+        return jax.vmap(one)(initial_state, payload_mass)
+    return jax.lax.map(lambda run: one(*run), (initial_state, payload_mass),
                        batch_size=config.redesign_batch_size)
 
 

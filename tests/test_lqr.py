@@ -51,7 +51,8 @@ def test_backward_pass_matches_numpy_recursion(mu):
                             jnp.asarray(mu))
     np.testing.assert_allclose(back.K, K, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(back.k, k, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose([back.expected_linear, back.expected_quadratic], [linear, quadratic], rtol=1e-9)
+    np.testing.assert_allclose([back.expected_linear, back.expected_quadratic], [linear, quadratic],
+                               rtol=1e-9)
     assert bool(back.success)
     # Bounds that no k reaches leave every step on the unconstrained path.
     wide = jnp.full((N_STEPS, N_CONTROLS), 1e6)
