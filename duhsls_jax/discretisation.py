@@ -229,10 +229,18 @@ def linearize(step: Discretisation, states, controls, params: Params, t0=0.0):
     # A Discretisation applies the chain rule through its stages; any other
     # step (a custom `ILQRConfig.dynamics`) is differentiated as a whole.
     jac = step.jacobians if isinstance(step, Discretisation) else jax.jacfwd(step, argnums=(0, 1))
+    return _over_steps(lambda x, u, t: jac(x, u, t, params), states[:n], controls, times)
+
+
+def _over_steps(fn, *per_step):
+    """fn vmapped over the leading (time) axis of its arguments, in chunks of the horizon.
+
+    Chunks keep the intermediates in cache (measured 1.6x for the Jacobians
+    at N = 5000); padding to whole chunks compiles the body once.
+    """
+    n = per_step[0].shape[0]
     if n <= _LINEARIZE_CHUNK:
-        return jax.vmap(jac, in_axes=(0, 0, 0, None))(states[:n], controls, times, params)
-    # Chunks of the horizon keep the intermediates in cache (measured 1.6x at
-    # N = 5000); padding to whole chunks compiles the body once.
+        return jax.vmap(fn)(*per_step)
     chunks = -(-n // _LINEARIZE_CHUNK)
     pad = chunks * _LINEARIZE_CHUNK - n
 
@@ -240,6 +248,45 @@ def linearize(step: Discretisation, states, controls, params: Params, t0=0.0):
         a = jnp.concatenate([a, jnp.broadcast_to(a[-1:], (pad,) + a.shape[1:])])
         return a.reshape((chunks, _LINEARIZE_CHUNK) + a.shape[1:])
 
-    inputs = (padded(states[:n]), padded(controls), padded(times))
-    A, B = jax.lax.map(lambda a: jax.vmap(jac, in_axes=(0, 0, 0, None))(*a, params), inputs)
-    return A.reshape((-1,) + A.shape[2:])[:n], B.reshape((-1,) + B.shape[2:])[:n]
+    result = jax.lax.map(lambda a: jax.vmap(fn)(*a), tuple(map(padded, per_step)))
+    return jax.tree.map(lambda r: r.reshape((-1,) + r.shape[2:])[:n], result)
+
+def control_curvature(step, states, controls, costates, params: Params, t0=0.0):
+    """The positive part of the second derivatives of costate' F_d along each control, all k at once.
+
+    c_kj = max(0, d^2/de^2 [lambda_{k+1}' F_d(X_k, u_k + e e_j)]) at e = 0:
+    the diagonal of the control block of the dynamics' second-order term in
+    the Hessian of the Lagrangian, which Gauss-Newton (iLQR) drops. For a
+    `Discretisation` it is taken as h d^2/de^2 [lambda' f] of the vector
+    field at (X_k, u_k): exact for one Euler step, O(h) from RK4's (7 % and
+    4 % for a random costate at Ts = 0.01 s; the solver uses it to shape its
+    steps, never in its optimality conditions, and RK4's own second
+    derivatives cost 18x as much). Any other step is differentiated as a
+    whole. Two nested `jax.jvp` per control.
+
+    Args:
+        states: (N, 14) or (N + 1, 14) (the last state is not used).
+        controls: (N, 4).
+        costates: (N, 14), lambda_{k+1} (e.g. the backward pass's V_x at k + 1).
+
+    Returns:
+        (N, 4), >= 0.
+    """
+    n, m = controls.shape
+    times = t0 + step.dt * jnp.arange(n, dtype=controls.dtype)
+    directions = jnp.eye(m, dtype=controls.dtype)
+
+    def one(state, control, costate, t):
+        if isinstance(step, Discretisation):
+            h = step.dt / step.substeps
+            projected = lambda u: h * costate @ step.vector_field(state, u, t, params)  # noqa: E731
+        else:
+            projected = lambda u: costate @ step(state, u, t, params)  # noqa: E731
+
+        def along(direction):
+            slope = lambda u: jax.jvp(projected, (u,), (direction,))[1]  # noqa: E731
+            return jax.jvp(slope, (control,), (direction,))[1]
+
+        return jnp.maximum(jax.vmap(along)(directions), 0.0)
+
+    return _over_steps(one, states[:n], controls, costates, times)

@@ -33,7 +33,7 @@ import numpy as np
 
 from ._checks import check_finite, check_shape
 from .cost import CostWeights, total_cost, validate_weights
-from .discretisation import Discretisation, linearize, model_step, rollout
+from .discretisation import Discretisation, control_curvature, linearize, model_step, rollout
 from .dynamics import hover_control, hover_state
 from .geometry import NUM_CONTROLS
 from .lqr import design_lqr, lqr_policy, riccati_backward
@@ -88,6 +88,14 @@ class ILQRConfig:
             DUH-SLS model at `ts` with `integrator`.
         differentiable: fixed-count loops throughout, so reverse-mode
             differentiation through `max_iterations` unrolled iterations works.
+        control_curvature: add to Q_uu's diagonal the positive part of the
+            dynamics' second derivatives along each control, weighted by the
+            previous backward pass's V_x (`discretisation.control_curvature`):
+            the curvature that Gauss-Newton drops. On the hover problem it is
+            the thrust angles' (about 3.8 at hover against R = 0.001), and
+            without it the full step overshoots and the accepted alpha
+            settles at 1/8. The first iteration is plain iLQR (no V_x yet).
+            It changes the steps, not the optimality conditions.
     """
 
     ts: float = 0.01
@@ -105,6 +113,7 @@ class ILQRConfig:
     armijo: float = 1e-4
     dynamics: Discretisation | None = None
     differentiable: bool = False
+    control_curvature: bool = False
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -150,6 +159,7 @@ class _Loop(NamedTuple):
     status: jnp.ndarray
     done: jnp.ndarray
     mu: jnp.ndarray
+    value_gradient: jnp.ndarray  # V_x at steps 1..N of the last successful backward pass (zero before)
 
 
 def _cost(problem: ILQRProblem, states, controls):
@@ -191,8 +201,11 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
     lu = (loop.controls - problem.control_ref) @ R
     terminal_gradient = F @ (loop.states[-1] - problem.reference[-1])
     bounds = (low - loop.controls, high - loop.controls) if config.enforce_limits else (None, None)
-    back = riccati_backward(A, B, lx, lu, problem.weights, terminal_gradient, loop.mu,
-                            *bounds, k_init=loop.feedforward, differentiable=config.differentiable)
+    curvature = (control_curvature(step, loop.states, loop.controls, loop.value_gradient, problem.params)
+                 if config.control_curvature else None)
+    back = riccati_backward(A, B, lx, lu, problem.weights, terminal_gradient, loop.mu, *bounds,
+                            k_init=loop.feedforward, control_curvature=curvature,
+                            differentiable=config.differentiable)
 
     alpha0 = loop.alpha0  # changed only by the warm-started line search below
     if config.variant == "paper":
@@ -271,6 +284,8 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
         status=status,
         done=converged | stalled | (attempt >= config.max_iterations),
         mu=mu,
+        value_gradient=(loop.value_gradient if back.value_gradient is None
+                        else jnp.where(back.success, back.value_gradient, loop.value_gradient)),
     )
 
 
@@ -301,6 +316,7 @@ def initial_loop(problem: ILQRProblem, initial_controls, config: ILQRConfig) -> 
         status=jnp.array(MAX_ITERATIONS),
         done=~jnp.isfinite(cost),
         mu=jnp.asarray(config.regularization_init, dtype),
+        value_gradient=jnp.zeros_like(states[1:]),
     )
 
 

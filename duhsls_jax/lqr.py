@@ -40,6 +40,7 @@ class BackwardPass(NamedTuple):
     expected_linear: jnp.ndarray  # sum k' Q_u (scalar)
     expected_quadratic: jnp.ndarray  # sum 1/2 k' Q_uu k (scalar)
     success: jnp.ndarray  # bool: every Q_uu (regularised) was positive definite
+    value_gradient: jnp.ndarray | None  # V_x at steps 1..N, (N, n), when asked for (else None)
 
 
 def _masked_cholesky(H, free):
@@ -124,7 +125,8 @@ def _step_gains(Quu_reg, Qu, Qux, bounds, differentiable):
 
 
 def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regularization,
-                     lower=None, upper=None, k_init=None, *, differentiable=False) -> BackwardPass:
+                     lower=None, upper=None, k_init=None, *, control_curvature=None,
+                     differentiable=False) -> BackwardPass:
     """Backward recursion of a time-varying LQ problem with quadratic weights.
 
     Args:
@@ -135,6 +137,9 @@ def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regu
         regularization: mu >= 0, added to Q_uu (Levenberg-Marquardt).
         lower, upper: (N, m) bounds on du (control limits minus nominal), or None.
         k_init: (N, m) warm start of the box QP (the previous iteration's k).
+        control_curvature: (N, m) >= 0 added to the diagonal of Q_uu (the
+            iLQR solver's second-order correction), or None. When given, the
+            result carries V_x of every step (`value_gradient`).
         differentiable: fixed-count box-QP loops, for reverse-mode differentiation.
 
     Returns:
@@ -154,12 +159,14 @@ def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regu
 
     def step(carry, inputs):
         Vx, Vxx, linear, quadratic, ok = carry
-        A_k, B_k, lxu_k, bounds_k = inputs
+        A_k, B_k, lxu_k, bounds_k, curvature_k = inputs
         # [A B] in one block: the Q-function's Hessian blocks and gradient in
         # three products instead of eight (each product is a separate kernel
         # inside the scan, and their dispatch dominates at these sizes).
         AB = jnp.concatenate([A_k, B_k], axis=1)  # (n, n + m)
         hessian = AB.T @ (Vxx @ AB) + weights_block  # [[Qxx, Qxu], [Qux, Quu]]
+        if curvature_k is not None:
+            hessian = hessian + jnp.diag(jnp.concatenate([jnp.zeros(n, dtype), curvature_k]))
         gradient = lxu_k + AB.T @ Vx  # [Qx, Qu]
         Qu = gradient[n:]
         Quu, Qux = hessian[n:, n:], hessian[n:, :n]
@@ -172,13 +179,16 @@ def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regu
         Vxx_new = G.T @ (hessian @ G)
         Vxx_new = 0.5 * (Vxx_new + Vxx_new.T)
         Vx_new = G.T @ (gradient + hessian[:, n:] @ k)
-        return (Vx_new, Vxx_new, linear + k @ Qu, quadratic + 0.5 * k @ Quu @ k, ok & ok_k), gains
+        outputs = gains if curvature_k is None else (gains, Vx)
+        return (Vx_new, Vxx_new, linear + k @ Qu, quadratic + 0.5 * k @ Quu @ k, ok & ok_k), outputs
 
     zero = jnp.zeros((), dtype)
-    (_, _, linear, quadratic, ok), gains = jax.lax.scan(
-        step, (terminal_gradient, weights.F, zero, zero, jnp.array(True)), (A, B, lxu, bounds), reverse=True
+    (_, _, linear, quadratic, ok), outputs = jax.lax.scan(
+        step, (terminal_gradient, weights.F, zero, zero, jnp.array(True)),
+        (A, B, lxu, bounds, control_curvature), reverse=True,
     )
-    return BackwardPass(gains[:, :, 1:], gains[:, :, 0], linear, quadratic, ok)
+    gains, value_gradient = (outputs, None) if control_curvature is None else outputs
+    return BackwardPass(gains[:, :, 1:], gains[:, :, 0], linear, quadratic, ok, value_gradient)
 
 
 class LQRController(NamedTuple):

@@ -190,3 +190,33 @@ def test_float32_rollout(start, params):
     np.testing.assert_allclose(
         states32, states64, rtol=1e-4, atol=1e-4 * np.max(np.abs(np.asarray(states64)))
     )
+
+
+def _hessian_diagonal(step, state, control, costate, params):
+    hessian = jax.hessian(lambda u: costate @ step(state, u, 0.0, params))(control)
+    return np.maximum(np.diag(np.asarray(hessian)), 0.0)
+
+
+def test_control_curvature_is_the_positive_diagonal_of_the_step_hessian(start, params):
+    from duhsls_jax.discretisation import control_curvature
+
+    x0, u = start
+    costate = jnp.asarray(np.random.default_rng(5).uniform(-1e4, 1e4, 14))
+    states, controls, costates = x0[None], u[None], costate[None]
+    # One Euler step is x + h f: its second derivatives are h f's, which the function takes.
+    euler = dj.model_step(0.05, "euler")
+    exact = _hessian_diagonal(euler, x0, u, costate, params)
+    assert np.count_nonzero(exact) >= 1 and exact[0] == exact[1] == 0.0  # the thrusts enter linearly
+    np.testing.assert_allclose(control_curvature(euler, states, controls, costates, params)[0], exact,
+                               rtol=1e-10, atol=1e-12 * np.max(exact))
+    # Any other step is differentiated as a whole: exact.
+    rk4 = dj.model_step(0.01)
+    whole = lambda x, v, t, p: rk4(x, v, t, p)  # noqa: E731
+    whole.dt = rk4.dt
+    exact = _hessian_diagonal(rk4, x0, u, costate, params)
+    np.testing.assert_allclose(control_curvature(whole, states, controls, costates, params)[0], exact,
+                               rtol=1e-10, atol=1e-12 * np.max(exact))
+    # RK4 is approximated by h f's second derivatives at the step's start (measured at Ts = 0.01 s:
+    # 733 and 576 against 684 and 556).
+    approximate = np.asarray(control_curvature(rk4, states, controls, costates, params)[0])
+    np.testing.assert_allclose(approximate, exact, rtol=0, atol=0.1 * np.max(exact))

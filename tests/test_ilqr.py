@@ -203,6 +203,27 @@ def test_warm_started_line_search_reaches_the_same_optimum(settled_hover):
 
 
 @pytest.mark.slow
+def test_control_curvature_reaches_as_low_a_cost_in_fewer_iterations():
+    # 8 s of hover at Ts = 0.01 s (800 steps): there the full Gauss-Newton step overshoots
+    # (measured: 48 iterations, 70 rollouts; with the curvature 26 and 31, and a cost 2e-6 lower).
+    problem = scenarios.scenario_problem("hover", duration=8.0, ts=0.01)
+    plain = ilqr.ILQRConfig(ts=0.01, max_iterations=100)
+    curved = dataclasses.replace(plain, control_curvature=True)
+    initial = ilqr.initial_guess(problem, "lqr", plain)
+    gauss_newton, corrected = (ilqr.solve(problem, initial, c) for c in (plain, curved))
+    for solution in (gauss_newton, corrected):
+        assert ilqr.status_name(solution.status) == "converged"
+    assert int(corrected.iterations) <= 0.7 * int(gauss_newton.iterations)
+    assert int(corrected.rollouts) <= 0.7 * int(gauss_newton.rollouts)
+    assert float(corrected.cost) <= float(gauss_newton.cost) * (1 + 1e-6)
+    # The same control limits hold, and the trajectory is a rollout of its controls.
+    assert np.all(corrected.controls >= problem.control_lower - 1e-12)
+    assert np.all(corrected.controls <= problem.control_upper + 1e-12)
+    replay = rollout(plain.step, problem.initial_state, corrected.controls, problem.params)
+    np.testing.assert_allclose(replay, corrected.states, rtol=0, atol=1e-9)
+
+
+@pytest.mark.slow
 def test_vmapped_batch_equals_one_by_one():
     config = ilqr.ILQRConfig(ts=SHORT["ts"], max_iterations=5)
     masses = [240.0, 300.0, 380.0]

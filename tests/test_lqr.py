@@ -25,14 +25,21 @@ def _random_lq(seed):
     return A, B, lx, lu, weights, terminal
 
 
-def _numpy_recursion(A, B, lx, lu, weights, terminal, mu):
-    """The textbook unconstrained recursion, one step at a time (lqr module doc)."""
+def _numpy_recursion(A, B, lx, lu, weights, terminal, mu, curvature=None):
+    """The textbook unconstrained recursion, one step at a time (lqr module doc).
+
+    `curvature` (N, m) is added to R at each step. Returns K, k, the expected
+    decrease's two sums and V_x at steps 1..N.
+    """
     Q, R, _ = (np.asarray(w) for w in weights)
+    curvature = np.zeros((N_STEPS, N_CONTROLS)) if curvature is None else curvature
     Vx, Vxx = terminal, np.asarray(weights.F)
-    K, k, linear, quadratic = [], [], 0.0, 0.0
+    K, k, linear, quadratic, value_gradient = [], [], 0.0, 0.0, []
     for t in reversed(range(N_STEPS)):
+        value_gradient.insert(0, Vx)
+        R_t = R + np.diag(curvature[t])
         Qx, Qu = lx[t] + A[t].T @ Vx, lu[t] + B[t].T @ Vx
-        Qxx, Quu, Qux = Q + A[t].T @ Vxx @ A[t], R + B[t].T @ Vxx @ B[t], B[t].T @ Vxx @ A[t]
+        Qxx, Quu, Qux = Q + A[t].T @ Vxx @ A[t], R_t + B[t].T @ Vxx @ B[t], B[t].T @ Vxx @ A[t]
         Quu_reg = Quu + mu * np.eye(N_CONTROLS)
         K_t, k_t = -np.linalg.solve(Quu_reg, Qux), -np.linalg.solve(Quu_reg, Qu)
         Vx = Qx + K_t.T @ Quu @ k_t + K_t.T @ Qu + Qux.T @ k_t
@@ -40,26 +47,45 @@ def _numpy_recursion(A, B, lx, lu, weights, terminal, mu):
         K.insert(0, K_t), k.insert(0, k_t)
         linear += k_t @ Qu
         quadratic += 0.5 * k_t @ Quu @ k_t
-    return np.array(K), np.array(k), linear, quadratic
+    return np.array(K), np.array(k), linear, quadratic, np.array(value_gradient)
 
 
 @pytest.mark.parametrize("mu", [0.0, 0.3])
 def test_backward_pass_matches_numpy_recursion(mu):
     A, B, lx, lu, weights, terminal = _random_lq(0)
-    K, k, linear, quadratic = _numpy_recursion(A, B, lx, lu, weights, terminal, mu)
+    K, k, linear, quadratic, _ = _numpy_recursion(A, B, lx, lu, weights, terminal, mu)
     back = riccati_backward(*map(jnp.asarray, (A, B, lx, lu)), weights, jnp.asarray(terminal),
                             jnp.asarray(mu))
     np.testing.assert_allclose(back.K, K, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(back.k, k, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose([back.expected_linear, back.expected_quadratic], [linear, quadratic],
                                rtol=1e-9)
-    assert bool(back.success)
+    assert bool(back.success) and back.value_gradient is None
     # Bounds that no k reaches leave every step on the unconstrained path.
     wide = jnp.full((N_STEPS, N_CONTROLS), 1e6)
     bounded = riccati_backward(*map(jnp.asarray, (A, B, lx, lu)), weights, jnp.asarray(terminal),
                                jnp.asarray(mu), -wide, wide)
     np.testing.assert_allclose(bounded.K, K, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(bounded.k, k, rtol=1e-9, atol=1e-12)
+
+
+def test_control_curvature_is_a_per_step_control_weight_and_value_gradients_are_returned():
+    A, B, lx, lu, weights, terminal = _random_lq(3)
+    curvature = np.random.default_rng(4).uniform(0.0, 3.0, (N_STEPS, N_CONTROLS))
+    K, k, linear, quadratic, value_gradient = _numpy_recursion(A, B, lx, lu, weights, terminal, 0.1,
+                                                               curvature)
+    plain = _numpy_recursion(A, B, lx, lu, weights, terminal, 0.1)
+    assert np.max(np.abs(plain[0] - K)) > 1e-3  # the curvature matters at this size
+    wide = jnp.full((N_STEPS, N_CONTROLS), 1e6)
+    for bounds in ((None, None), (-wide, wide)):
+        back = riccati_backward(*map(jnp.asarray, (A, B, lx, lu)), weights, jnp.asarray(terminal),
+                                jnp.asarray(0.1), *bounds, control_curvature=jnp.asarray(curvature))
+        np.testing.assert_allclose(back.K, K, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(back.k, k, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose([back.expected_linear, back.expected_quadratic], [linear, quadratic],
+                                   rtol=1e-9)
+        np.testing.assert_allclose(back.value_gradient, value_gradient, rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(back.value_gradient[-1], terminal)
 
 
 def test_active_bounds_clamp_k_and_zero_the_rows_of_K():
