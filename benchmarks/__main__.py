@@ -18,6 +18,8 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+from duhsls_jax import scenarios  # noqa: E402
+
 from . import bench_batch, bench_ilqr  # noqa: E402
 from .common import RESULTS_DIR, machine_info, plot_iteration_times, write_json  # noqa: E402
 
@@ -44,6 +46,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--integrators", type=_names, help="rk4,euler (default both)")
     parser.add_argument("--solve-horizons", type=_ints, help="whole-solve horizons (default 500,1000,5000)")
     parser.add_argument("--solve-repeats", type=int, help="timed solves per horizon (default 3)")
+    parser.add_argument("--solve-scenarios", type=lambda s: s.split(","), default=["hover"],
+                        help="whole-solve scenarios: hover,tracking1,tracking2 (default hover)")
     parser.add_argument("--sim-horizon", type=int, help="closed-loop simulation horizon (default 1000)")
     parser.add_argument("--batch-sizes", type=_ints, help="simulation batch sizes (default 1,70,700)")
     parser.add_argument("--baseline-horizon", type=int, help="NumPy/Ipopt baseline horizon (default 500)")
@@ -96,6 +100,9 @@ def parse_args(argv=None) -> argparse.Namespace:
             setattr(args, key, value)
     if quick:
         args.no_casadi = True
+    if set(args.solve_scenarios) - set(scenarios.SCENARIOS):
+        parser.error(f"--solve-scenarios {','.join(args.solve_scenarios)}: use names from "
+                     f"{','.join(scenarios.SCENARIOS)}")
     unknown = set(args.sections) - set(SECTIONS)
     if unknown:
         parser.error(f"unknown sections {sorted(unknown)}: use {','.join(SECTIONS)}")
@@ -135,7 +142,8 @@ def main(argv=None) -> dict:
         checkpoint()
     if "solve" in args.sections:
         payload["solve"], solutions = bench_ilqr.bench_solve(args.solve_horizons, args.dtypes,
-                                                             args.solve_repeats, log=log)
+                                                             args.solve_repeats,
+                                                             scenario_names=args.solve_scenarios, log=log)
         checkpoint()
     if "throughput" in args.sections:
         payload["throughput"] = bench_ilqr.bench_throughput(args.sim_horizon, args.batch_sizes, args.dtypes,

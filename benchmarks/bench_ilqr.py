@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import time
 from typing import Any
 
@@ -123,49 +124,53 @@ def _timed_solve(problem, guess, config, repeats):
     return compile_s, run, solution
 
 
-def bench_solve(horizons, dtypes, repeats: int, max_iterations: int = 100, log=print):
+def bench_solve(horizons, dtypes, repeats: int, max_iterations: int = 100, scenario_names=("hover",),
+                log=print):
     """A whole solve from the LQR guess: compile time, run time, iterations, rollouts, cost.
 
-    In float64 the same solve with the classical line search (alpha0 = 1 at
-    every iteration, `line_search_warm_start=False`) is timed beside it.
+    In float64 the same solve is timed beside it with the classical line
+    search (alpha0 = 1 at every iteration, `line_search_warm_start=False`)
+    and with `control_curvature=True`.
     """
     records, solutions = [], {}
     config = ilqr.ILQRConfig(ts=TS, max_iterations=max_iterations)
-    classical = dataclasses.replace(config, line_search_warm_start=False)
-    for dtype_name in dtypes:
-        for n in horizons:
-            problem = hover_problem(n, DTYPES[dtype_name])
-            guess, guess_s = _lqr_guess(problem, config)
-            guess_run = time_calls(lambda: jax.block_until_ready(ilqr.initial_guess(problem, "lqr", config)),
-                                   repeats, warmup=0)
-            compile_s, run, solution = _timed_solve(problem, guess, config, repeats)
-            iterations = int(solution.iterations)
-            record = {
-                "benchmark": "solve",
-                "scenario": "hover", "ts": TS, "horizon": n, "dtype": dtype_name, "integrator": "rk4",
-                "batch_size": 1, "max_iterations": max_iterations,
-                "compile_s": compile_s, "solve": run,
-                "iterations": iterations, "line_search_rollouts": int(solution.rollouts),
-                "status": ilqr.status_name(solution.status),
-                "cost": float(solution.cost), "initial_cost": float(solution.cost_history[0]),
-                "time_per_accepted_iteration_s": run["median_s"] / max(iterations, 1),
-                "initial_guess_s_with_compile": guess_s, "initial_guess": guess_run,
+    variants = {"classical_line_search": dataclasses.replace(config, line_search_warm_start=False),
+                "control_curvature": dataclasses.replace(config, control_curvature=True)}
+    for scenario, dtype_name, n in itertools.product(scenario_names, dtypes, horizons):
+        problem = scenarios.scenario_problem(scenario, duration=n * TS, ts=TS, dtype=DTYPES[dtype_name])
+        guess, guess_s = _lqr_guess(problem, config)
+        guess_run = time_calls(lambda: jax.block_until_ready(ilqr.initial_guess(problem, "lqr", config)),
+                               repeats, warmup=0)
+        compile_s, run, solution = _timed_solve(problem, guess, config, repeats)
+        iterations = int(solution.iterations)
+        record = {
+            "benchmark": "solve",
+            "scenario": scenario, "ts": TS, "horizon": n, "dtype": dtype_name, "integrator": "rk4",
+            "batch_size": 1, "max_iterations": max_iterations,
+            "compile_s": compile_s, "solve": run,
+            "iterations": iterations, "line_search_rollouts": int(solution.rollouts),
+            "status": ilqr.status_name(solution.status),
+            "cost": float(solution.cost), "initial_cost": float(solution.cost_history[0]),
+            "time_per_accepted_iteration_s": run["median_s"] / max(iterations, 1),
+            "initial_guess_s_with_compile": guess_s, "initial_guess": guess_run,
+        }
+        message = (f"solve {scenario} {dtype_name} N={n}: {run['median_s']:.2f} s, {iterations} it., "
+                   f"{record['line_search_rollouts']} rollouts ({record['status']}), "
+                   f"compile {compile_s:.1f} s, J = {record['cost']:.6g}")
+        for name, variant in variants.items() if dtype_name == "float64" else ():
+            compile_v, run_v, solution_v = _timed_solve(problem, guess, variant, repeats)
+            record[name] = {
+                "compile_s": compile_v, "solve": run_v, "iterations": int(solution_v.iterations),
+                "line_search_rollouts": int(solution_v.rollouts),
+                "status": ilqr.status_name(solution_v.status), "cost": float(solution_v.cost),
             }
-            message = (f"solve {dtype_name} N={n}: {run['median_s']:.2f} s, {iterations} iterations, "
-                       f"{record['line_search_rollouts']} rollouts ({record['status']}), "
-                       f"compile {compile_s:.1f} s, J = {record['cost']:.6g}")
-            if dtype_name == "float64":
-                _, run_c, solution_c = _timed_solve(problem, guess, classical, repeats)
-                record["classical_line_search"] = {
-                    "solve": run_c, "iterations": int(solution_c.iterations),
-                    "line_search_rollouts": int(solution_c.rollouts),
-                    "status": ilqr.status_name(solution_c.status), "cost": float(solution_c.cost),
-                }
-                message += (f"; classical line search {run_c['median_s']:.2f} s, "
-                            f"{int(solution_c.iterations)} it., {int(solution_c.rollouts)} rollouts")
-            records.append(record)
+            message += (f"; {name.replace('_', ' ')} {run_v['median_s']:.2f} s, "
+                        f"{int(solution_v.iterations)} it., {int(solution_v.rollouts)} rollouts, "
+                        f"J = {float(solution_v.cost):.7g}")
+        records.append(record)
+        if scenario == "hover":
             solutions[(dtype_name, n)] = (problem, guess, solution)
-            log(message)
+        log(message)
     return records, solutions
 
 
