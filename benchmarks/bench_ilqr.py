@@ -128,14 +128,18 @@ def bench_solve(horizons, dtypes, repeats: int, max_iterations: int = 100, scena
                 log=print):
     """A whole solve from the LQR guess: compile time, run time, iterations, rollouts, cost.
 
-    In float64 the same solve is timed beside it with the classical line
-    search (alpha0 = 1 at every iteration, `line_search_warm_start=False`)
-    and with `control_curvature=True`.
+    In float64 the same solve is timed beside it with the paper's
+    Gauss-Newton iLQR and Step 5 stop (`control_curvature=False`,
+    `stationarity_check=False`: the default until session 5), the same with
+    the stationarity check, and with the classical line search (alpha0 = 1 at
+    every iteration, `line_search_warm_start=False`).
     """
     records, solutions = [], {}
     config = ilqr.ILQRConfig(ts=TS, max_iterations=max_iterations)
-    variants = {"classical_line_search": dataclasses.replace(config, line_search_warm_start=False),
-                "control_curvature": dataclasses.replace(config, control_curvature=True)}
+    gauss_newton = dataclasses.replace(config, control_curvature=False, stationarity_check=False)
+    variants = {"gauss_newton": gauss_newton,
+                "gauss_newton_stationarity_check": dataclasses.replace(gauss_newton, stationarity_check=True),
+                "classical_line_search": dataclasses.replace(config, line_search_warm_start=False)}
     for scenario, dtype_name, n in itertools.product(scenario_names, dtypes, horizons):
         problem = scenarios.scenario_problem(scenario, duration=n * TS, ts=TS, dtype=DTYPES[dtype_name])
         guess, guess_s = _lqr_guess(problem, config)

@@ -7,8 +7,11 @@ check the relative cost decrease. Two update rules:
 
 - "robust" (default): nonlinear rollout with the feedback law
   u = u* + alpha k + K (x - x*), backtracking over alpha with an Armijo test
-  against the expected decrease, and Levenberg-Marquardt regularisation of
-  Q_uu that adapts (down on success, up on failure);
+  against the expected decrease, Levenberg-Marquardt regularisation of
+  Q_uu that adapts (down on success, up on failure), the dynamics'
+  curvature along the controls in Q_uu (`ILQRConfig.control_curvature`)
+  and a stationarity test in the stop (`ILQRConfig.stationarity_check`);
+  both off is the paper's Gauss-Newton iLQR with its Step 5 stop;
 - "paper": the paper's Step 4 as printed: dX propagated through the linear
   model, full step (alpha = 1), no line search; the new "trajectory"
   X* + dX is not a rollout of u* + du (see `ILQRSolution.defect`).
@@ -91,11 +94,18 @@ class ILQRConfig:
         control_curvature: add to Q_uu's diagonal the positive part of the
             dynamics' second derivatives along each control, weighted by the
             previous backward pass's V_x (`discretisation.control_curvature`):
-            the curvature that Gauss-Newton drops. On the hover problem it is
-            the thrust angles' (about 3.8 at hover against R = 0.001), and
-            without it the full step overshoots and the accepted alpha
-            settles at 1/8. The first iteration is plain iLQR (no V_x yet).
-            It changes the steps, not the optimality conditions.
+            the curvature that Gauss-Newton (the paper's iLQR) drops. On the
+            hover problem it is the thrust angles' (about 3.8 at hover
+            against R = 0.001): without it the full step overshoots and the
+            accepted alpha settles at 1/8. It shapes the steps, never the
+            optimality conditions, and is a constant to differentiation. The
+            first iteration is plain iLQR (no V_x yet). "robust" only.
+        stationarity_check: "converged" also needs the model's predicted
+            decrease of the full step, relative to J, below `tolerance`: a
+            small decrease from a short step (small alpha) is not taken for
+            convergence. Without it (the paper's Step 5 alone, as in the
+            "paper" variant) the Gauss-Newton solve of tracking condition 2
+            stops at 19 iterations 0.28 % above the cost it reaches later.
     """
 
     ts: float = 0.01
@@ -113,7 +123,8 @@ class ILQRConfig:
     armijo: float = 1e-4
     dynamics: Discretisation | None = None
     differentiable: bool = False
-    control_curvature: bool = False
+    control_curvature: bool = True
+    stationarity_check: bool = True
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -201,8 +212,10 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
     lu = (loop.controls - problem.control_ref) @ R
     terminal_gradient = F @ (loop.states[-1] - problem.reference[-1])
     bounds = (low - loop.controls, high - loop.controls) if config.enforce_limits else (None, None)
-    curvature = (control_curvature(step, loop.states, loop.controls, loop.value_gradient, problem.params)
-                 if config.control_curvature else None)
+    curvature = None
+    if config.control_curvature and config.variant == "robust":
+        curvature = jax.lax.stop_gradient(
+            control_curvature(step, loop.states, loop.controls, loop.value_gradient, problem.params))
     back = riccati_backward(A, B, lx, lu, problem.weights, terminal_gradient, loop.mu, *bounds,
                             k_init=loop.feedforward, control_curvature=curvature,
                             differentiable=config.differentiable)
@@ -254,9 +267,11 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
     relative_decrease = (loop.cost - new_cost) / scale
     # At a stationary point the model predicts no decrease: nothing is left to gain.
     predicted = -(back.expected_linear + back.expected_quadratic) / scale
-    converged = (accept & (relative_decrease < config.tolerance)) | (
-        back.success & ~accept & (predicted < config.tolerance)
-    )
+    small_prediction = predicted < config.tolerance
+    small_decrease = relative_decrease < config.tolerance
+    if config.stationarity_check and config.variant == "robust":
+        small_decrease = small_decrease & small_prediction
+    converged = (accept & small_decrease) | (back.success & ~accept & small_prediction)
     mu_up = jnp.maximum(loop.mu * config.regularization_factor, config.regularization_min)
     mu_down = jnp.maximum(loop.mu / config.regularization_factor, config.regularization_min)
     mu = jnp.where(accept, mu_down, mu_up)

@@ -202,25 +202,63 @@ def test_warm_started_line_search_reaches_the_same_optimum(settled_hover):
     assert int(warm.iterations) <= int(warm.rollouts) <= int(classical.rollouts)
 
 
-@pytest.mark.slow
-def test_control_curvature_reaches_as_low_a_cost_in_fewer_iterations():
-    # 8 s of hover at Ts = 0.01 s (800 steps): there the full Gauss-Newton step overshoots
-    # (measured: 48 iterations, 70 rollouts; with the curvature 26 and 31, and a cost 2e-6 lower).
+@pytest.fixture(scope="module")
+def overshooting_hover():
+    """8 s of hover at Ts = 0.01 s (800 steps), where the full Gauss-Newton step overshoots.
+
+    Solved by the paper's Gauss-Newton iLQR with its Step 5 stop, the same with the
+    stationarity check, and the default (curvature and check).
+    """
     problem = scenarios.scenario_problem("hover", duration=8.0, ts=0.01)
-    plain = ilqr.ILQRConfig(ts=0.01, max_iterations=100)
-    curved = dataclasses.replace(plain, control_curvature=True)
-    initial = ilqr.initial_guess(problem, "lqr", plain)
-    gauss_newton, corrected = (ilqr.solve(problem, initial, c) for c in (plain, curved))
-    for solution in (gauss_newton, corrected):
+    default = ilqr.ILQRConfig(ts=0.01, max_iterations=100)
+    checked = dataclasses.replace(default, control_curvature=False)
+    configs = {"gauss_newton": dataclasses.replace(checked, stationarity_check=False),
+               "checked": checked, "default": default}
+    initial = ilqr.initial_guess(problem, "lqr", default)
+    return problem, initial, {name: ilqr.solve(problem, initial, c) for name, c in configs.items()}
+
+
+@pytest.mark.slow
+def test_control_curvature_converges_in_fewer_iterations_to_a_stationary_point(overshooting_hover):
+    # measured: Gauss-Newton 48 iterations, 70 rollouts, free gradient 1.4e-2 of the guess's;
+    # the default 26, 31 and 3.6e-4, at a cost 2e-6 lower.
+    problem, initial, solutions = overshooting_hover
+    gauss_newton, default = solutions["gauss_newton"], solutions["default"]
+    for solution in solutions.values():
         assert ilqr.status_name(solution.status) == "converged"
-    assert int(corrected.iterations) <= 0.7 * int(gauss_newton.iterations)
-    assert int(corrected.rollouts) <= 0.7 * int(gauss_newton.rollouts)
-    assert float(corrected.cost) <= float(gauss_newton.cost) * (1 + 1e-6)
+    assert int(default.iterations) <= 0.7 * int(gauss_newton.iterations)
+    assert int(default.rollouts) <= 0.7 * int(gauss_newton.rollouts)
+    assert float(default.cost) <= float(gauss_newton.cost) * (1 + 1e-6)
+    step, low, high = dj.model_step(0.01), problem.control_lower, problem.control_upper
+
+    @jax.jit
+    def free_gradient_norm(controls):
+        def cost_of(c):
+            states = dj.rollout(step, problem.initial_state, c, problem.params)
+            return total_cost(states, c, problem.reference, problem.control_ref, problem.weights)
+
+        free = (controls > low + 1e-9) & (controls < high - 1e-9)
+        scale = jnp.array([1000.0, 1000.0, 0.1, 0.1])  # thrust and angle gradients on one footing
+        return jnp.linalg.norm(jnp.where(free, jax.grad(cost_of)(controls) * scale, 0.0))
+
+    start = free_gradient_norm(jnp.clip(initial, low, high))
+    assert free_gradient_norm(default.controls) < 1e-3 * start
+    assert free_gradient_norm(gauss_newton.controls) > 10 * free_gradient_norm(default.controls)
     # The same control limits hold, and the trajectory is a rollout of its controls.
-    assert np.all(corrected.controls >= problem.control_lower - 1e-12)
-    assert np.all(corrected.controls <= problem.control_upper + 1e-12)
-    replay = rollout(plain.step, problem.initial_state, corrected.controls, problem.params)
-    np.testing.assert_allclose(replay, corrected.states, rtol=0, atol=1e-9)
+    assert np.all(default.controls >= low - 1e-12) and np.all(default.controls <= high + 1e-12)
+    replay = rollout(step, problem.initial_state, default.controls, problem.params)
+    np.testing.assert_allclose(replay, default.states, rtol=0, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_stationarity_check_does_not_stop_on_a_short_step(overshooting_hover):
+    # Gauss-Newton's accepted alpha settles at 1/8 here: its decrease per iteration falls below
+    # the tolerance while the model still predicts more (at N = 5000, 60x). Measured: 48 -> 63
+    # iterations.
+    _, _, solutions = overshooting_hover
+    gauss_newton, checked = solutions["gauss_newton"], solutions["checked"]
+    assert int(checked.iterations) >= int(gauss_newton.iterations) + 5
+    assert float(checked.cost) < float(gauss_newton.cost)
 
 
 @pytest.mark.slow
