@@ -115,7 +115,8 @@ def cmd_solve(args) -> int:
         variant=args.variant,
         max_iterations=args.max_iterations,
         tolerance=args.tolerance,
-        control_curvature=args.control_curvature,
+        control_curvature=not args.gauss_newton,
+        stationarity_check=not args.gauss_newton,
     )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -175,6 +176,7 @@ def solution_report(problem, config, solution, compile_s, solve_s) -> dict:
         "integrator": config.integrator,
         "variant": config.variant,
         "control_curvature": config.control_curvature,
+        "stationarity_check": config.stationarity_check,
         "tolerance": config.tolerance,
         "max_iterations": config.max_iterations,
         "initial_state": np.asarray(problem.initial_state).tolist(),
@@ -254,8 +256,9 @@ def build_parser() -> argparse.ArgumentParser:
     solve.add_argument("--payload", type=float, default=300.0, help="load mass m3, kg")
     solve.add_argument("--max-iterations", type=int, default=100)
     solve.add_argument("--tolerance", type=float, default=1e-6, help="relative cost decrease to stop")
-    solve.add_argument("--control-curvature", action="store_true",
-                       help="add the dynamics' curvature along each control to Q_uu (see ILQRConfig)")
+    solve.add_argument("--gauss-newton", action="store_true",
+                       help="the paper's Gauss-Newton iLQR and Step 5 stop: no control curvature, "
+                            "no stationarity check (see ILQRConfig)")
     solve.add_argument("--out", required=True)
     solve.set_defaults(func=cmd_solve)
 

@@ -136,7 +136,7 @@ class SweepConfig:
     redesign_batch_size: int = 1
     max_iterations: int = 100
     tolerance: float = 1e-6
-    control_curvature: bool = False  # ILQRConfig.control_curvature for every design
+    gauss_newton: bool = False  # designs by the paper's Gauss-Newton iLQR and Step 5 stop (see ILQRConfig)
     chunk_size: int = 100
     position_disturbance_m: float = 0.5
     angle_disturbance_deg: float = 2.0
@@ -216,7 +216,8 @@ def _problem(config: SweepConfig, params: Params, initial_state=None, dtype=None
 
 def _solver_config(config: SweepConfig) -> ilqr.ILQRConfig:
     return ilqr.ILQRConfig(ts=config.ts, integrator=config.integrator, max_iterations=config.max_iterations,
-                           tolerance=config.tolerance, control_curvature=config.control_curvature)
+                           tolerance=config.tolerance, control_curvature=not config.gauss_newton,
+                           stationarity_check=not config.gauss_newton)
 
 
 def design_nominal(config: SweepConfig, dtype=None) -> ilqr.ILQRSolution:
@@ -736,8 +737,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--redesign-batch-size", type=int, default=d.redesign_batch_size,
                         help="redesign solves vmapped together per device (1: one by one, best on CPU)")
     parser.add_argument("--max-iterations", type=int, default=d.max_iterations)
-    parser.add_argument("--control-curvature", action="store_true",
-                        help="iLQR designs with ILQRConfig.control_curvature (fewer iterations on hover)")
+    parser.add_argument("--gauss-newton", action="store_true",
+                        help="designs by the paper's Gauss-Newton iLQR and Step 5 stop (see ILQRConfig)")
     parser.add_argument("--out", required=True)
 
 
@@ -749,7 +750,7 @@ def run(args) -> int:
         position_disturbance_m=args.position_disturbance, angle_disturbance_deg=args.angle_disturbance,
         design_init=args.design_init, redesign_init=args.redesign_init,
         redesign_batch_size=args.redesign_batch_size, max_iterations=args.max_iterations,
-        control_curvature=args.control_curvature,
+        gauss_newton=args.gauss_newton,
     )
     report = run_sweep(config, args.out)
     t = report["timing_s"]

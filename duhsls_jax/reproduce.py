@@ -350,6 +350,8 @@ def _settings(config: ReproduceConfig) -> dict:
         "control_ref": config.control_ref,
         "ilqr_init": "lqr",
         "ilqr_variant": "robust",
+        "ilqr_hessian": "Gauss-Newton plus the dynamics' curvature along each control (control_curvature)",
+        "ilqr_stop": "relative decrease and predicted full-step decrease below the tolerance",
         "ilqr_tolerance": config.tolerance,
         "ilqr_max_iterations": config.max_iterations,
         "lqr": "finite-horizon tracking LQR, paper Q, R, F, linearised at hover",

@@ -35,7 +35,7 @@ def test_solve_writes_the_whole_problem(tmp_path):
             "0.1",
             "--max-iterations",
             "3",
-            "--control-curvature",
+            "--gauss-newton",
             "--out",
             str(tmp_path),
         ]
@@ -63,7 +63,7 @@ def test_solve_writes_the_whole_problem(tmp_path):
     ):
         assert key in report, key
     assert report["horizon_steps"] == 10 and report["control_ref"][0] == pytest.approx(5390.0)
-    assert report["control_curvature"] is True and report["variant"] == "robust"
+    assert report["control_curvature"] is False and report["stationarity_check"] is False
     with np.load(tmp_path / "solution.npz") as f:
         assert f["states"].shape == (11, 14) and f["controls"].shape == (10, 4)
         assert f["gains"].shape == (10, 4, 14) and f["feedforward"].shape == (10, 4)
