@@ -15,7 +15,13 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-from .dynamics import _state_derivative, closed_form_jacobians, closed_form_state_derivative
+from .dynamics import (
+    _state_derivative,
+    closed_form_control_curvature,
+    closed_form_jacobians,
+    closed_form_state_derivative,
+    second_derivatives_along_axes,
+)
 from .params import Params
 from .wind import WindProfile
 
@@ -55,6 +61,12 @@ class ModelVectorField:
             wind_speed = None if self.wind is None else self.wind(t)
             return closed_form_jacobians(state, control, params, wind_speed)
         return _jacfwd_jacobians(self, state, control, t, params)
+
+    def control_curvature(self, state, control, t, params: Params, costate):
+        """d^2/du_j^2 [costate' f] for each control j, (4,) (closed form: `closed_form_control_curvature`)."""
+        if self.form == "closed":
+            return closed_form_control_curvature(state, control, params, costate[state.shape[0] // 2:])
+        return second_derivatives_along_axes(lambda u: costate @ self(state, u, t, params), control)
 
 
 def _jacfwd_jacobians(vector_field, state, control, t, params):
@@ -261,8 +273,10 @@ def control_curvature(step, states, controls, costates, params: Params, t0=0.0):
     field at (X_k, u_k): exact for one Euler step, O(h) from RK4's (7 % and
     4 % for a random costate at Ts = 0.01 s; the solver uses it to shape its
     steps, never in its optimality conditions, and RK4's own second
-    derivatives cost 18x as much). Any other step is differentiated as a
-    whole. Two nested `jax.jvp` per control.
+    derivatives cost 18x as much; the DUH-SLS field's closed form takes them
+    from the thrust terms alone, `dynamics.closed_form_control_curvature`).
+    Any other step is differentiated as a whole. Two nested `jax.jvp` per
+    control.
 
     Args:
         states: (N, 14) or (N + 1, 14) (the last state is not used).
@@ -272,21 +286,18 @@ def control_curvature(step, states, controls, costates, params: Params, t0=0.0):
     Returns:
         (N, 4), >= 0.
     """
-    n, m = controls.shape
+    n = controls.shape[0]
     times = t0 + step.dt * jnp.arange(n, dtype=controls.dtype)
-    directions = jnp.eye(m, dtype=controls.dtype)
 
     def one(state, control, costate, t):
-        if isinstance(step, Discretisation):
-            h = step.dt / step.substeps
-            projected = lambda u: h * costate @ step.vector_field(state, u, t, params)  # noqa: E731
+        if not isinstance(step, Discretisation):
+            return second_derivatives_along_axes(lambda u: costate @ step(state, u, t, params), control)
+        field = step.vector_field
+        if hasattr(field, "control_curvature"):
+            second = field.control_curvature(state, control, t, params, costate)
         else:
-            projected = lambda u: costate @ step(state, u, t, params)  # noqa: E731
+            second = second_derivatives_along_axes(lambda u: costate @ field(state, u, t, params), control)
+        return (step.dt / step.substeps) * second
 
-        def along(direction):
-            slope = lambda u: jax.jvp(projected, (u,), (direction,))[1]  # noqa: E731
-            return jax.jvp(slope, (control,), (direction,))[1]
-
-        return jnp.maximum(jax.vmap(along)(directions), 0.0)
-
-    return _over_steps(one, states[:n], controls, costates, times)
+    curvature = _over_steps(one, states[:n], controls, costates, times)
+    return jnp.maximum(curvature, 0.0)

@@ -210,6 +210,29 @@ def closed_form_jacobians(state, control, params: Params, wind_speed=None):
     return jnp.concatenate([state[NUM_COORDINATES:], qddot]), A, B
 
 
+def second_derivatives_along_axes(fn, x):
+    """d^2 fn / dx_j^2 for every axis j of x (n,), by two nested `jax.jvp`s: (n,)."""
+    def along(direction):
+        slope = lambda y: jax.jvp(fn, (y,), (direction,))[1]  # noqa: E731
+        return jax.jvp(slope, (x,), (direction,))[1]
+
+    return jax.vmap(along)(jnp.eye(x.shape[0], dtype=x.dtype))
+
+
+def closed_form_control_curvature(state, control, params: Params, rate_costate):
+    """d^2/du_j^2 [rate_costate' qddot] for each control j, (4,), from the closed-form model.
+
+    M does not depend on the controls and h depends on them only through the
+    generalized thrust Q(q, u), so this is (M^-1 rate_costate)' d^2 Q / du_j^2:
+    one Cholesky solve, then two nested jvps of the thrust terms alone (no
+    factorisation inside the derivatives). Wind drag does not depend on u.
+    """
+    q = state[:NUM_COORDINATES]
+    weights = spd_solve(paper_equations.mass_matrix(q, params), rate_costate)
+    return second_derivatives_along_axes(lambda u: weights @ paper_equations.generalized_thrust(q, u, params),
+                                         control)
+
+
 def state_derivative(state, control, params: Params, wind_speed=None):
     """d state / dt of the DUH-SLS (paper Eq. 12, or Eq. A1 with wind).
 

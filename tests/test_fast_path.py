@@ -33,6 +33,22 @@ def test_closed_form_derivative_matches_autodiff_model(random_batch, params, win
     assert _scaled_error(fast, reference) < 1e-12
 
 
+@pytest.mark.parametrize("wind", [None, dj.constant_wind(7.5)])
+def test_closed_form_control_curvature_matches_the_autodiff_model(random_batch, params, wind):
+    # The closed form uses only the thrust terms (M and the drag do not depend on u).
+    states, controls = jnp.asarray(random_batch.states[:20]), jnp.asarray(random_batch.controls[:20])
+    costates = jnp.asarray(np.random.default_rng(6).uniform(-1e4, 1e4, (20, 14)))
+
+    def curvature(form):
+        field = ModelVectorField(wind, form)
+        one = lambda x, u, c: field.control_curvature(x, u, 0.0, params, c)  # noqa: E731
+        return jax.vmap(one)(states, controls, costates)
+
+    fast, reference = curvature("closed"), curvature("autodiff")
+    assert np.max(np.abs(np.asarray(reference)[:, 2:])) > 1.0  # the thrust angles' curvature is not small
+    assert _scaled_error(fast, reference) < 1e-11
+
+
 @pytest.mark.parametrize("wind_speed", [None, 7.5])
 def test_closed_form_jacobians_match_jacfwd_of_autodiff_model(random_batch, params, wind_speed):
     states, controls = jnp.asarray(random_batch.states[:50]), jnp.asarray(random_batch.controls[:50])
