@@ -98,8 +98,14 @@ class ILQRConfig:
             hover problem it is the thrust angles' (about 3.8 at hover
             against R = 0.001): without it the full step overshoots and the
             accepted alpha settles at 1/8. It shapes the steps, never the
-            optimality conditions, and is a constant to differentiation. The
-            first iteration is plain iLQR (no V_x yet). "robust" only.
+            optimality conditions, and is a constant to differentiation. "robust" only.
+        curvature_after: the curvature is used from the iteration after the
+            first accepted one that lowers J by less than this fraction (plain
+            iLQR before; >= 1: from the second iteration, the first has no V_x).
+            Far from the optimum V_x is large and the positive part alone
+            over-damps the steps: from the hover or zero initial guess the
+            solve then stalled at the iteration cap (J = 4.1e8 and 6.5e7
+            against 3.04e6 at 10 s; measured in session 5).
         stationarity_check: "converged" also needs the model's predicted
             decrease of the full step, relative to J, below `tolerance`: a
             small decrease from a short step (small alpha) is not taken for
@@ -124,6 +130,7 @@ class ILQRConfig:
     dynamics: Discretisation | None = None
     differentiable: bool = False
     control_curvature: bool = True
+    curvature_after: float = 1e-2
     stationarity_check: bool = True
 
     def __post_init__(self):
@@ -133,6 +140,8 @@ class ILQRConfig:
             raise ValueError(f"max_iterations = {self.max_iterations} must be >= 1")
         if not self.tolerance > 0:
             raise ValueError(f"tolerance = {self.tolerance} must be > 0")
+        if not self.curvature_after > 0:
+            raise ValueError(f"curvature_after = {self.curvature_after} must be > 0")
 
     @property
     def step(self) -> Discretisation:
@@ -171,6 +180,7 @@ class _Loop(NamedTuple):
     done: jnp.ndarray
     mu: jnp.ndarray
     value_gradient: jnp.ndarray  # V_x at steps 1..N of the last successful backward pass (zero before)
+    curvature_on: jnp.ndarray  # an accepted iteration has decreased J by less than `curvature_after`
 
 
 def _cost(problem: ILQRProblem, states, controls):
@@ -214,8 +224,9 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
     bounds = (low - loop.controls, high - loop.controls) if config.enforce_limits else (None, None)
     curvature = None
     if config.control_curvature and config.variant == "robust":
-        curvature = jax.lax.stop_gradient(
-            control_curvature(step, loop.states, loop.controls, loop.value_gradient, problem.params))
+        curvature = jax.lax.stop_gradient(jnp.where(
+            loop.curvature_on,
+            control_curvature(step, loop.states, loop.controls, loop.value_gradient, problem.params), 0.0))
     back = riccati_backward(A, B, lx, lu, problem.weights, terminal_gradient, loop.mu, *bounds,
                             k_init=loop.feedforward, control_curvature=curvature,
                             differentiable=config.differentiable)
@@ -301,6 +312,7 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
         mu=mu,
         value_gradient=(loop.value_gradient if back.value_gradient is None
                         else jnp.where(back.success, back.value_gradient, loop.value_gradient)),
+        curvature_on=loop.curvature_on | (accept & (relative_decrease < config.curvature_after)),
     )
 
 
@@ -332,6 +344,7 @@ def initial_loop(problem: ILQRProblem, initial_controls, config: ILQRConfig) -> 
         done=~jnp.isfinite(cost),
         mu=jnp.asarray(config.regularization_init, dtype),
         value_gradient=jnp.zeros_like(states[1:]),
+        curvature_on=jnp.array(config.curvature_after >= 1.0),
     )
 
 

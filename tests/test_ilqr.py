@@ -291,6 +291,8 @@ def test_bad_problems_are_refused():
         ilqr.solve(problem, guess[:-1])
     with pytest.raises(ValueError, match="variant"):
         ilqr.ILQRConfig(variant="fast")
+    with pytest.raises(ValueError, match=r"curvature_after = 0.0 must be > 0"):
+        ilqr.ILQRConfig(curvature_after=0.0)
     with pytest.raises(ValueError, match=r"ts = 0.0 s must be > 0"):
         scenarios.scenario_problem("hover", duration=1.0, ts=0.0)
 
