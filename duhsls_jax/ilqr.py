@@ -98,7 +98,9 @@ class ILQRConfig:
             hover problem it is the thrust angles' (about 3.8 at hover
             against R = 0.001): without it the full step overshoots and the
             accepted alpha settles at 1/8. It shapes the steps, never the
-            optimality conditions, and is a constant to differentiation. "robust" only.
+            optimality conditions. "robust" only, and not with `differentiable`
+            (the unrolled solve for `jax.grad` is plain iLQR: the nested jvps
+            inside a reverse-mode graph would add to its long compile).
         curvature_after: the curvature is used from the iteration after the
             first accepted one that lowers J by less than this fraction (plain
             iLQR before; >= 1: from the second iteration, the first has no V_x).
@@ -223,10 +225,10 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
     terminal_gradient = F @ (loop.states[-1] - problem.reference[-1])
     bounds = (low - loop.controls, high - loop.controls) if config.enforce_limits else (None, None)
     curvature = None
-    if config.control_curvature and config.variant == "robust":
-        curvature = jax.lax.stop_gradient(jnp.where(
+    if config.control_curvature and config.variant == "robust" and not config.differentiable:
+        curvature = jnp.where(
             loop.curvature_on,
-            control_curvature(step, loop.states, loop.controls, loop.value_gradient, problem.params), 0.0))
+            control_curvature(step, loop.states, loop.controls, loop.value_gradient, problem.params), 0.0)
     back = riccati_backward(A, B, lx, lu, problem.weights, terminal_gradient, loop.mu, *bounds,
                             k_init=loop.feedforward, control_curvature=curvature,
                             differentiable=config.differentiable)
