@@ -271,11 +271,11 @@ def control_curvature(step, states, controls, costates, params: Params, t0=0.0):
     the Hessian of the Lagrangian, which Gauss-Newton (iLQR) drops. For a
     `Discretisation` it is taken as h d^2/de^2 [lambda' f] of the vector
     field at (X_k, u_k): exact for one Euler step, O(h) from RK4's (7 % and
-    4 % for a random costate at Ts = 0.01 s; the solver uses it to shape its
+    4 % for a random costate at Ts = 0.01 s, measured; the solver uses it to shape its
     steps, never in its optimality conditions, and RK4's own second
     derivatives cost 18x as much; the DUH-SLS field's closed form takes them
     from the thrust terms alone, `dynamics.closed_form_control_curvature`).
-    Any other step is differentiated as a whole. Two nested `jax.jvp` per
+    Any other step or field is differentiated by two nested `jax.jvp` per
     control.
 
     Args:

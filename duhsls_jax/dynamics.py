@@ -223,14 +223,23 @@ def closed_form_control_curvature(state, control, params: Params, rate_costate):
     """d^2/du_j^2 [rate_costate' qddot] for each control j, (4,), from the closed-form model.
 
     M does not depend on the controls and h depends on them only through the
-    generalized thrust Q(q, u), so this is (M^-1 rate_costate)' d^2 Q / du_j^2:
-    one Cholesky solve, then two nested jvps of the thrust terms alone (no
-    factorisation inside the derivatives). Wind drag does not depend on u.
+    generalized thrust Q(q, u) (wind drag does not), so this is
+    (M^-1 rate_costate)' d^2 Q / du_j^2. Every term of rotor j in Q (Eq. 9) is
+    P_j times the sine or cosine of lambda_j plus a state angle: Q is linear
+    in the thrusts (zero curvature) and d^2 Q / d lambda_j^2 is minus rotor
+    j's part of Q. One Cholesky solve and two evaluations of the thrust
+    terms; tests/test_fast_path.py holds it to nested jvps of the autodiff
+    model.
     """
     q = state[:NUM_COORDINATES]
     weights = spd_solve(paper_equations.mass_matrix(q, params), rate_costate)
-    return second_derivatives_along_axes(lambda u: weights @ paper_equations.generalized_thrust(q, u, params),
-                                         control)
+    zero = jnp.zeros_like(control[0])
+
+    def rotor_part(P1, P2):
+        return weights @ paper_equations.generalized_thrust(q, jnp.stack([P1, P2, control[2], control[3]]),
+                                                            params)
+
+    return jnp.stack([zero, zero, -rotor_part(control[0], zero), -rotor_part(zero, control[1])])
 
 
 def state_derivative(state, control, params: Params, wind_speed=None):
