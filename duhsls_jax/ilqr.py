@@ -99,8 +99,8 @@ class ILQRConfig:
             against R = 0.001): without it the full step overshoots and the
             accepted alpha settles at 1/8. It shapes the steps, never the
             optimality conditions. "robust" only, and not with `differentiable`
-            (the unrolled solve for `jax.grad` is plain iLQR: the nested jvps
-            inside a reverse-mode graph would add to its long compile).
+            (the unrolled solve for `jax.grad` is plain iLQR: the extra
+            terms inside a reverse-mode graph would add to its long compile).
         curvature_after: the curvature is used from the iteration after the
             first accepted one that lowers J by less than this fraction (plain
             iLQR before; >= 1: from the second iteration, the first has no V_x).
@@ -113,7 +113,8 @@ class ILQRConfig:
             small decrease from a short step (small alpha) is not taken for
             convergence. Without it (the paper's Step 5 alone, as in the
             "paper" variant) the Gauss-Newton solve of tracking condition 2
-            stops at 19 iterations 0.28 % above the cost it reaches later.
+            (N = 5000) stops at 19 iterations 0.28 % above the cost it
+            reaches later.
     """
 
     ts: float = 0.01
