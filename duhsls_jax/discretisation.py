@@ -17,10 +17,10 @@ import jax.numpy as jnp
 
 from .dynamics import (
     _state_derivative,
-    closed_form_control_curvature,
     closed_form_jacobians,
     closed_form_state_derivative,
     second_derivatives_along_axes,
+    thrust_angle_curvature,
 )
 from .params import Params
 from .wind import WindProfile
@@ -62,11 +62,18 @@ class ModelVectorField:
             return closed_form_jacobians(state, control, params, wind_speed)
         return _jacfwd_jacobians(self, state, control, t, params)
 
-    def control_curvature(self, state, control, t, params: Params, costate):
-        """d^2/du_j^2 [costate' f] for each control j, (4,) (closed form: `closed_form_control_curvature`)."""
-        if self.form == "closed":
-            return closed_form_control_curvature(state, control, params, costate[state.shape[0] // 2:])
-        return second_derivatives_along_axes(lambda u: costate @ self(state, u, t, params), control)
+    def control_curvature(self, state, control, t, params: Params, costate, control_jacobian=None):
+        """d^2/du_j^2 [costate' f] for each control j, (4,).
+
+        The closed form is `dynamics.thrust_angle_curvature` of df/du
+        (`control_jacobian`, computed when not given); the autodiff form takes
+        two nested jvps per control (the reference).
+        """
+        if self.form == "autodiff":
+            return second_derivatives_along_axes(lambda u: costate @ self(state, u, t, params), control)
+        if control_jacobian is None:
+            control_jacobian = self.jacobians(state, control, t, params)[2]
+        return thrust_angle_curvature(control, control_jacobian, costate)
 
 
 def _jacfwd_jacobians(vector_field, state, control, t, params):
@@ -104,87 +111,75 @@ class Discretisation:
         if int(self.substeps) != self.substeps or self.substeps < 1:
             raise ValueError(f"substeps = {self.substeps!r} must be a whole number >= 1")
 
-    def _substeps(self, state, control, t, params):
-        """One sampling interval: the next state, and the (state, time) of every vector-field evaluation.
+    def _tableau(self, dtype):
+        """Per stage of a substep: its time offset, where the next stage point lies, its weight (in steps)."""
+        if self.method == "euler":
+            return tuple(jnp.asarray([v], dtype) for v in (0.0, 0.0, 1.0))
+        return (jnp.asarray([0.0, 0.5, 0.5, 1.0], dtype), jnp.asarray([0.5, 0.5, 1.0, 0.0], dtype),
+                jnp.asarray([1.0, 2.0, 2.0, 1.0], dtype) / 6.0)
 
-        Returns the next state (14,), the stage points (S, 14) and their times
-        (S,), in order (S = substeps for Euler, 4 substeps for RK4). The RK4
-        stages run under a `lax.scan`: one copy of the vector field to compile
-        instead of four at every call site (rollouts, line search,
-        linearisation).
+    def _integrate(self, state, control, t, params, linearise: bool):
+        """One sampling interval: the next state and, with `linearise`, [A B] = d next / d [state, control].
+
+        Returns (next state (n,), [A B] (n, n + m) or None, the vector
+        field's df/du (n, m) at (state, control), the first stage, or None).
+
+        The stages of every substep run under a `lax.scan` (one copy of the
+        vector field to compile instead of four at every call site). With
+        `linearise` each stage evaluates the vector field's Jacobians instead
+        of the field (they come with its value) and carries the chain rule
+        through the stages: d k_i = J_i d point_i, an (n, n + m) block, one
+        small product per stage instead of forward-mode autodiff through the
+        whole step. The DUH-SLS field is second order (d q / dt = qdot): the
+        top half of its Jacobian is [0 I], so only the bottom half multiplies.
         """
         h = self.dt / self.substeps
-        f = self.vector_field
+        field = self.vector_field
         dtype = state.dtype
-        if self.method == "euler":
-            points, times = [], []
-            for i in range(self.substeps):
-                points.append(state), times.append(t + i * h)
-                state = state + h * f(state, control, t + i * h, params)
-            return state, jnp.stack(points), jnp.stack([jnp.asarray(v, dtype) for v in times])
-        offsets = jnp.asarray([0.0, 0.5, 0.5, 1.0], dtype)  # stage times, in steps
-        next_offsets = jnp.asarray([0.5, 0.5, 1.0, 0.0], dtype)  # where the next stage point lies
-        weights = jnp.asarray([1.0, 2.0, 2.0, 1.0], dtype) / 6.0
+        n, m = state.shape[0], control.shape[0]
+        second_order = isinstance(field, ModelVectorField)
 
         def stage(carry, coefficients):
-            start, point, increment, s = carry
+            start, point, increment, s, start_d, point_d, increment_d = carry
             offset, next_offset, weight = coefficients
-            k = f(point, control, s + offset * h, params)
-            return (start, start + (next_offset * h) * k, increment + weight * k, s), point
+            if not linearise:
+                k = field(point, control, s + offset * h, params)
+                next_point = start + (next_offset * h) * k
+                return (start, next_point, increment + weight * k, s, None, None, None), None
+            k, Jx, Ju = _vector_field_jacobians(field, point, control, s + offset * h, params)
+            if second_order:
+                dk = jnp.concatenate([point_d[n // 2:], Jx[n // 2:] @ point_d])
+            else:
+                dk = Jx @ point_d
+            dk = dk.at[:, n:].add(Ju)
+            return (start, start + (next_offset * h) * k, increment + weight * k, s,
+                    start_d, start_d + (next_offset * h) * dk, increment_d + weight * dk), Ju
 
-        points, times = [], []
+        AB = jnp.eye(n, n + m, dtype=dtype) if linearise else None
+        first_control_jacobian = None
         for i in range(self.substeps):
             s = jnp.asarray(t + i * h, dtype)
-            carry = (state, state, jnp.zeros_like(state), s)
-            coefficients = (offsets, next_offsets, weights)
-            (_, _, increment, _), substep_points = jax.lax.scan(stage, carry, coefficients)
-            points.append(substep_points)
-            times.append(s + offsets * h)
+            zero_d = None if AB is None else jnp.zeros_like(AB)
+            carry = (state, state, jnp.zeros_like(state), s, AB, AB, zero_d)
+            (_, _, increment, _, _, _, increment_d), Ju = jax.lax.scan(stage, carry, self._tableau(dtype))
             state = state + h * increment
-        return state, jnp.concatenate(points), jnp.concatenate(times)
+            if linearise:
+                AB = AB + h * increment_d
+                first_control_jacobian = Ju[0] if i == 0 else first_control_jacobian
+        return state, AB, first_control_jacobian
 
     def jacobians(self, state, control, t, params: Params):
         """A = d step / d state (14, 14) and B = d step / d control (14, 4) at one point.
 
-        The chain rule through the integrator's stages: the vector field's
-        Jacobians at all stage points at once (vmapped), then small products,
-        instead of forward-mode autodiff through the whole step. Equal to
-        `jax.jacfwd(step, argnums=(0, 1))` to round-off.
+        The chain rule through the integrator's stages (`_integrate`): equal
+        to `jax.jacfwd(step, argnums=(0, 1))` to round-off.
         """
-        h = self.dt / self.substeps
-        _, points, times = self._substeps(state, control, t, params)
-        _, Jx, Ju = jax.vmap(_vector_field_jacobians, in_axes=(None, 0, None, 0, None))(
-            self.vector_field, points, control, times, params
-        )
-        n, m = Jx.shape[-1], Ju.shape[-1]
-        dtype = Jx.dtype
-        A, B = jnp.eye(n, dtype=dtype), jnp.zeros((n, m), dtype)
-        per_substep = 1 if self.method == "euler" else 4
-        second_order = isinstance(self.vector_field, ModelVectorField)
-        for i in range(self.substeps):
-            J = [(Jx[per_substep * i + j], Ju[per_substep * i + j]) for j in range(per_substep)]
-            if self.method == "euler":
-                A, B = A + h * (J[0][0] @ A), B + h * (J[0][0] @ B + J[0][1])
-                continue
-            # [A B] is carried as one (n, n + m) block: one product per stage.
-            # The model is second order (d q / dt = qdot): the top half of its
-            # Jacobian is [0 I], so only the bottom half is multiplied.
-            AB = jnp.concatenate([A, B], axis=1)
-            stages = []
-            for j, c in enumerate((0.0, 0.5, 0.5, 1.0)):
-                point = AB if j == 0 else AB + (c * h) * stages[-1]
-                if second_order:
-                    half = n // 2
-                    stage = jnp.concatenate([point[half:], J[j][0][half:] @ point])
-                else:
-                    stage = J[j][0] @ point
-                stages.append(stage.at[:, n:].add(J[j][1]))
-            AB = AB + (h / 6.0) * (stages[0] + 2.0 * stages[1] + 2.0 * stages[2] + stages[3])
-            A, B = AB[:, :n], AB[:, n:]
-        return A, B
+        _, AB, _ = self._integrate(state, control, t, params, linearise=True)
+        n = state.shape[0]
+        return AB[:, :n], AB[:, n:]
 
     def __call__(self, state, control, t, params: Params):
-        return self._substeps(state, control, t, params)[0]
+        return self._integrate(state, control, t, params, linearise=False)[0]
 
 
 def euler(vector_field: VectorField, dt: float, substeps: int = 1) -> Discretisation:
@@ -226,22 +221,37 @@ def rollout(step: Discretisation, initial_state, controls, params: Params, t0=0.
     return jnp.concatenate([initial_state[None], states])
 
 
-def linearize(step: Discretisation, states, controls, params: Params, t0=0.0):
+def linearize(step: Discretisation, states, controls, params: Params, t0=0.0, costates=None):
     """A_k = dF_d/dX and B_k = dF_d/du along a trajectory, all k at once (vmapped jacfwd).
 
     Args:
         states: (N, 14) or (N + 1, 14) (the last state is not used).
         controls: (N, 4).
+        costates: (N, 14) or None: with costates lambda_{k+1}, also the
+            control curvature (`control_curvature`), from the same
+            evaluation of the vector field's Jacobians where the field has a
+            closed form for it (the DUH-SLS model: `dynamics.thrust_angle_curvature`).
 
     Returns:
-        A (N, 14, 14) and B (N, 14, 4).
+        A (N, 14, 14) and B (N, 14, 4); with `costates`, (A, B, curvature (N, 4)).
     """
     n = controls.shape[0]
     times = t0 + step.dt * jnp.arange(n, dtype=controls.dtype)
-    # A Discretisation applies the chain rule through its stages; any other
-    # step (a custom `ILQRConfig.dynamics`) is differentiated as a whole.
-    jac = step.jacobians if isinstance(step, Discretisation) else jax.jacfwd(step, argnums=(0, 1))
-    return _over_steps(lambda x, u, t: jac(x, u, t, params), states[:n], controls, times)
+
+    def one(x, u, t, costate):
+        # A Discretisation applies the chain rule through its stages; any other
+        # step (a custom `ILQRConfig.dynamics`) is differentiated as a whole.
+        if not isinstance(step, Discretisation):
+            A, B = jax.jacfwd(step, argnums=(0, 1))(x, u, t, params)
+            control_jacobian = None
+        else:
+            _, AB, control_jacobian = step._integrate(x, u, t, params, linearise=True)
+            A, B = AB[:, :x.shape[0]], AB[:, x.shape[0]:]
+        if costate is None:
+            return A, B
+        return A, B, _curvature_at(step, x, u, t, costate, params, control_jacobian)
+
+    return _over_steps(one, states[:n], controls, times, costates)
 
 
 def _over_steps(fn, *per_step):
@@ -250,7 +260,7 @@ def _over_steps(fn, *per_step):
     Chunks keep the intermediates in cache (measured 1.6x for the Jacobians
     at N = 5000); padding to whole chunks compiles the body once.
     """
-    n = per_step[0].shape[0]
+    n = per_step[0].shape[0]  # None arguments pass through (an empty pytree)
     if n <= _LINEARIZE_CHUNK:
         return jax.vmap(fn)(*per_step)
     chunks = -(-n // _LINEARIZE_CHUNK)
@@ -260,8 +270,9 @@ def _over_steps(fn, *per_step):
         a = jnp.concatenate([a, jnp.broadcast_to(a[-1:], (pad,) + a.shape[1:])])
         return a.reshape((chunks, _LINEARIZE_CHUNK) + a.shape[1:])
 
-    result = jax.lax.map(lambda a: jax.vmap(fn)(*a), tuple(map(padded, per_step)))
+    result = jax.lax.map(lambda a: jax.vmap(fn)(*a), jax.tree.map(padded, per_step))
     return jax.tree.map(lambda r: r.reshape((-1,) + r.shape[2:])[:n], result)
+
 
 def control_curvature(step, states, controls, costates, params: Params, t0=0.0):
     """The positive part of the second derivatives of costate' F_d along each control, all k at once.
@@ -274,7 +285,8 @@ def control_curvature(step, states, controls, costates, params: Params, t0=0.0):
     4 % for a random costate at Ts = 0.01 s, measured; the solver uses it to shape its
     steps, never in its optimality conditions, and RK4's own second
     derivatives cost 18x as much; the DUH-SLS field's closed form takes them
-    from the thrust terms alone, `dynamics.closed_form_control_curvature`).
+    from its control Jacobian, `dynamics.thrust_angle_curvature`, which
+    `linearize(..., costates=...)` has at hand).
     Any other step or field is differentiated by two nested `jax.jvp` per
     control.
 
@@ -288,16 +300,18 @@ def control_curvature(step, states, controls, costates, params: Params, t0=0.0):
     """
     n = controls.shape[0]
     times = t0 + step.dt * jnp.arange(n, dtype=controls.dtype)
+    return _over_steps(lambda x, u, t, c: _curvature_at(step, x, u, t, c, params),
+                       states[:n], controls, times, costates)
 
-    def one(state, control, costate, t):
-        if not isinstance(step, Discretisation):
-            return second_derivatives_along_axes(lambda u: costate @ step(state, u, t, params), control)
-        field = step.vector_field
-        if hasattr(field, "control_curvature"):
-            second = field.control_curvature(state, control, t, params, costate)
-        else:
-            second = second_derivatives_along_axes(lambda u: costate @ field(state, u, t, params), control)
-        return (step.dt / step.substeps) * second
 
-    curvature = _over_steps(one, states[:n], controls, costates, times)
-    return jnp.maximum(curvature, 0.0)
+def _curvature_at(step, state, control, t, costate, params, control_jacobian=None):
+    """One step's positive control curvature (`control_curvature`); df/du at (state, control) if known."""
+    if not isinstance(step, Discretisation):
+        second = second_derivatives_along_axes(lambda u: costate @ step(state, u, t, params), control)
+        return jnp.maximum(second, 0.0)
+    field = step.vector_field
+    if isinstance(field, ModelVectorField):
+        second = field.control_curvature(state, control, t, params, costate, control_jacobian)
+    else:
+        second = second_derivatives_along_axes(lambda u: costate @ field(state, u, t, params), control)
+    return jnp.maximum((step.dt / step.substeps) * second, 0.0)

@@ -219,27 +219,26 @@ def second_derivatives_along_axes(fn, x):
     return jax.vmap(along)(jnp.eye(x.shape[0], dtype=x.dtype))
 
 
-def closed_form_control_curvature(state, control, params: Params, rate_costate):
-    """d^2/du_j^2 [rate_costate' qddot] for each control j, (4,), from the closed-form model.
+def thrust_angle_curvature(control, control_jacobian, costate):
+    """d^2/du_j^2 [costate' f] for each control j, (4,), from the vector field's control Jacobian df/du.
 
-    M does not depend on the controls and h depends on them only through the
-    generalized thrust Q(q, u) (wind drag does not), so this is
-    (M^-1 rate_costate)' d^2 Q / du_j^2. Every term of rotor j in Q (Eq. 9) is
-    P_j times the sine or cosine of lambda_j plus a state angle: Q is linear
-    in the thrusts (zero curvature) and d^2 Q / d lambda_j^2 is minus rotor
-    j's part of Q. One Cholesky solve and two evaluations of the thrust
-    terms; tests/test_fast_path.py holds it to nested jvps of the autodiff
-    model.
+    Every term of rotor j in the generalized thrust Q (Eq. 9) is P_j times
+    the sine or cosine of lambda_j plus a state angle, and nothing else in
+    M qddot = h depends on the controls (M and the wind drag do not): Q is
+    linear in the thrusts (zero curvature) and d^2 Q / d lambda_j^2 = -P_j
+    dQ / dP_j. With qddot = M^-1 h, d^2 f / d lambda_j^2 = -P_j df / dP_j, so
+    the curvature along lambda_j is -P_j costate' df/dP_j: a dot product
+    with a column the linearisation has already computed.
+    tests/test_fast_path.py holds it to nested jvps of the autodiff model.
+
+    Args:
+        control: (4,) [P1, P2, lambda1, lambda2].
+        control_jacobian: df/du (14, 4) at this state and control.
+        costate: (14,).
     """
-    q = state[:NUM_COORDINATES]
-    weights = spd_solve(paper_equations.mass_matrix(q, params), rate_costate)
-    zero = jnp.zeros_like(control[0])
-
-    def rotor_part(P1, P2):
-        return weights @ paper_equations.generalized_thrust(q, jnp.stack([P1, P2, control[2], control[3]]),
-                                                            params)
-
-    return jnp.stack([zero, zero, -rotor_part(control[0], zero), -rotor_part(zero, control[1])])
+    thrust_slopes = costate @ control_jacobian[:, :2]  # costate' df/dP_j
+    zero = jnp.zeros_like(thrust_slopes)
+    return jnp.concatenate([zero, -control[:2] * thrust_slopes])
 
 
 def state_derivative(state, control, params: Params, wind_speed=None):

@@ -36,7 +36,7 @@ import numpy as np
 
 from ._checks import check_finite, check_shape
 from .cost import CostWeights, total_cost, validate_weights
-from .discretisation import Discretisation, control_curvature, linearize, model_step, rollout
+from .discretisation import Discretisation, linearize, model_step, rollout
 from .dynamics import hover_control, hover_state
 from .geometry import NUM_CONTROLS
 from .lqr import design_lqr, lqr_policy, riccati_backward
@@ -220,16 +220,17 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
     Q, R, F = problem.weights
     dtype = loop.states.dtype
     low, high = problem.control_lower.astype(dtype), problem.control_upper.astype(dtype)
-    A, B = linearize(step, loop.states, loop.controls, problem.params)
+    curvature = None
+    if config.control_curvature and config.variant == "robust" and not config.differentiable:
+        A, B, curvature = linearize(step, loop.states, loop.controls, problem.params,
+                                    costates=loop.value_gradient)
+        curvature = jnp.where(loop.curvature_on, curvature, 0.0)
+    else:
+        A, B = linearize(step, loop.states, loop.controls, problem.params)
     lx = (loop.states[:-1] - problem.reference[:-1]) @ Q
     lu = (loop.controls - problem.control_ref) @ R
     terminal_gradient = F @ (loop.states[-1] - problem.reference[-1])
     bounds = (low - loop.controls, high - loop.controls) if config.enforce_limits else (None, None)
-    curvature = None
-    if config.control_curvature and config.variant == "robust" and not config.differentiable:
-        curvature = jnp.where(
-            loop.curvature_on,
-            control_curvature(step, loop.states, loop.controls, loop.value_gradient, problem.params), 0.0)
     back = riccati_backward(A, B, lx, lu, problem.weights, terminal_gradient, loop.mu, *bounds,
                             k_init=loop.feedforward, control_curvature=curvature,
                             differentiable=config.differentiable)

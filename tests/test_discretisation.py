@@ -89,6 +89,22 @@ def test_substeps_equal_smaller_steps(method):
     assert np.max(np.abs(np.asarray(method(_forced_pendulum, 0.1)(x0, u, t, k) - two_substeps))) > 1e-6
 
 
+@pytest.mark.parametrize("method", [dj.rk4, dj.euler])
+@pytest.mark.parametrize("substeps", [1, 2])
+def test_step_jacobians_are_the_chain_rule_through_the_stages(method, substeps):
+    # A field that is not the model (no second-order shortcut), time-dependent, with substeps:
+    # the stage-by-stage chain rule of `linearize` against forward-mode autodiff of the whole step.
+    step = method(_forced_pendulum, 0.1, substeps=substeps)
+    states = jnp.array([[0.4, -0.2], [1.1, 0.7], [-0.3, 2.0]])
+    controls = jnp.array([[1.5], [-0.5], [2.5]])
+    A, B = dj.linearize(step, states, controls, 9.8, 3.0)
+    for k in range(3):
+        A_ref, B_ref = jax.jacfwd(step, argnums=(0, 1))(states[k], controls[k], 3.0 + 0.1 * k, 9.8)
+        np.testing.assert_allclose(A[k], A_ref, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(B[k], B_ref, rtol=1e-13, atol=1e-15)
+    assert np.max(np.abs(np.asarray(B))) > 1e-3
+
+
 def test_euler_is_the_paper_update(start, params):
     x0, u = start
     step = dj.model_step(0.05, "euler")
@@ -190,6 +206,30 @@ def test_float32_rollout(start, params):
     np.testing.assert_allclose(
         states32, states64, rtol=1e-4, atol=1e-4 * np.max(np.abs(np.asarray(states64)))
     )
+
+
+def test_linearize_with_costates_adds_the_curvature_and_keeps_the_jacobians(start, params):
+    # The solver's fused call: the same A and B, and the curvature `control_curvature` computes
+    # apart (for the model, from the control Jacobian the linearisation has at hand).
+    x0, u = start
+    rng = np.random.default_rng(7)
+    states = jnp.asarray(x0 + rng.normal(0.0, 0.1, (3, 14)))
+    controls = jnp.asarray(u + rng.normal(0.0, 1.0, (3, 4)) * np.array([100.0, 100.0, 0.1, 0.1]))
+    costates = jnp.asarray(rng.uniform(-1e4, 1e4, (3, 14)))
+    from duhsls_jax.discretisation import control_curvature
+
+    A, B, curvature = _linearize_with_costates(states, controls, costates, params)
+    A_plain, B_plain = dj.linearize(SINE_STEP, states, controls, params)
+    np.testing.assert_allclose(A, A_plain, rtol=1e-12, atol=1e-15)  # jitted against eager: round-off
+    np.testing.assert_allclose(B, B_plain, rtol=1e-12, atol=1e-15)
+    apart = control_curvature(SINE_STEP, states, controls, costates, params)
+    np.testing.assert_allclose(curvature, apart, rtol=1e-12, atol=1e-12 * np.max(np.asarray(apart)))
+    assert np.max(np.asarray(curvature)) > 0.0
+
+
+@jax.jit
+def _linearize_with_costates(states, controls, costates, params):
+    return dj.linearize(SINE_STEP, states, controls, params, costates=costates)
 
 
 def _hessian_diagonal(step, state, control, costate, params):
