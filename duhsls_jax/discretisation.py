@@ -10,6 +10,7 @@ can be a static argument of `jit`. The control is held constant over a step
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 
 import jax
@@ -123,6 +124,10 @@ class Discretisation:
 
         Returns (next state (n,), [A B] (n, n + m) or None, the vector
         field's df/du (n, m) at (state, control), the first stage, or None).
+        A batch of steps, state (C, n), control (C, m) and t (C,), gives
+        each result with a leading C: the field is vmapped inside each stage,
+        so the stage scan is traced once, not batched afterwards (a vmap of a
+        scan re-traces its body; measured: the linearisation's lowering 1.5x).
 
         The stages of every substep run under a `lax.scan` (one copy of the
         vector field to compile instead of four at every call site). With
@@ -136,26 +141,31 @@ class Discretisation:
         h = self.dt / self.substeps
         field = self.vector_field
         dtype = state.dtype
-        n, m = state.shape[0], control.shape[0]
+        n, m = state.shape[-1], control.shape[-1]
         second_order = isinstance(field, ModelVectorField)
+        evaluate = functools.partial(_vector_field_jacobians, field) if linearise else field
+        if state.ndim == 2:
+            evaluate = jax.vmap(evaluate, in_axes=(0, 0, 0, None))
 
         def stage(carry, coefficients):
             start, point, increment, s, start_d, point_d, increment_d = carry
             offset, next_offset, weight = coefficients
             if not linearise:
-                k = field(point, control, s + offset * h, params)
+                k = evaluate(point, control, s + offset * h, params)
                 next_point = start + (next_offset * h) * k
                 return (start, next_point, increment + weight * k, s, None, None, None), None
-            k, Jx, Ju = _vector_field_jacobians(field, point, control, s + offset * h, params)
+            k, Jx, Ju = evaluate(point, control, s + offset * h, params)
             if second_order:
-                dk = jnp.concatenate([point_d[n // 2:], Jx[n // 2:] @ point_d])
+                dk = jnp.concatenate([point_d[..., n // 2:, :], Jx[..., n // 2:, :] @ point_d], axis=-2)
             else:
                 dk = Jx @ point_d
-            dk = dk.at[:, n:].add(Ju)
+            dk = dk.at[..., n:].add(Ju)
             return (start, start + (next_offset * h) * k, increment + weight * k, s,
                     start_d, start_d + (next_offset * h) * dk, increment_d + weight * dk), Ju
 
-        AB = jnp.eye(n, n + m, dtype=dtype) if linearise else None
+        AB = None
+        if linearise:
+            AB = jnp.broadcast_to(jnp.eye(n, n + m, dtype=dtype), state.shape[:-1] + (n, n + m))
         first_control_jacobian = None
         for i in range(self.substeps):
             s = jnp.asarray(t + i * h, dtype)
@@ -238,31 +248,35 @@ def linearize(step: Discretisation, states, controls, params: Params, t0=0.0, co
     n = controls.shape[0]
     times = t0 + step.dt * jnp.arange(n, dtype=controls.dtype)
 
-    def one(x, u, t, costate):
+    def chunk(x, u, t, costate):  # a chunk of steps, (C, ...)
         # A Discretisation applies the chain rule through its stages; any other
         # step (a custom `ILQRConfig.dynamics`) is differentiated as a whole.
         if not isinstance(step, Discretisation):
-            A, B = jax.jacfwd(step, argnums=(0, 1))(x, u, t, params)
+            A, B = jax.vmap(jax.jacfwd(step, argnums=(0, 1)), in_axes=(0, 0, 0, None))(x, u, t, params)
             control_jacobian = None
         else:
             _, AB, control_jacobian = step._integrate(x, u, t, params, linearise=True)
-            A, B = AB[:, :x.shape[0]], AB[:, x.shape[0]:]
+            A, B = AB[..., :x.shape[-1]], AB[..., x.shape[-1]:]
         if costate is None:
             return A, B
-        return A, B, _curvature_at(step, x, u, t, costate, params, control_jacobian)
+        curvature = jax.vmap(lambda *a: _curvature_at(step, *a[:4], params, a[4]))(x, u, t, costate,
+                                                                                   control_jacobian)
+        return A, B, curvature
 
-    return _over_steps(one, states[:n], controls, times, costates)
+    return _over_steps(chunk, states[:n], controls, times, costates, batched=True)
 
 
-def _over_steps(fn, *per_step):
+def _over_steps(fn, *per_step, batched=False):
     """fn vmapped over the leading (time) axis of its arguments, in chunks of the horizon.
 
     Chunks keep the intermediates in cache (measured 1.6x for the Jacobians
-    at N = 5000); padding to whole chunks compiles the body once.
+    at N = 5000); padding to whole chunks compiles the body once. `batched`:
+    fn takes a whole chunk (leading axis C) itself, no vmap.
     """
     n = per_step[0].shape[0]  # None arguments pass through (an empty pytree)
+    apply = fn if batched else jax.vmap(fn)
     if n <= _LINEARIZE_CHUNK:
-        return jax.vmap(fn)(*per_step)
+        return apply(*per_step)
     chunks = -(-n // _LINEARIZE_CHUNK)
     pad = chunks * _LINEARIZE_CHUNK - n
 
@@ -270,7 +284,7 @@ def _over_steps(fn, *per_step):
         a = jnp.concatenate([a, jnp.broadcast_to(a[-1:], (pad,) + a.shape[1:])])
         return a.reshape((chunks, _LINEARIZE_CHUNK) + a.shape[1:])
 
-    result = jax.lax.map(lambda a: jax.vmap(fn)(*a), jax.tree.map(padded, per_step))
+    result = jax.lax.map(lambda a: apply(*a), jax.tree.map(padded, per_step))
     return jax.tree.map(lambda r: r.reshape((-1,) + r.shape[2:])[:n], result)
 
 
