@@ -232,7 +232,7 @@ def rollout(step: Discretisation, initial_state, controls, params: Params, t0=0.
 
 
 def linearize(step: Discretisation, states, controls, params: Params, t0=0.0, costates=None):
-    """A_k = dF_d/dX and B_k = dF_d/du along a trajectory, all k at once (vmapped jacfwd).
+    """A_k = dF_d/dX and B_k = dF_d/du along a trajectory, all k at once (in vmapped chunks).
 
     Args:
         states: (N, 14) or (N + 1, 14) (the last state is not used).
@@ -259,9 +259,8 @@ def linearize(step: Discretisation, states, controls, params: Params, t0=0.0, co
             A, B = AB[..., :x.shape[-1]], AB[..., x.shape[-1]:]
         if costate is None:
             return A, B
-        curvature = jax.vmap(lambda *a: _curvature_at(step, *a[:4], params, a[4]))(x, u, t, costate,
-                                                                                   control_jacobian)
-        return A, B, curvature
+        at_each_step = jax.vmap(functools.partial(_curvature_at, step, params))
+        return A, B, at_each_step(x, u, t, costate, control_jacobian)
 
     return _over_steps(chunk, states[:n], controls, times, costates, batched=True)
 
@@ -314,11 +313,10 @@ def control_curvature(step, states, controls, costates, params: Params, t0=0.0):
     """
     n = controls.shape[0]
     times = t0 + step.dt * jnp.arange(n, dtype=controls.dtype)
-    return _over_steps(lambda x, u, t, c: _curvature_at(step, x, u, t, c, params),
-                       states[:n], controls, times, costates)
+    return _over_steps(functools.partial(_curvature_at, step, params), states[:n], controls, times, costates)
 
 
-def _curvature_at(step, state, control, t, costate, params, control_jacobian=None):
+def _curvature_at(step, params, state, control, t, costate, control_jacobian=None):
     """One step's positive control curvature (`control_curvature`); df/du at (state, control) if known."""
     if not isinstance(step, Discretisation):
         second = second_derivatives_along_axes(lambda u: costate @ step(state, u, t, params), control)

@@ -93,7 +93,8 @@ class ILQRConfig:
             differentiation through `max_iterations` unrolled iterations works.
         control_curvature: add to Q_uu's diagonal the positive part of the
             dynamics' second derivatives along each control, weighted by the
-            previous backward pass's V_x (`discretisation.control_curvature`):
+            previous backward pass's V_x (`discretisation.control_curvature`,
+            computed with the linearisation: `linearize(..., costates=...)`):
             the curvature that Gauss-Newton (the paper's iLQR) drops. On the
             hover problem it is the thrust angles' (about 3.8 at hover
             against R = 0.001): without it the full step overshoots and the
