@@ -16,6 +16,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
+from ._checks import check_shape
 from .dynamics import (
     _state_derivative,
     closed_form_jacobians,
@@ -244,8 +245,13 @@ def linearize(step: Discretisation, states, controls, params: Params, t0=0.0, co
 
     Returns:
         A (N, 14, 14) and B (N, 14, 4); with `costates`, (A, B, curvature (N, 4)).
+
+    Raises:
+        ValueError: costates of another shape than (N, 14).
     """
     n = controls.shape[0]
+    if costates is not None:
+        check_shape("costates", costates, (n, states.shape[-1]))
     times = t0 + step.dt * jnp.arange(n, dtype=controls.dtype)
 
     def chunk(x, u, t, costate):  # a chunk of steps, (C, ...)

@@ -225,6 +225,8 @@ def test_linearize_with_costates_adds_the_curvature_and_keeps_the_jacobians(star
     apart = control_curvature(SINE_STEP, states, controls, costates, params)
     np.testing.assert_allclose(curvature, apart, rtol=1e-12, atol=1e-12 * np.max(np.asarray(apart)))
     assert np.max(np.asarray(curvature)) > 0.0
+    with pytest.raises(ValueError, match=r"costates must have shape \(3, 14\), got \(3, 13\)"):
+        dj.linearize(SINE_STEP, states, controls, params, costates=costates[:, :13])
 
 
 @jax.jit
