@@ -176,7 +176,8 @@ class Discretisation:
             state = state + h * increment
             if linearise:
                 AB = AB + h * increment_d
-                first_control_jacobian = Ju[0] if i == 0 else first_control_jacobian
+                if i == 0:
+                    first_control_jacobian = Ju[0]
         return state, AB, first_control_jacobian
 
     def jacobians(self, state, control, t, params: Params):
