@@ -24,6 +24,20 @@ def stack(values, axis=0):
     return jnp.stack(jax.lax.optimization_barrier(list(values)), axis)
 
 
+def matmul(a, b):
+    """a @ b for small matrices (..., i, k) and (..., k, j): a sum of k outer products, materialised.
+
+    XLA's CPU backend sends a dot, or a reduction, to a library (Eigen or
+    a YNNPACK fusion), and a `lax.scan` whose body makes a library call runs
+    as one thunk per kernel per step. Written as k multiply-adds, the product
+    is one loop fusion (vectorised over a leading batch), and a scan of such
+    steps compiles into a single kernel (XLA's small-while-loop hoisting).
+    The barrier keeps XLA from re-emitting the sum inside each consumer.
+    """
+    terms = (a[..., :, k, None] * b[..., None, k, :] for k in range(a.shape[-1]))
+    return jax.lax.optimization_barrier(sum(terms))
+
+
 def cholesky_factor(M):
     """Lower Cholesky factor of an SPD (n, n) M, as nested lists of scalars, with 1 / diag.
 

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._linalg import cholesky_factor, cholesky_solve, factor_is_finite
+from ._linalg import cholesky_factor, cholesky_solve, factor_is_finite, matmul
 from .cost import CostWeights
 
 BOX_QP_ITERATIONS = 20
@@ -72,7 +72,8 @@ def box_qp(H, g, lower, upper, x0, fixed_iterations=False):
         direction = -cholesky_solve(L, jnp.where(free, grad, 0.0))
         direction = jnp.where(free, direction, 0.0)
         candidates = jnp.clip(x[None] + _STEP_SIZES.astype(x.dtype)[:, None] * direction[None], lower, upper)
-        values = jax.vmap(objective)(candidates)
+        # objective() of the 10 candidates at once, with no library call (`matmul`).
+        values = 0.5 * jnp.sum(matmul(candidates, H) * candidates, axis=1) + candidates @ g
         f0 = objective(x)
         ok = values <= f0 + _ARMIJO * (candidates - x[None]) @ grad
         first = jnp.argmax(ok)
@@ -161,10 +162,11 @@ def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regu
         Vx, Vxx, linear, quadratic, ok = carry
         A_k, B_k, lxu_k, bounds_k, curvature_k = inputs
         # [A B] in one block: the Q-function's Hessian blocks and gradient in
-        # three products instead of eight (each product is a separate kernel
-        # inside the scan, and their dispatch dominates at these sizes).
+        # three products instead of eight. The matrix products are `matmul`s,
+        # no library calls, so XLA compiles the whole scan into one kernel
+        # (`_linalg.matmul`; tests/test_lqr.py checks it).
         AB = jnp.concatenate([A_k, B_k], axis=1)  # (n, n + m)
-        hessian = AB.T @ (Vxx @ AB) + weights_block  # [[Qxx, Qxu], [Qux, Quu]]
+        hessian = matmul(AB.T, matmul(Vxx, AB)) + weights_block  # [[Qxx, Qxu], [Qux, Quu]]
         if curvature_k is not None:
             hessian = hessian + jnp.diag(jnp.concatenate([jnp.zeros(n, dtype), curvature_k]))
         gradient = lxu_k + AB.T @ Vx  # [Qx, Qu]
@@ -176,7 +178,7 @@ def riccati_backward(A, B, lx, lu, weights: CostWeights, terminal_gradient, regu
         k, K = gains[:, 0], gains[:, 1:]
         # With G = [I; K] and du = k + K dx: Vxx' = G' H G, Vx' = G' (g + H [0; k]).
         G = jnp.concatenate([jnp.eye(n, dtype=dtype), K])  # (n + m, n)
-        Vxx_new = G.T @ (hessian @ G)
+        Vxx_new = matmul(G.T, matmul(hessian, G))
         Vxx_new = 0.5 * (Vxx_new + Vxx_new.T)
         Vx_new = G.T @ (gradient + hessian[:, n:] @ k)
         outputs = gains if curvature_k is None else (gains, Vx)

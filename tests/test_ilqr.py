@@ -220,22 +220,20 @@ def overshooting_hover():
 
 @pytest.mark.slow
 def test_control_curvature_converges_in_fewer_iterations_to_a_stationary_point(overshooting_hover):
-    # measured (session 6 code): Gauss-Newton 41 iterations, 60 rollouts, free gradient 2.8e-2 of
-    # the guess's; the default 23, 28 and 2.9e-4, at a cost 1.7e-5 higher (session 5's code, equal
-    # to round-off: 48, 70, 1.4e-2 against 26, 31, 3.6e-4, 2e-6 lower). The optima are nearby local
-    # ones that round-off picks between: Gauss-Newton with the check ends its 100 iterations 6e-5
-    # below both, at a gradient 50x the default's. First-order optimality is the property held.
-    problem, initial, solutions = overshooting_hover
-    gauss_newton, default = solutions["gauss_newton"], solutions["default"]
-    for solution in (gauss_newton, default):
-        assert ilqr.status_name(solution.status) == "converged"
-    assert int(default.iterations) <= 0.7 * int(gauss_newton.iterations)
-    assert int(default.rollouts) <= 0.7 * int(gauss_newton.rollouts)
-    np.testing.assert_allclose(default.cost, gauss_newton.cost, rtol=3e-5)
+    # Round-off picks between nearby local optima here (the open loop is unstable): moving the
+    # start by 1e-9 m, 8 times, gave Gauss-Newton 33-50 iterations, 47-75 rollouts and a free
+    # gradient of 1.2e-2 to 7.0e-2 of the guess's; the default 21-29, 25-36 and 2.9e-4 to 4.8e-3
+    # (session 7, the session-6 and the session-7 code alike: any change in the order of the
+    # sums moves a single solve around inside those ranges; costs 1e-4 apart at most). So the
+    # properties are held over five such starts: medians, and every solve converged.
+    problem, initial, _ = overshooting_hover
+    default = ilqr.ILQRConfig(ts=0.01, max_iterations=100)
+    gauss_newton = dataclasses.replace(default, control_curvature=False, stationarity_check=False)
+    configs = {"default": default, "gauss_newton": gauss_newton}
     step, low, high = dj.model_step(0.01), problem.control_lower, problem.control_upper
 
     @jax.jit
-    def free_gradient_norm(controls):
+    def free_gradient_norm(controls, problem):
         def cost_of(c):
             states = dj.rollout(step, problem.initial_state, c, problem.params)
             return total_cost(states, c, problem.reference, problem.control_ref, problem.weights)
@@ -244,13 +242,25 @@ def test_control_curvature_converges_in_fewer_iterations_to_a_stationary_point(o
         scale = jnp.array([1000.0, 1000.0, 0.1, 0.1])  # thrust and angle gradients on one footing
         return jnp.linalg.norm(jnp.where(free, jax.grad(cost_of)(controls) * scale, 0.0))
 
-    start = free_gradient_norm(jnp.clip(initial, low, high))
-    assert free_gradient_norm(default.controls) < 1e-3 * start
-    assert free_gradient_norm(gauss_newton.controls) > 10 * free_gradient_norm(default.controls)
-    # The same control limits hold, and the trajectory is a rollout of its controls.
-    assert np.all(default.controls >= low - 1e-12) and np.all(default.controls <= high + 1e-12)
-    replay = rollout(step, problem.initial_state, default.controls, problem.params)
-    np.testing.assert_allclose(replay, default.states, rtol=0, atol=1e-9)
+    start = free_gradient_norm(jnp.clip(initial, low, high), problem)
+    runs = {name: [] for name in configs}
+    for i in range(5):
+        moved = problem._replace(initial_state=problem.initial_state.at[0].add(i * 1e-9))
+        for name, config in configs.items():
+            solution = ilqr.solve(moved, initial, config)
+            assert ilqr.status_name(solution.status) == "converged"
+            runs[name].append((int(solution.iterations), int(solution.rollouts), float(solution.cost),
+                               float(free_gradient_norm(solution.controls, moved) / start)))
+            if name == "default" and i == 0:  # the limits hold, and the trajectory is a rollout
+                assert np.all(solution.controls >= low - 1e-12) and np.all(solution.controls <= high + 1e-12)
+                replay = rollout(step, moved.initial_state, solution.controls, moved.params)
+                np.testing.assert_allclose(replay, solution.states, rtol=0, atol=1e-9)
+    default_runs, gauss_newton_runs = (np.median(np.array(runs[name]), axis=0) for name in configs)
+    assert default_runs[0] <= 0.7 * gauss_newton_runs[0]  # iterations
+    assert default_runs[1] <= 0.7 * gauss_newton_runs[1]  # rollouts
+    np.testing.assert_allclose(default_runs[2], gauss_newton_runs[2], rtol=3e-5)
+    assert default_runs[3] < 3e-3  # first-order optimality: the free gradient fell 300x at least
+    assert gauss_newton_runs[3] > 5 * default_runs[3]
 
 
 @pytest.mark.slow

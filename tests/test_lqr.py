@@ -1,9 +1,11 @@
 """The backward Riccati recursion: against a step-by-step NumPy recursion, its bounds, its failure flag."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from duhsls_jax._linalg import matmul
 from duhsls_jax.cost import CostWeights
 from duhsls_jax.lqr import riccati_backward
 
@@ -112,3 +114,27 @@ def test_indefinite_control_hessian_is_reported_and_regularisation_recovers():
         assert not bool(riccati_backward(*args, jnp.asarray(0.0), *bounds).success)
         recovered = riccati_backward(*args, jnp.asarray(shift), *bounds)
         assert bool(recovered.success) and np.all(np.isfinite(recovered.K))
+
+
+def test_matmul_equals_the_library_product_batched_and_differentiated():
+    rng = np.random.default_rng(5)
+    a, b = jnp.asarray(rng.standard_normal((3, 7, 14))), jnp.asarray(rng.standard_normal((3, 14, 18)))
+    np.testing.assert_allclose(matmul(a, b), a @ b, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(jax.vmap(matmul)(a, b), a @ b, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(jax.grad(lambda x: jnp.sum(jnp.sin(matmul(x, b))))(a),
+                               jax.grad(lambda x: jnp.sum(jnp.sin(x @ b)))(a), rtol=1e-12, atol=1e-13)
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA's CPU loop hoisting")
+def test_backward_scan_compiles_into_one_cpu_kernel():
+    # Any library call in the step (a dot of two matrices, a YNNPACK fusion) makes XLA run the
+    # scan as ~40 kernels per step, dispatch-bound (measured 2.5x slower at N = 5000, README).
+    # XLA marks a loop it compiles as one kernel with the `xla_cpu_small_call` attribute.
+    A, B, lx, lu, weights, terminal = _random_lq(1)
+    bound = jnp.full((N_STEPS, N_CONTROLS), 0.1)
+    args = (*map(jnp.asarray, (A, B, lx, lu)), weights, jnp.asarray(terminal), jnp.asarray(0.0),
+            -bound, bound)
+    text = jax.jit(riccati_backward).lower(*args).compile().as_text()
+    hoisted = [line for line in text.splitlines() if 'xla_cpu_small_call="true"' in line]
+    gains = f"[{N_STEPS},{N_CONTROLS},{N_STATES + 1}]"  # the scan's [k | K] output: the outer loop
+    assert any(gains in line for line in hoisted), hoisted
