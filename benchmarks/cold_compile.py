@@ -1,0 +1,69 @@
+"""Cold compile time of the whole solver: a fresh process per measurement, two checkouts alternating.
+
+    python -m benchmarks.cold_compile /path/to/base/checkout --horizons 1000,5000 --rounds 3
+
+Each measurement runs in its own Python process with the persistent
+compilation cache off and the checkout's directory first on `sys.path`, builds
+the hover problem (Ts = 0.01 s, float64, RK4, the LQR guess) and times
+lowering and XLA compilation of `ilqr._solve` apart. Base and this tree
+alternate, so a drift of the shared machine's speed falls on both alike.
+Writes `benchmarks/results/<name>.json`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from .common import RESULTS_DIR, machine_info
+
+_CHILD = """
+import json, sys, time
+import jax, jax.numpy as jnp
+jax.config.update("jax_enable_x64", True)
+from duhsls_jax import ilqr, scenarios
+n = int(sys.argv[1])
+config = ilqr.ILQRConfig(ts=0.01)
+problem = scenarios.scenario_problem("hover", duration=n * 0.01, ts=0.01, dtype=jnp.float64)
+guess = jax.block_until_ready(ilqr.initial_guess(problem, "lqr", config))
+start = time.perf_counter()
+lowered = ilqr._solve.lower(problem, guess, config)
+lowered_at = time.perf_counter()
+lowered.compile()
+print(json.dumps({"lower_s": lowered_at - start, "compile_s": time.perf_counter() - lowered_at}))
+"""
+
+
+def _measure(tree: Path, n: int) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(tree), JAX_ENABLE_COMPILATION_CACHE="false")
+    out = subprocess.run([sys.executable, "-c", _CHILD, str(n)], env=env, cwd=tree, check=True,
+                         capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("base", type=Path, help="a checkout of the base version")
+    parser.add_argument("--horizons", default="1000,5000")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--name", default="cold_compile")
+    args = parser.parse_args(argv)
+    trees = {"base": args.base.resolve(), "new": Path(__file__).resolve().parents[1]}
+    results = {"machine": machine_info(), "base": str(trees["base"]), "rounds": args.rounds, "runs": []}
+    for n in (int(v) for v in args.horizons.split(",")):
+        for r in range(args.rounds):
+            for tag in (("base", "new") if r % 2 == 0 else ("new", "base")):
+                record = {"tree": tag, "horizon": n, "round": r, **_measure(trees[tag], n)}
+                results["runs"].append(record)
+                print(json.dumps(record), flush=True)
+    path = RESULTS_DIR / f"{args.name}.json"
+    path.write_text(json.dumps(results, indent=1))
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
