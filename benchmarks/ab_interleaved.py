@@ -15,7 +15,6 @@ cost, status).
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import json
 import shutil
@@ -28,7 +27,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from .common import RESULTS_DIR, machine_info
+from .common import RESULTS_DIR, base_comparison_args, machine_info
 
 SOLVE_ROUNDS = 5  # whole solves take seconds: fewer rounds
 
@@ -60,12 +59,8 @@ def _compiled(package: str, n: int) -> tuple[dict, dict]:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("base", type=Path, help="a checkout of the base version (its duhsls_jax/ is copied)")
-    parser.add_argument("--horizons", default="1000,5000")
-    parser.add_argument("--rounds", type=int, default=15)
-    parser.add_argument("--name", default="ab_interleaved")
-    args = parser.parse_args(argv)
+    args = base_comparison_args(argv, __doc__.split("\n")[0], 15, "ab_interleaved",
+                                "a checkout of the base version (its duhsls_jax/ is copied)")
     jax.config.update("jax_enable_x64", True)
     copy = Path(tempfile.mkdtemp()) / "duhsls_base"
     shutil.copytree(args.base / "duhsls_jax", copy)

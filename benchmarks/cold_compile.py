@@ -12,14 +12,13 @@ Writes `benchmarks/results/<name>.json`.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 
-from .common import RESULTS_DIR, machine_info
+from .common import RESULTS_DIR, base_comparison_args, machine_info
 
 _CHILD = """
 import json, sys, time
@@ -46,12 +45,8 @@ def _measure(tree: Path, n: int) -> dict:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("base", type=Path, help="a checkout of the base version")
-    parser.add_argument("--horizons", default="1000,5000")
-    parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--name", default="cold_compile")
-    args = parser.parse_args(argv)
+    args = base_comparison_args(argv, __doc__.split("\n")[0], 3, "cold_compile",
+                                "a checkout of the base version")
     trees = {"base": args.base.resolve(), "new": Path(__file__).resolve().parents[1]}
     results = {"machine": machine_info(), "base": str(trees["base"]), "rounds": args.rounds, "runs": []}
     for n in (int(v) for v in args.horizons.split(",")):

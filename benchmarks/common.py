@@ -9,6 +9,7 @@ figures only within one run, against the baseline measured in that run.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -149,3 +150,13 @@ def plot_iteration_times(path: Path, records: list[dict[str, Any]], baseline: li
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def base_comparison_args(argv, description: str, rounds: int, name: str, base_help: str):
+    """The arguments of a comparison against a base checkout: base, --horizons, --rounds, --name."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("base", type=Path, help=base_help)
+    parser.add_argument("--horizons", default="1000,5000")
+    parser.add_argument("--rounds", type=int, default=rounds)
+    parser.add_argument("--name", default=name)
+    return parser.parse_args(argv)
