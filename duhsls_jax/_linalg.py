@@ -1,4 +1,4 @@
-"""Small symmetric positive definite solves, unrolled: the 7 x 7 mass matrix and the 4 x 4 Q_uu.
+"""Small linear algebra without library calls: SPD solves (7 x 7 mass matrix, 4 x 4 Q_uu) and products.
 
 `jnp.linalg.cholesky` and `solve_triangular` call LAPACK once per matrix on
 CPU, which costs microseconds of dispatch for a few dozen flops, inside every
@@ -11,6 +11,10 @@ XLA's CPU backend fuses a concatenate with its operands' producers and
 re-emits the producer graph inside each operand's branch, so a stack of the
 seven entries of a triangular solve recomputes the factorisation and the
 substitutions once per entry (measured 25x slower on 5000 7 x 7 solves).
+
+`matmul` is a small matrix product written the same way, for the backward
+pass's scan: with no library call in its body, XLA compiles the whole scan
+into one CPU kernel.
 """
 
 from __future__ import annotations
