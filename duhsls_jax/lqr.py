@@ -18,6 +18,7 @@ past its limit.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -202,6 +203,7 @@ class LQRController(NamedTuple):
     control_eq: jnp.ndarray  # u*, (4,): the hover control
 
 
+@functools.partial(jax.jit, static_argnames=("step",))
 def design_lqr(
     step, reference, control_ref, weights: CostWeights, params, state_eq, control_eq
 ) -> LQRController:
@@ -219,6 +221,10 @@ def design_lqr(
         weights: Q, R, F.
         params: design model parameters.
         state_eq, control_eq: the equilibrium, (14,) and (4,).
+
+    Jitted (`step` static: a `Discretisation` is hashable): run eagerly, the
+    one-point jacfwd and the recursion's scan were traced and compiled again
+    at every call, 3.6-4.7 s each (measured, session 7).
     """
     A, B = jax.jacfwd(step, argnums=(0, 1))(state_eq, control_eq, 0.0, params)
     n = control_ref.shape[0]

@@ -5,9 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import duhsls_jax as dj
+from duhsls_jax import ilqr, scenarios
 from duhsls_jax._linalg import matmul
 from duhsls_jax.cost import CostWeights
-from duhsls_jax.lqr import riccati_backward
+from duhsls_jax.lqr import design_lqr, riccati_backward
 
 N_STEPS, N_STATES, N_CONTROLS = 6, 5, 3
 
@@ -138,3 +140,18 @@ def test_backward_scan_compiles_into_one_cpu_kernel():
     hoisted = [line for line in text.splitlines() if 'xla_cpu_small_call="true"' in line]
     gains = f"[{N_STEPS},{N_CONTROLS},{N_STATES + 1}]"  # the scan's [k | K] output: the outer loop
     assert any(gains in line for line in hoisted), hoisted
+
+
+def test_design_lqr_is_compiled_once_per_model_and_equals_its_eager_evaluation():
+    problem = scenarios.scenario_problem("hover", duration=0.3, ts=0.1)
+    args = (problem.reference, problem.control_ref, problem.weights, problem.params, dj.hover_state(),
+            dj.hover_control(problem.params))
+    first = design_lqr(ilqr.ILQRConfig(ts=0.1).step, *args)
+    compiled = design_lqr._cache_size()
+    again = design_lqr(ilqr.ILQRConfig(ts=0.1).step, *args)  # an equal step, another object: no retrace
+    assert design_lqr._cache_size() == compiled
+    np.testing.assert_array_equal(again.K, first.K)
+    with jax.disable_jit():
+        eager = design_lqr(ilqr.ILQRConfig(ts=0.1).step, *args)
+    np.testing.assert_allclose(first.K, eager.K, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(first.k, eager.k, rtol=1e-10, atol=1e-12)
