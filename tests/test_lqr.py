@@ -1,4 +1,4 @@
-"""The backward Riccati recursion: against a step-by-step NumPy recursion, its bounds, its failure flag."""
+"""The Riccati recursion (NumPy reference, bounds, failure flag, one CPU kernel), matmul, design_lqr."""
 
 import jax
 import jax.numpy as jnp
