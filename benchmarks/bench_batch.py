@@ -197,7 +197,7 @@ def bench_tuning(duration: float, ts: float, repeats: int, gradients=("implicit"
     records = []
     for gradient in gradients:
         config = configs[gradient]
-        u0 = ilqr.initial_guess(problem, "hover", config)[None]
+        u0 = ilqr.initial_guess(problem, "hover", config).controls[None]
         args = (log_weights, params, problems, u0, payloads, coefficients)
         figures = {}
         for what, fn in (("forward", tuning.objective_value), ("gradient", tuning.objective_and_grad)):

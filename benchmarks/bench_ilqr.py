@@ -237,7 +237,7 @@ def bench_baselines(n: int, repeats: int, solve: bool, casadi: bool, log=print) 
         return [{"benchmark": "baseline", "name": "numpy_ilqr", "skipped": f"import failed: {error}"}]
     problem = hover_problem(n, jnp.float64)
     config = ilqr.ILQRConfig(ts=TS)
-    guess = np.asarray(ilqr.initial_guess(problem, "lqr", config))
+    guess = np.asarray(ilqr.initial_guess(problem, "lqr", config).controls)
     base_problem = numpy_hover_problem(n, TS)
 
     result = numpy_ilqr.ilqr(base_problem, guess, max_iterations=repeats, tolerance=0.0)

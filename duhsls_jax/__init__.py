@@ -30,6 +30,7 @@ from .geometry import rotor_hubs as rotor_hubs
 from .ilqr import ILQRConfig as ILQRConfig
 from .ilqr import ILQRProblem as ILQRProblem
 from .ilqr import ILQRSolution as ILQRSolution
+from .ilqr import InitialGuess as InitialGuess
 from .params import Params as Params
 from .params import control_limits as control_limits
 from .params import hover_thrusts as hover_thrusts
@@ -54,6 +55,7 @@ __all__ = sorted(
         "ILQRConfig",
         "ILQRProblem",
         "ILQRSolution",
+        "InitialGuess",
         "control_limits",
         "ilqr",
         "lqr",

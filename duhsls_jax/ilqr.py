@@ -36,7 +36,7 @@ import numpy as np
 
 from ._checks import check_finite, check_shape
 from .cost import CostWeights, total_cost, validate_weights
-from .discretisation import Discretisation, linearize, model_step, rollout
+from .discretisation import Discretisation, linearize, model_step
 from .dynamics import hover_control, hover_state
 from .geometry import NUM_CONTROLS
 from .lqr import design_lqr, lqr_policy, riccati_backward
@@ -167,6 +167,36 @@ class ILQRSolution(NamedTuple):
     status: jnp.ndarray  # CONVERGED, MAX_ITERATIONS, DIVERGED or STALLED
     regularization: jnp.ndarray  # final mu
     defect: jnp.ndarray  # max |X_{k+1} - F_d(X_k, u_k)|: > 0 for "paper", 0 for "robust" (a rollout)
+
+
+class InitialGuess(NamedTuple):
+    """Where `solve` starts: the policy u_k = clip(controls_k + gains_k (x_k - states_k)), rolled out.
+
+    The solver's first trajectory is this law flown on the design model from
+    the problem's initial state. With zero gains it is the open-loop replay of
+    `controls` (what `solve` does with a bare (N, 4) array). The open-loop
+    DUH-SLS is unstable: replaying a closed loop's controls open-loop amplifies
+    round-off (a relative 1e-15 change of the LQR controls takes the 50 s
+    hover start from J = 3.27e6 to 8e8, the load tumbling), so a closed-loop
+    guess keeps its gains and the replay stays on its trajectory.
+    """
+
+    controls: jnp.ndarray  # (N, 4) N and rad
+    states: jnp.ndarray  # (N + 1, 14) the trajectory the gains act around
+    gains: jnp.ndarray  # (N, 4, 14) du/dx of the guess's law (zero: open loop)
+
+
+def open_loop_guess(problem: ILQRProblem, controls) -> InitialGuess:
+    """A bare (N, 4) control sequence as an `InitialGuess`: zero gains, replayed open-loop."""
+    controls = jnp.asarray(controls)
+    n = controls.shape[0]
+    states = jnp.broadcast_to(problem.initial_state, (n + 1,) + problem.initial_state.shape)
+    return InitialGuess(controls, states.astype(controls.dtype),
+                        jnp.zeros(controls.shape + problem.initial_state.shape, controls.dtype))
+
+
+def _as_guess(problem: ILQRProblem, initial) -> InitialGuess:
+    return initial if isinstance(initial, InitialGuess) else open_loop_guess(problem, initial)
 
 
 class _Loop(NamedTuple):
@@ -327,17 +357,22 @@ def _defect(step, problem, states, controls):
     return jnp.max(jnp.abs(predicted - states[1:]))
 
 
-def initial_loop(problem: ILQRProblem, initial_controls, config: ILQRConfig) -> _Loop:
-    """The solver's state before its first iteration: the rollout of the clipped initial controls."""
+def initial_loop(problem: ILQRProblem, initial, config: ILQRConfig) -> _Loop:
+    """The solver's state before its first iteration: the rollout of the initial guess's law.
+
+    `initial` is an `InitialGuess` or a bare (N, 4) control sequence (replayed open-loop).
+    """
     dtype = problem.initial_state.dtype
     low, high = problem.control_lower.astype(dtype), problem.control_upper.astype(dtype)
-    controls = jnp.clip(initial_controls.astype(dtype), low, high)
-    states = rollout(config.step, problem.initial_state, controls, problem.params)
+    guess = jax.tree.map(lambda a: a.astype(dtype), _as_guess(problem, initial))
+    controls = jnp.clip(guess.controls, low, high)
+    states, controls = _feedback_rollout(config.step, problem, guess.states, controls, guess.gains,
+                                         jnp.zeros_like(controls), jnp.zeros((), dtype), low, high)
     cost = _cost(problem, states, controls)
     return _Loop(
         states=states,
         controls=controls,
-        gains=jnp.zeros(controls.shape + states.shape[-1:], dtype),
+        gains=guess.gains,
         feedforward=jnp.zeros_like(controls),
         cost=cost,
         history=jnp.full(config.max_iterations + 1, cost),
@@ -354,8 +389,8 @@ def initial_loop(problem: ILQRProblem, initial_controls, config: ILQRConfig) -> 
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
-def _solve(problem: ILQRProblem, initial_controls, config: ILQRConfig) -> ILQRSolution:
-    loop = initial_loop(problem, initial_controls, config)
+def _solve(problem: ILQRProblem, initial, config: ILQRConfig) -> ILQRSolution:
+    loop = initial_loop(problem, initial, config)
     iterate = functools.partial(_iteration, config, problem)
     if config.differentiable:
         def body(state, _):
@@ -385,10 +420,20 @@ def _solve(problem: ILQRProblem, initial_controls, config: ILQRConfig) -> ILQRSo
     )
 
 
-def validate_problem(problem: ILQRProblem, initial_controls) -> None:
-    """Raise ValueError for wrong shapes, non-finite values or non-PSD weights (concrete values)."""
+def validate_problem(problem: ILQRProblem, initial) -> None:
+    """Raise ValueError for wrong shapes, non-finite values or non-PSD weights (concrete values).
+
+    `initial`: an `InitialGuess` or a bare (N, 4) control sequence.
+    """
     n_states, = np.shape(problem.initial_state)
-    n, n_controls = np.shape(initial_controls)
+    if isinstance(initial, InitialGuess):
+        n, n_controls = np.shape(initial.controls)
+        check_shape("initial guess states", initial.states, (n + 1, n_states))
+        check_shape("initial guess gains", initial.gains, (n, n_controls, n_states))
+        check_finite("initial guess states", initial.states)
+        check_finite("initial guess gains", initial.gains)
+        initial = initial.controls
+    n, n_controls = np.shape(initial)
     check_finite("initial_state", problem.initial_state)
     check_shape("reference", problem.reference, (n + 1, n_states))
     check_shape("control_ref", problem.control_ref, (n, n_controls))
@@ -396,16 +441,18 @@ def validate_problem(problem: ILQRProblem, initial_controls) -> None:
     check_shape("control_upper", problem.control_upper, (n_controls,))
     check_finite("reference", problem.reference)
     check_finite("control_ref", problem.control_ref)
-    check_finite("initial_controls", initial_controls)
+    check_finite("initial_controls", initial)
     validate_weights(problem.weights, n_states, n_controls)
 
 
-def solve(problem: ILQRProblem, initial_controls, config: ILQRConfig = ILQRConfig()) -> ILQRSolution:
-    """Solve the problem by iLQR from an initial control sequence.
+def solve(problem: ILQRProblem, initial, config: ILQRConfig = ILQRConfig()) -> ILQRSolution:
+    """Solve the problem by iLQR from an initial guess.
 
     Args:
         problem: initial state, reference, control reference, weights, params.
-        initial_controls: (N, 4) initial guess (see `initial_guess`).
+        initial: an `InitialGuess` (see `initial_guess`; its law is rolled
+            out) or a bare (N, 4) control sequence (replayed open-loop: on
+            long horizons of this unstable model prefer a closed-loop guess).
         config: static settings.
 
     Returns:
@@ -415,8 +462,8 @@ def solve(problem: ILQRProblem, initial_controls, config: ILQRConfig = ILQRConfi
     Raises:
         ValueError: a wrong shape, a NaN input or a non-PSD weight (concrete inputs).
     """
-    validate_problem(problem, initial_controls)
-    return _solve(problem, jnp.asarray(initial_controls), config)
+    validate_problem(problem, initial)
+    return _solve(problem, initial if isinstance(initial, InitialGuess) else jnp.asarray(initial), config)
 
 
 def _online_law(states, controls, gains, k, t, state):
@@ -439,14 +486,15 @@ INITIALISATIONS = ("lqr", "hover", "zero")
 
 
 def initial_guess(problem: ILQRProblem, method: str = "lqr", config: ILQRConfig = ILQRConfig()):
-    """An initial control sequence (N, 4) for `solve`.
+    """An `InitialGuess` for `solve`.
 
     Args:
         problem: the problem to solve.
-        method: "lqr" (the paper's strategy: the controls of a closed-loop
-            simulation of the LQR controller on the design model), "hover"
-            (constant hover thrust, zero thrust angles) or "zero" (the paper's
-            Step 1 example).
+        method: "lqr" (the paper's strategy: a closed-loop simulation of the
+            LQR controller on the design model, with the LQR gains, so the
+            solver's first rollout stays on it), "hover" (constant hover
+            thrust, zero thrust angles, open loop) or "zero" (the paper's
+            Step 1 example, open loop).
         config: supplies Ts and the integrator.
 
     Raises:
@@ -456,13 +504,13 @@ def initial_guess(problem: ILQRProblem, method: str = "lqr", config: ILQRConfig 
     dtype = problem.initial_state.dtype
     hover = hover_control(problem.params, dtype)
     if method == "zero":
-        return jnp.zeros((n, NUM_CONTROLS), dtype)
+        return open_loop_guess(problem, jnp.zeros((n, NUM_CONTROLS), dtype))
     if method == "hover":
-        return jnp.tile(hover, (n, 1))
+        return open_loop_guess(problem, jnp.tile(hover, (n, 1)))
     if method == "lqr":
         controller = design_lqr(config.step, problem.reference, problem.control_ref, problem.weights,
                                 problem.params, hover_state(dtype=dtype), hover)
         run = simulate(lqr_policy(controller), problem.initial_state, problem.params, steps=n,
                        dt=config.ts, method=config.integrator)
-        return run.controls
+        return InitialGuess(run.controls, run.states, controller.K)
     raise ValueError(f"initialisation {method!r} is unknown: use one of {INITIALISATIONS}")

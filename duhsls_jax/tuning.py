@@ -524,7 +524,8 @@ def heldout_evaluation(log_weights: LogWeights, config: TuningConfig, params: Pa
     for name in config.scenarios + (() if "hover" in config.scenarios else ("hover",)):
         problem = scenarios.scenario_problem(name, duration=config.duration, ts=config.ts, params=params,
                                              weights=weights)
-        design_ = _design_jit(problem, ilqr.initial_guess(problem, "lqr", solver), solver, "implicit")
+        guess = ilqr.initial_guess(problem, "lqr", solver).controls
+        design_ = _design_jit(problem, guess, solver, "implicit")
         kwargs = {"ts": config.ts, "integrator": config.integrator}
         if name in config.scenarios:
             for m3 in config.heldout_payloads:
@@ -628,7 +629,7 @@ def run_tuning(config: TuningConfig, out_dir, *, progress=None) -> dict:
     problems = [scenarios.scenario_problem(n, duration=config.duration, ts=config.ts, params=params)
                 for n in config.scenarios]
     guess_solver = dataclasses.replace(solver, differentiable=False)
-    controls = jnp.stack([ilqr.initial_guess(p, "lqr", guess_solver) for p in problems])
+    controls = jnp.stack([ilqr.initial_guess(p, "lqr", guess_solver).controls for p in problems])
     problems = _stack(problems)
     payloads = jnp.asarray(config.plant_payloads)
     state = {"controls": controls, "status": None, "step_s": []}

@@ -139,7 +139,7 @@ def test_cost_never_increases_and_solution_is_first_order_optimal(hover_solution
         scale = np.array([1000.0, 1000.0, 0.1, 0.1])
         return np.linalg.norm(np.where(free, grad * scale, 0.0))
 
-    initial_norm = free_gradient_norm(jnp.clip(initial, low, high))
+    initial_norm = free_gradient_norm(jnp.clip(initial.controls, low, high))
     final_norm = free_gradient_norm(solution.controls)
     # Tolerance: the free-channel gradient drops by at least 1e4 from the LQR guess.
     assert final_norm < 1e-4 * initial_norm, (final_norm, initial_norm)
@@ -242,7 +242,7 @@ def test_control_curvature_converges_in_fewer_iterations_to_a_stationary_point(o
         scale = jnp.array([1000.0, 1000.0, 0.1, 0.1])  # thrust and angle gradients on one footing
         return jnp.linalg.norm(jnp.where(free, jax.grad(cost_of)(controls) * scale, 0.0))
 
-    start = free_gradient_norm(jnp.clip(initial, low, high), problem)
+    start = free_gradient_norm(jnp.clip(initial.controls, low, high), problem)
     runs = {name: [] for name in configs}
     for i in range(5):
         moved = problem._replace(initial_state=problem.initial_state.at[0].add(i * 1e-9))
@@ -281,8 +281,8 @@ def test_vmapped_batch_equals_one_by_one():
     problems = [scenarios.scenario_problem("hover", params=dj.Params(m3=m), **SHORT) for m in masses]
     initial = [ilqr.initial_guess(p, "hover", config) for p in problems]
     singles = [ilqr.solve(p, u, config) for p, u in zip(problems, initial)]
-    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *problems)
-    batch = jax.vmap(lambda p, u: ilqr.solve(p, u, config))(stacked, jnp.stack(initial))
+    stack = lambda trees: jax.tree.map(lambda *xs: jnp.stack(xs), *trees)  # noqa: E731
+    batch = jax.vmap(lambda p, u: ilqr.solve(p, u, config))(stack(problems), stack(initial))
     for i, single in enumerate(singles):
         np.testing.assert_allclose(batch.controls[i], single.controls, rtol=1e-9, atol=1e-6)
         np.testing.assert_allclose(batch.cost[i], single.cost, rtol=1e-10)
@@ -302,12 +302,43 @@ def test_bad_problems_are_refused():
         ilqr.solve(problem._replace(weights=problem.weights._replace(R=jnp.zeros((4, 4)))), guess)
     with pytest.raises(ValueError, match=r"must have shape \(100, 14\), got \(101, 14\)"):
         ilqr.solve(problem, guess[:-1])
+    closed = ilqr.initial_guess(problem, "lqr", ilqr.ILQRConfig(ts=SHORT["ts"]))
+    with pytest.raises(ValueError, match=r"guess states must have shape \(101, 14\), got \(100, 14\)"):
+        ilqr.solve(problem, closed._replace(states=closed.states[:-1]))
+    with pytest.raises(ValueError, match=r"initial guess gains\[7, 2, 5\]"):
+        ilqr.solve(problem, closed._replace(gains=closed.gains.at[7, 2, 5].set(jnp.nan)))
     with pytest.raises(ValueError, match="variant"):
         ilqr.ILQRConfig(variant="fast")
     with pytest.raises(ValueError, match=r"curvature_after = 0.0 must be > 0"):
         ilqr.ILQRConfig(curvature_after=0.0)
     with pytest.raises(ValueError, match=r"ts = 0.0 s must be > 0"):
         scenarios.scenario_problem("hover", duration=1.0, ts=0.0)
+
+
+def test_lqr_guess_start_stays_on_the_closed_loop_under_round_off():
+    """The open-loop model is unstable: replaying the LQR closed loop's controls open-loop departs from it.
+
+    50 s at Ts = 0.05 s: a relative 1e-12 change of the controls takes the
+    open-loop replay's cost from 6.6e5 to about 1.6e10 (the load tumbles);
+    the `InitialGuess` keeps the LQR gains, so its rollout stays on the closed
+    loop it came from.
+    """
+    config = ilqr.ILQRConfig(ts=0.05)
+    problem = scenarios.scenario_problem("hover", duration=50.0, ts=0.05)
+    guess = ilqr.initial_guess(problem, "lqr", config)
+    run = simulate(dj.lqr.lqr_policy(dj.lqr.design_lqr(config.step, problem.reference, problem.control_ref,
+                                                       problem.weights, problem.params, dj.hover_state(),
+                                                       dj.hover_control(problem.params))),
+                   problem.initial_state, problem.params, steps=1000, dt=0.05)
+    np.testing.assert_array_equal(guess.states, run.states)
+    np.testing.assert_array_equal(guess.controls, run.controls)
+    closed_loop_cost = float(total_cost(run.states, run.controls, problem.reference, problem.control_ref,
+                                        problem.weights))
+    start = jax.jit(lambda g: ilqr.initial_loop(problem, g, config).cost)
+    moved = guess._replace(controls=guess.controls * (1.0 + 1e-12))
+    assert float(start(guess)) == pytest.approx(closed_loop_cost, rel=1e-9)
+    assert float(start(moved)) == pytest.approx(closed_loop_cost, rel=1e-6)
+    assert float(start(moved.controls)) > 10.0 * closed_loop_cost  # the bare controls, replayed open-loop
 
 
 def test_numerical_divergence_ends_with_status_not_exception():

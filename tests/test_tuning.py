@@ -115,7 +115,7 @@ class Setup:
         self.problems = tuning._stack([problem])
         self.implicit = ilqr.ILQRConfig(ts=TS, max_iterations=40, tolerance=1e-12)
         self.unrolled = ilqr.ILQRConfig(ts=TS, max_iterations=10, tolerance=1e-12)
-        self.u0 = ilqr.initial_guess(problem, "hover", self.implicit)[None]
+        self.u0 = ilqr.initial_guess(problem, "hover", self.implicit).controls[None]
         self.payloads = jnp.array([330.0])
         self.coefficients = tuning.ObjectiveCoefficients()
         self.log_weights = tuning.paper_log_weights()
