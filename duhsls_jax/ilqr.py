@@ -158,7 +158,7 @@ class ILQRSolution(NamedTuple):
 
     states: jnp.ndarray  # X_opt, (N + 1, 14)
     controls: jnp.ndarray  # u_opt, (N, 4)
-    gains: jnp.ndarray  # K_k, (N, 4, 14): du = K (x - x_opt) for the online law
+    gains: jnp.ndarray  # K_k, (N, 4, 14): du = K (x - x_opt), online law (the guess's before a backward pass)
     feedforward: jnp.ndarray  # k_k of the last backward pass, (N, 4)
     cost: jnp.ndarray  # J at the solution
     cost_history: jnp.ndarray  # (max_iterations + 1,): J after each attempt, padded with the last value
