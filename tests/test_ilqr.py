@@ -368,3 +368,13 @@ def test_online_policy_reproduces_the_optimal_trajectory_on_the_nominal_plant(ho
         ilqr.ilqr_policy(solution), problem.initial_state, problem.params, steps=steps, dt=config.ts
     )
     np.testing.assert_allclose(run.states, solution.states, atol=1e-8)
+
+
+def test_warm_start_from_a_solution_starts_on_it_and_stays(hover_solution):
+    """InitialGuess(solution...) rolls the online law out: the start is the optimum, already converged."""
+    problem, config, _, solution = hover_solution
+    warm = ilqr.solve(problem, ilqr.InitialGuess(solution.controls, solution.states, solution.gains), config)
+    assert float(warm.cost_history[0]) == pytest.approx(float(solution.cost), rel=1e-12)
+    assert ilqr.status_name(warm.status) == "converged"
+    assert int(warm.iterations) <= 1
+    assert float(warm.cost) <= float(solution.cost) * (1 + 1e-12)
