@@ -99,6 +99,7 @@ def cmd_simulate(args) -> int:
 def cmd_solve(args) -> int:
     """Solve one problem with iLQR and write solution.json / solution.npz."""
     import jax
+    import jax.numpy as jnp
     import numpy as np
 
     from . import ilqr, scenarios
@@ -107,7 +108,8 @@ def cmd_solve(args) -> int:
     params = Params(m3=args.payload)
     require_feasible_payload(params)
     problem = scenarios.scenario_problem(
-        args.scenario, duration=args.duration, ts=args.ts, params=params, control_ref=args.control_ref
+        args.scenario, duration=args.duration, ts=args.ts, params=params, control_ref=args.control_ref,
+        dtype=jnp.dtype(args.dtype),
     )
     config = ilqr.ILQRConfig(
         ts=args.ts,
@@ -174,6 +176,7 @@ def solution_report(problem, config, solution, compile_s, solve_s) -> dict:
         "ts": config.ts,
         "horizon_steps": int(problem.control_ref.shape[0]),
         "integrator": config.integrator,
+        "dtype": str(states.dtype),
         "variant": config.variant,
         "control_curvature": config.control_curvature,
         "stationarity_check": config.stationarity_check,
@@ -256,6 +259,8 @@ def build_parser() -> argparse.ArgumentParser:
     solve.add_argument("--payload", type=float, default=300.0, help="load mass m3, kg")
     solve.add_argument("--max-iterations", type=int, default=100)
     solve.add_argument("--tolerance", type=float, default=1e-6, help="relative cost decrease to stop")
+    solve.add_argument("--dtype", choices=("float64", "float32"), default="float64",
+                       help="precision of the problem and the solve (float32: about 2x faster at N = 5000)")
     solve.add_argument("--gauss-newton", action="store_true",
                        help="the paper's Gauss-Newton iLQR and Step 5 stop: no control curvature, "
                             "no stationarity check (see ILQRConfig)")

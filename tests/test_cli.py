@@ -70,6 +70,14 @@ def test_solve_writes_the_whole_problem(tmp_path):
         assert f["reference"].shape == (11, 14)
 
 
+def test_solve_in_float32(tmp_path):
+    rc = cli.main(["solve", "--duration", "1.0", "--ts", "0.1", "--dtype", "float32", "--out", str(tmp_path)])
+    assert rc in (0, 3)
+    assert json.loads((tmp_path / "solution.json").read_text())["dtype"] == "float32"
+    with np.load(tmp_path / "solution.npz") as f:
+        assert f["states"].dtype == np.float32 and f["gains"].dtype == np.float32
+
+
 def test_infeasible_payload_is_refused_with_value_and_limit(tmp_path, capsys):
     rc = cli.main(["solve", "--payload", "600", "--duration", "1", "--out", str(tmp_path)])
     assert rc == 2
