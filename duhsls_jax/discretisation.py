@@ -30,7 +30,7 @@ from .wind import WindProfile
 VectorField = Callable[..., jnp.ndarray]
 INTEGRATORS = ("rk4", "euler")
 FORMS = ("closed", "autodiff")
-_LINEARIZE_CHUNK = 256  # time steps linearised together (vmapped) in one chunk
+LINEARIZE_CHUNK = 1024  # default time steps linearised together (vmapped) in one chunk (`_over_steps`)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -233,7 +233,8 @@ def rollout(step: Discretisation, initial_state, controls, params: Params, t0=0.
     return jnp.concatenate([initial_state[None], states])
 
 
-def linearize(step: Discretisation, states, controls, params: Params, t0=0.0, costates=None):
+def linearize(step: Discretisation, states, controls, params: Params, t0=0.0, costates=None, *,
+              chunk: int = LINEARIZE_CHUNK):
     """A_k = dF_d/dX and B_k = dF_d/du along a trajectory, all k at once (in vmapped chunks).
 
     Args:
@@ -243,6 +244,7 @@ def linearize(step: Discretisation, states, controls, params: Params, t0=0.0, co
             control curvature (`control_curvature`), from the same
             evaluation of the vector field's Jacobians where the field has a
             closed form for it (the DUH-SLS model: `dynamics.thrust_angle_curvature`).
+        chunk: time steps vmapped together (`_over_steps`; a static size).
 
     Returns:
         A (N, 14, 14) and B (N, 14, 4); with `costates`, (A, B, curvature (N, 4)).
@@ -255,7 +257,7 @@ def linearize(step: Discretisation, states, controls, params: Params, t0=0.0, co
         check_shape("costates", costates, (n, states.shape[-1]))
     times = t0 + step.dt * jnp.arange(n, dtype=controls.dtype)
 
-    def chunk(x, u, t, costate):  # a chunk of steps, (C, ...)
+    def at_steps(x, u, t, costate):  # a chunk of steps, (C, ...)
         # A Discretisation applies the chain rule through its stages; any other
         # step (a custom `ILQRConfig.dynamics`) is differentiated as a whole.
         if not isinstance(step, Discretisation):
@@ -269,26 +271,34 @@ def linearize(step: Discretisation, states, controls, params: Params, t0=0.0, co
         at_each_step = jax.vmap(functools.partial(_curvature_at, step, params))
         return A, B, at_each_step(x, u, t, costate, control_jacobian)
 
-    return _over_steps(chunk, states[:n], controls, times, costates, batched=True)
+    return _over_steps(at_steps, states[:n], controls, times, costates, batched=True, chunk=chunk)
 
 
-def _over_steps(fn, *per_step, batched=False):
-    """fn vmapped over the leading (time) axis of its arguments, in chunks of the horizon.
+def _over_steps(fn, *per_step, batched=False, chunk=LINEARIZE_CHUNK):
+    """fn vmapped over the leading (time) axis of its arguments, in chunks of `chunk` steps.
 
-    Chunks keep the intermediates in cache (measured 1.6x for the Jacobians
-    at N = 5000); padding to whole chunks compiles the body once. `batched`:
+    Chunks keep the intermediates in cache; every kernel of the body is
+    launched once per chunk, so short chunks pay in dispatch. Which wins
+    depends on the cores the computation gets (measured, session 9, the
+    linearisation with costates at N = 5000, one process, medians of 9):
+    with both cores of this 2-core machine, chunks of 256 / 512 / 1024 /
+    2048 / all 5000 steps took 69 / 60 / 59 / 84 / 91 ms in one run and
+    128 / 256 / 512 / 1024 steps 73 / 65 / 57 / 55 ms in another; on one
+    core (taskset), which is what each device of a sharded CPU sweep gets
+    (`monte_carlo`), 67 / 61 / 67 / 81 ms. Padding to whole chunks
+    compiles the body once. `batched`:
     fn takes a whole chunk (leading axis C) itself, no vmap.
     """
     n = per_step[0].shape[0]  # None arguments pass through (an empty pytree)
     apply = fn if batched else jax.vmap(fn)
-    if n <= _LINEARIZE_CHUNK:
+    if n <= chunk:
         return apply(*per_step)
-    chunks = -(-n // _LINEARIZE_CHUNK)
-    pad = chunks * _LINEARIZE_CHUNK - n
+    chunks = -(-n // chunk)
+    pad = chunks * chunk - n
 
     def padded(a):
         a = jnp.concatenate([a, jnp.broadcast_to(a[-1:], (pad,) + a.shape[1:])])
-        return a.reshape((chunks, _LINEARIZE_CHUNK) + a.shape[1:])
+        return a.reshape((chunks, chunk) + a.shape[1:])
 
     result = jax.lax.map(lambda a: apply(*a), jax.tree.map(padded, per_step))
     return jax.tree.map(lambda r: r.reshape((-1,) + r.shape[2:])[:n], result)

@@ -36,7 +36,7 @@ import numpy as np
 
 from ._checks import check_finite, check_shape
 from .cost import CostWeights, total_cost, validate_weights
-from .discretisation import Discretisation, linearize, model_step
+from .discretisation import LINEARIZE_CHUNK, Discretisation, linearize, model_step
 from .dynamics import hover_control, hover_state
 from .geometry import NUM_CONTROLS
 from .lqr import design_lqr, lqr_policy, riccati_backward
@@ -116,6 +116,13 @@ class ILQRConfig:
             "paper" variant) the Gauss-Newton solve of tracking condition 2
             (N = 5000) stops at 19 iterations 0.28 % above the cost it
             reaches later.
+        linearize_chunk: time steps linearised together (vmapped) in one
+            chunk of the horizon (`discretisation.linearize`). Larger chunks
+            launch fewer kernels, smaller ones stay in cache: on the 2-core
+            test machine 1024 (the default) is fastest for a solve that has
+            both cores and 256 for one that has one core (each device of a
+            sharded CPU sweep, which `monte_carlo` sets); README, session 9.
+            It changes only the order of operations (round-off).
     """
 
     ts: float = 0.01
@@ -136,6 +143,7 @@ class ILQRConfig:
     control_curvature: bool = True
     curvature_after: float = 1e-2
     stationarity_check: bool = True
+    linearize_chunk: int = LINEARIZE_CHUNK
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -146,6 +154,8 @@ class ILQRConfig:
             raise ValueError(f"tolerance = {self.tolerance} must be > 0")
         if not self.curvature_after > 0:
             raise ValueError(f"curvature_after = {self.curvature_after} must be > 0")
+        if int(self.linearize_chunk) != self.linearize_chunk or self.linearize_chunk < 1:
+            raise ValueError(f"linearize_chunk = {self.linearize_chunk!r} must be a whole number >= 1")
 
     @property
     def step(self) -> Discretisation:
@@ -254,10 +264,10 @@ def _iteration(config: ILQRConfig, problem: ILQRProblem, loop: _Loop) -> _Loop:
     curvature = None
     if config.control_curvature and config.variant == "robust" and not config.differentiable:
         A, B, curvature = linearize(step, loop.states, loop.controls, problem.params,
-                                    costates=loop.value_gradient)
+                                    costates=loop.value_gradient, chunk=config.linearize_chunk)
         curvature = jnp.where(loop.curvature_on, curvature, 0.0)
     else:
-        A, B = linearize(step, loop.states, loop.controls, problem.params)
+        A, B = linearize(step, loop.states, loop.controls, problem.params, chunk=config.linearize_chunk)
     lx = (loop.states[:-1] - problem.reference[:-1]) @ Q
     lu = (loop.controls - problem.control_ref) @ R
     terminal_gradient = F @ (loop.states[-1] - problem.reference[-1])

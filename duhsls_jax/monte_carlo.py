@@ -214,10 +214,19 @@ def _problem(config: SweepConfig, params: Params, initial_state=None, dtype=None
                                       initial_state=initial_state, dtype=dtype)
 
 
-def _solver_config(config: SweepConfig) -> ilqr.ILQRConfig:
+def _solver_config(config: SweepConfig, devices=()) -> ilqr.ILQRConfig:
+    """The iLQR settings of the sweep's designs; `devices`: the mesh a redesign solve runs on, one per device.
+
+    On several CPU devices each solve has one core, where 256-step chunks
+    linearise fastest (`ILQRConfig.linearize_chunk`; measured, session 9:
+    four redesign runs at N = 5000 on two devices took 3.6-4.2 s with 256
+    against 4.0-4.7 s with the default 1024).
+    """
+    one_core_each = len(devices) > 1 and all(d.platform == "cpu" for d in devices)
     return ilqr.ILQRConfig(ts=config.ts, integrator=config.integrator, max_iterations=config.max_iterations,
                            tolerance=config.tolerance, control_curvature=not config.gauss_newton,
-                           stationarity_check=not config.gauss_newton)
+                           stationarity_check=not config.gauss_newton,
+                           linearize_chunk=256 if one_core_each else ilqr.ILQRConfig.linearize_chunk)
 
 
 def design_nominal(config: SweepConfig, dtype=None) -> ilqr.ILQRSolution:
@@ -267,8 +276,11 @@ def window_steps(config: SweepConfig) -> int:
     return max(1, min(config.steps, int(round(config.marginal_window_s / config.ts))))
 
 
-def _batch(config: SweepConfig, design, initial_state, payload_mass, base_params, window):
+def _batch(config: SweepConfig, solver: ilqr.ILQRConfig, design, initial_state, payload_mass, base_params,
+           window):
     """Metrics of a batch of runs: mapped over initial_state (B, 14) and payload_mass (B,).
+
+    `solver`: the redesign solves' settings (`_solver_config`).
 
     Robust mode vmaps the runs; redesign mode maps them in batches of
     `config.redesign_batch_size` (`SweepConfig`).
@@ -281,7 +293,6 @@ def _batch(config: SweepConfig, design, initial_state, payload_mass, base_params
         if config.mode == "robust":
             solution = design
         else:
-            solver = _solver_config(config)
             solution = ilqr._solve(problem, ilqr.initial_guess(problem, config.redesign_init, solver), solver)
         run = _simulate(ilqr.ilqr_policy(solution), x0, p, steps=config.steps, dt=config.ts, wind=None,
                         substeps=1, method=config.integrator)
@@ -316,7 +327,8 @@ def _compiled_batch(config, mesh, args):
     batch, replicated = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
     # shard_map: every device runs its own runs' loops (a redesign's iLQR
     # while loop included) with no collective until the final gather.
-    per_device = jax.shard_map(lambda *a: _batch(config, *a), mesh=mesh, check_vma=False,
+    solver = _solver_config(config, list(mesh.devices.flat))
+    per_device = jax.shard_map(lambda *a: _batch(config, solver, *a), mesh=mesh, check_vma=False,
                                in_specs=(PartitionSpec(), PartitionSpec("batch"), PartitionSpec("batch"),
                                          PartitionSpec(), PartitionSpec()),
                                out_specs=PartitionSpec("batch"))

@@ -16,7 +16,7 @@ from jax.test_util import check_grads
 
 import duhsls_jax as dj
 from duhsls_jax import ilqr, scenarios
-from duhsls_jax.discretisation import Discretisation, ModelVectorField, linearize
+from duhsls_jax.discretisation import LINEARIZE_CHUNK, Discretisation, ModelVectorField, linearize
 from duhsls_jax.dynamics import closed_form_jacobians, closed_form_state_derivative, spd_solve
 
 
@@ -82,14 +82,16 @@ def test_step_jacobians_match_jacfwd_of_the_reference_step(random_batch, params,
     assert _scaled_error(next_fast, next_ref) < 1e-12
 
 
-def test_chunked_linearize_equals_one_vmap(params):
-    # Longer than one chunk and not a whole number of chunks: exercises the padding.
+@pytest.mark.parametrize("chunk", [256, LINEARIZE_CHUNK])
+def test_chunked_linearize_equals_one_vmap(params, chunk):
+    # 600 steps: in chunks of 256, not a whole number of chunks (exercises the padding);
+    # by default (1024) one chunk, no map.
     rng = np.random.default_rng(3)
     n = 600
     states = jnp.asarray(scenarios.table4_state()) + 0.01 * jnp.asarray(rng.standard_normal((n + 1, 14)))
     controls = jnp.tile(dj.hover_control(params), (n, 1))
     step = dj.model_step(0.01)
-    A, B = linearize(step, states, controls, params)
+    A, B = linearize(step, states, controls, params, chunk=chunk)
     times = 0.01 * jnp.arange(n, dtype=controls.dtype)
     A_ref, B_ref = jax.vmap(step.jacobians, in_axes=(0, 0, 0, None))(states[:n], controls, times, params)
     assert A.shape == (n, 14, 14) and B.shape == (n, 14, 4)

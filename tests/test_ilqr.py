@@ -224,8 +224,13 @@ def test_control_curvature_converges_in_fewer_iterations_to_a_stationary_point(o
     # start by 1e-9 m, 8 times, gave Gauss-Newton 33-50 iterations, 47-75 rollouts and a free
     # gradient of 1.2e-2 to 7.0e-2 of the guess's; the default 21-29, 25-36 and 2.9e-4 to 4.8e-3
     # (session 7, the session-6 and the session-7 code alike: any change in the order of the
-    # sums moves a single solve around inside those ranges; costs 1e-4 apart at most). So the
-    # properties are held over five such starts: medians, and every solve converged.
+    # sums moves a single solve around inside those ranges). Costs (session 9, 8 starts, each
+    # method, before and after the linearisation's chunk change): 3.0216e6 to 3.0239e6 (a spread
+    # of 7.7e-4), the median of the first five 1e-5 (before) and 3.4e-5 (after) apart between the
+    # two methods, in either direction. So the properties are held over five such starts:
+    # medians, every solve converged, and the default's cost not above Gauss-Newton's by more
+    # than 1e-4 (a stop short of the optimum is larger: Gauss-Newton's Step-5 stop alone ended
+    # 1.4e-3 above the default at N = 1000 in session 7).
     problem, initial, _ = overshooting_hover
     default = ilqr.ILQRConfig(ts=0.01, max_iterations=100)
     gauss_newton = dataclasses.replace(default, control_curvature=False, stationarity_check=False)
@@ -258,7 +263,7 @@ def test_control_curvature_converges_in_fewer_iterations_to_a_stationary_point(o
     default_runs, gauss_newton_runs = (np.median(np.array(runs[name]), axis=0) for name in configs)
     assert default_runs[0] <= 0.7 * gauss_newton_runs[0]  # iterations
     assert default_runs[1] <= 0.7 * gauss_newton_runs[1]  # rollouts
-    np.testing.assert_allclose(default_runs[2], gauss_newton_runs[2], rtol=3e-5)
+    assert default_runs[2] <= gauss_newton_runs[2] * (1 + 1e-4), (default_runs[2], gauss_newton_runs[2])
     assert default_runs[3] < 3e-3  # first-order optimality: the free gradient fell 300x at least
     assert gauss_newton_runs[3] > 5 * default_runs[3]
 
@@ -311,6 +316,8 @@ def test_bad_problems_are_refused():
         ilqr.ILQRConfig(variant="fast")
     with pytest.raises(ValueError, match=r"curvature_after = 0.0 must be > 0"):
         ilqr.ILQRConfig(curvature_after=0.0)
+    with pytest.raises(ValueError, match=r"linearize_chunk = 0 must be a whole number >= 1"):
+        ilqr.ILQRConfig(linearize_chunk=0)
     with pytest.raises(ValueError, match=r"ts = 0.0 s must be > 0"):
         scenarios.scenario_problem("hover", duration=1.0, ts=0.0)
 

@@ -111,8 +111,8 @@ def test_batched_sweep_equals_python_loop(config, design, sweep):
 @pytest.mark.slow  # one more compile; the Python-loop test already checks the sharded path
 def test_mesh_of_one_device_equals_plain_vmap(config, design):
     states, masses = mc.initial_states(config), mc.run_masses(config)
-    plain = jax.jit(lambda *a: mc._batch(config, *a))(design, jnp.asarray(states), jnp.asarray(masses),
-                                                     config.params, mc.window_steps(config))
+    batch = jax.jit(lambda *a: mc._batch(config, mc._solver_config(config), *a))
+    plain = batch(design, jnp.asarray(states), jnp.asarray(masses), config.params, mc.window_steps(config))
     sharded = mc.evaluate_runs(config, states, masses, design=design, devices=jax.devices()[:1])
     for key in FIELDS:
         np.testing.assert_allclose(sharded[key], np.asarray(getattr(plain, key)), rtol=1e-10, atol=1e-10)
@@ -295,3 +295,16 @@ def test_redesign_batch_size_changes_speed_only():
                                    rtol=1e-9, atol=1e-9, err_msg=name)
     with pytest.raises(ValueError, match="redesign_batch_size = 0"):
         dataclasses.replace(config, redesign_batch_size=0)
+
+
+def test_redesign_solves_on_one_core_each_linearise_in_short_chunks():
+    # A sharded CPU sweep gives each solve one core, where 256-step chunks are fastest; a solve
+    # with the whole machine (one device) or an accelerator keeps the default.
+    config = mc.SweepConfig(**SMALL)
+    cpu, gpu = argparse.Namespace(platform="cpu"), argparse.Namespace(platform="gpu")
+    default = ilqr.ILQRConfig().linearize_chunk
+    assert default == 1024
+    assert mc._solver_config(config).linearize_chunk == default
+    assert mc._solver_config(config, [cpu]).linearize_chunk == default
+    assert mc._solver_config(config, [cpu, cpu]).linearize_chunk == 256
+    assert mc._solver_config(config, [gpu, gpu]).linearize_chunk == default
