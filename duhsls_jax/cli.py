@@ -206,12 +206,12 @@ def cmd_reproduce(args) -> int:
     overrides = {k: v for k, v in (("duration", args.duration), ("ts", args.ts)) if v is not None}
     config = dataclasses.replace(config, montecarlo=not args.skip_montecarlo, **overrides)
     def montecarlo(out_dir):
-        from . import monte_carlo
+        from . import monte_carlo, sweep_report
 
         sweep = monte_carlo.SweepConfig(duration=config.duration, ts=config.ts,
                                         runs_per_mass=args.montecarlo_runs_per_mass)
         report = monte_carlo.run_sweep(sweep, out_dir)
-        return report | {"table6_markdown": monte_carlo.table6_markdown(report)}
+        return report | {"table6_markdown": sweep_report.table6_markdown(report)}
 
     try:
         results = reproduce.run_reproduce(args.out, config, montecarlo_runner=montecarlo)

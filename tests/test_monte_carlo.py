@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from duhsls_jax import ilqr, metrics
+from duhsls_jax import ilqr, metrics, sweep_report
 from duhsls_jax import monte_carlo as mc
 from duhsls_jax.params import Params
 from duhsls_jax.simulation import simulate
@@ -129,9 +129,9 @@ def test_statistics_on_hand_made_runs():
                 max_angle_deg=np.array([10.0, 95.0, 10.0, np.nan]),
                 saturation_fraction=np.array([0.0, 0.0, 0.5, 0.0]), saturated=np.array([0, 0, 1, 0]),
                 diverged=np.array([False, False, False, True]), converged=np.ones(4, bool))
-    np.testing.assert_array_equal(mc.classify_runs(config, runs), [0, 2, 1, 2])
+    np.testing.assert_array_equal(sweep_report.classify_runs(config, runs), [0, 2, 1, 2])
     swung = runs | dict(max_angle_deg=np.array([70.0, 10.0, 10.0, 10.0]))  # past 60 deg, not 90: marginal
-    assert mc.classify_runs(config, swung)[0] == mc.MARGINAL
+    assert sweep_report.classify_runs(config, swung)[0] == sweep_report.MARGINAL
     row = mc.summarise(config, runs)["300"]
     finite = errors[:3]
     half = 1.96 * finite.std() / math.sqrt(3)
