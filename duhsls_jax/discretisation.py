@@ -250,8 +250,10 @@ def linearize(step: Discretisation, states, controls, params: Params, t0=0.0, co
         A (N, 14, 14) and B (N, 14, 4); with `costates`, (A, B, curvature (N, 4)).
 
     Raises:
-        ValueError: costates of another shape than (N, 14).
+        ValueError: costates of another shape than (N, 14); a chunk that is not a whole number >= 1.
     """
+    if int(chunk) != chunk or chunk < 1:
+        raise ValueError(f"chunk = {chunk!r} must be a whole number >= 1")
     n = controls.shape[0]
     if costates is not None:
         check_shape("costates", costates, (n, states.shape[-1]))

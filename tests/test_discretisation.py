@@ -227,6 +227,8 @@ def test_linearize_with_costates_adds_the_curvature_and_keeps_the_jacobians(star
     assert np.max(np.asarray(curvature)) > 0.0
     with pytest.raises(ValueError, match=r"costates must have shape \(3, 14\), got \(3, 13\)"):
         dj.linearize(SINE_STEP, states, controls, params, costates=costates[:, :13])
+    with pytest.raises(ValueError, match=r"chunk = 0 must be a whole number >= 1"):
+        dj.linearize(SINE_STEP, states, controls, params, chunk=0)
 
 
 @jax.jit
