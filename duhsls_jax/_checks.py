@@ -23,6 +23,12 @@ def check_shape(name: str, value, shape: tuple) -> None:
         raise ValueError(f"{name} must have shape {tuple(shape)}, got {actual}")
 
 
+def check_count(name: str, value) -> None:
+    """Raise ValueError unless `value` is a whole number >= 1 (a static setting: always checked)."""
+    if int(value) != value or value < 1:
+        raise ValueError(f"{name} = {value!r} must be a whole number >= 1")
+
+
 def check_finite(name: str, value) -> None:
     """Raise ValueError naming the first non-finite entry of a concrete array."""
     if not is_concrete(value):

@@ -16,7 +16,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-from ._checks import check_shape
+from ._checks import check_count, check_shape
 from .dynamics import (
     _state_derivative,
     closed_form_jacobians,
@@ -110,8 +110,7 @@ class Discretisation:
             raise ValueError(f"integrator {self.method!r} is unknown: use one of {INTEGRATORS}")
         if not self.dt > 0:
             raise ValueError(f"time step dt = {self.dt!r} must be > 0")
-        if int(self.substeps) != self.substeps or self.substeps < 1:
-            raise ValueError(f"substeps = {self.substeps!r} must be a whole number >= 1")
+        check_count("substeps", self.substeps)
 
     def _tableau(self, dtype):
         """Per stage of a substep: its time offset, where the next stage point lies, its weight (in steps)."""
@@ -252,8 +251,7 @@ def linearize(step: Discretisation, states, controls, params: Params, t0=0.0, co
     Raises:
         ValueError: costates of another shape than (N, 14); a chunk that is not a whole number >= 1.
     """
-    if int(chunk) != chunk or chunk < 1:
-        raise ValueError(f"chunk = {chunk!r} must be a whole number >= 1")
+    check_count("chunk", chunk)
     n = controls.shape[0]
     if costates is not None:
         check_shape("costates", costates, (n, states.shape[-1]))

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import check_finite, check_shape
+from ._checks import check_count, check_finite, check_shape
 from .cost import CostWeights, total_cost, validate_weights
 from .discretisation import LINEARIZE_CHUNK, Discretisation, linearize, model_step
 from .dynamics import hover_control, hover_state
@@ -154,8 +154,7 @@ class ILQRConfig:
             raise ValueError(f"tolerance = {self.tolerance} must be > 0")
         if not self.curvature_after > 0:
             raise ValueError(f"curvature_after = {self.curvature_after} must be > 0")
-        if int(self.linearize_chunk) != self.linearize_chunk or self.linearize_chunk < 1:
-            raise ValueError(f"linearize_chunk = {self.linearize_chunk!r} must be a whole number >= 1")
+        check_count("linearize_chunk", self.linearize_chunk)
 
     @property
     def step(self) -> Discretisation:

@@ -63,6 +63,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import ilqr, metrics, scenarios
+from ._checks import check_count
 from .params import DEG, Params
 from .simulation import _simulate
 from .sweep_report import json_safe, run_masses, summarise, table6_markdown, write_outputs
@@ -151,8 +152,7 @@ class SweepConfig:
         if not self.masses or any(not m > 0 for m in self.masses):
             raise ValueError(f"masses = {self.masses!r} must be a non-empty list of positive kg")
         for name in ("runs_per_mass", "chunk_size", "max_iterations", "redesign_batch_size"):
-            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
-                raise ValueError(f"{name} = {getattr(self, name)!r} must be a whole number >= 1")
+            check_count(name, getattr(self, name))
         if not self.ts > 0 or self.steps < 1:
             raise ValueError(f"duration = {self.duration} s and ts = {self.ts} s give no whole step")
         for name in ("unstable_position_error_m", "unstable_angle_deg", "marginal_angle_deg",

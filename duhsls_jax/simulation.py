@@ -18,7 +18,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._checks import check_finite, check_shape
+from ._checks import check_count, check_finite, check_shape
 from .discretisation import model_step
 from .geometry import NUM_STATES
 from .params import Params, control_limits
@@ -98,8 +98,7 @@ def simulate(
     """
     check_shape("initial_state", initial_state, (NUM_STATES,))
     check_finite("initial_state", initial_state)
-    if int(steps) != steps or steps < 1:
-        raise ValueError(f"steps = {steps!r} must be a whole number >= 1")
+    check_count("steps", steps)
     return _simulate(
         policy, jnp.asarray(initial_state), params,
         steps=int(steps), dt=float(dt), wind=wind, substeps=int(substeps), method=method,
