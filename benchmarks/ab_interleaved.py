@@ -10,7 +10,7 @@ and `linearize` (lowering and XLA compile times apart for the solver), then
 times them in rounds whose order alternates (base first in even rounds), so a
 drift of the shared machine's speed falls on both alike. Writes a JSON of
 medians and minima (ms), compile times (s) and each solution (iterations,
-cost, status).
+cost, status) to `<output-dir>/<name>.json` (default `benchmarks/results/`).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from .common import RESULTS_DIR, base_comparison_args, machine_info
+from .common import base_comparison_args, machine_info
 
 SOLVE_ROUNDS = 5  # whole solves take seconds: fewer rounds
 
@@ -88,7 +88,8 @@ def main(argv=None) -> None:
                 records[tag][f"{name}_min_ms"] = 1e3 * min(values)
         results["horizons"][n] = records
         print(n, json.dumps(records, indent=1), flush=True)
-    path = RESULTS_DIR / f"{args.name}.json"
+    args.output_dir.mkdir(parents=True, exist_ok=True)
+    path = args.output_dir / f"{args.name}.json"
     path.write_text(json.dumps(results, indent=1))
     print(f"wrote {path}")
 

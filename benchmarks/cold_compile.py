@@ -7,7 +7,7 @@ compilation cache off and the checkout's directory first on `sys.path`, builds
 the hover problem (Ts = 0.01 s, float64, RK4, the LQR guess) and times
 lowering and XLA compilation of `ilqr._solve` apart. Base and this tree
 alternate, so a drift of the shared machine's speed falls on both alike.
-Writes `benchmarks/results/<name>.json`.
+Writes `<output-dir>/<name>.json` (default `benchmarks/results/`).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from .common import RESULTS_DIR, base_comparison_args, machine_info
+from .common import base_comparison_args, machine_info
 
 _CHILD = """
 import json, sys, time
@@ -55,7 +55,8 @@ def main(argv=None) -> None:
                 record = {"tree": tag, "horizon": n, "round": r, **_measure(trees[tag], n)}
                 results["runs"].append(record)
                 print(json.dumps(record), flush=True)
-    path = RESULTS_DIR / f"{args.name}.json"
+    args.output_dir.mkdir(parents=True, exist_ok=True)
+    path = args.output_dir / f"{args.name}.json"
     path.write_text(json.dumps(results, indent=1))
     print(f"wrote {path}")
 

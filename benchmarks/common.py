@@ -153,10 +153,11 @@ def plot_iteration_times(path: Path, records: list[dict[str, Any]], baseline: li
 
 
 def base_comparison_args(argv, description: str, rounds: int, name: str, base_help: str):
-    """The arguments of a comparison against a base checkout: base, --horizons, --rounds, --name."""
+    """Arguments of a comparison against a base checkout: base, --horizons, --rounds, --name, --output-dir."""
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("base", type=Path, help=base_help)
     parser.add_argument("--horizons", default="1000,5000")
     parser.add_argument("--rounds", type=int, default=rounds)
     parser.add_argument("--name", default=name)
+    parser.add_argument("--output-dir", type=Path, default=RESULTS_DIR, help="where <name>.json goes")
     return parser.parse_args(argv)

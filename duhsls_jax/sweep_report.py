@@ -1,7 +1,7 @@
 """A Monte Carlo sweep's report: per-run verdicts, per-mass statistics, Table 6, Figure 12, the files.
 
 Works on what `monte_carlo.run_sweep` gathers: per-run metrics as a dict of
-NumPy arrays (the `monte_carlo.RunMetrics` fields, runs in `run_masses`
+NumPy arrays (the `sweep_batch.RunMetrics` fields, runs in `run_masses`
 order) and the montecarlo.json content built from them. Verdicts are made
 here from the stored metrics, so a changed threshold re-classifies a
 finished sweep without rerunning it.
@@ -19,7 +19,7 @@ import numpy as np
 from . import ilqr, metrics
 
 if TYPE_CHECKING:
-    from .monte_carlo import SweepConfig
+    from .sweep_config import SweepConfig
 
 VERDICTS = ("stable", "marginally stable", "unstable")
 STABLE, MARGINAL, UNSTABLE = 0, 1, 2

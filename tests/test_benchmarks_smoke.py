@@ -63,3 +63,27 @@ def test_batch_solve_map_option():
     assert parse_args(["--batch-solve-map", "0"]).batch_solve_map == 0  # 0: vmap the whole batch
     with pytest.raises(SystemExit):
         parse_args(["--batch-solve-map", "-1"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("tool", ["cold_compile", "ab_interleaved"])
+def test_comparison_tools_write_both_trees(tool, tmp_path):
+    # This checkout as its own base, the smallest horizon, one round.
+    command = [sys.executable, "-m", f"benchmarks.{tool}", str(ROOT), "--horizons", "20", "--rounds", "1",
+               "--name", "smoke", "--output-dir", str(tmp_path)]
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-4000:]
+    payload = json.loads((tmp_path / "smoke.json").read_text())
+    assert payload["machine"]["cpu_count"] >= 1 and Path(payload["base"]) == ROOT
+    if tool == "cold_compile":
+        runs = payload["runs"]
+        assert sorted(r["tree"] for r in runs) == ["base", "new"]
+        assert all(r["horizon"] == 20 and r["lower_s"] > 0 and r["compile_s"] > 0 for r in runs)
+    else:
+        records = payload["horizons"]["20"]
+        assert set(records) == {"base", "new"}
+        for record in records.values():
+            assert record["solver_compile_s"] > 0 and record["status"] == 0  # converged
+            assert 0 < record["linearize_min_ms"] <= record["linearize_median_ms"]
+        # The same code on both sides: the same solution.
+        assert records["base"]["cost"] == records["new"]["cost"]

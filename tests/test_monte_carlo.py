@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from duhsls_jax import ilqr, metrics, sweep_report
+from duhsls_jax import ilqr, metrics, scenarios, sweep_batch, sweep_config, sweep_report
 from duhsls_jax import monte_carlo as mc
 from duhsls_jax.params import Params
 from duhsls_jax.simulation import simulate
@@ -82,7 +82,7 @@ def test_config_and_draws(config):
     assert mc.parse_masses("200, 510") == (200.0, 510.0)
     assert config.num_runs == 9 and config.steps == 40
     states = mc.initial_states(config)
-    offset = states - np.asarray(mc.scenarios.table4_state())
+    offset = states - np.asarray(scenarios.table4_state())
     widths = mc.disturbance_half_widths(config)
     assert np.all(np.abs(offset) <= widths) and np.all(offset[:, 7:] == 0.0)
     assert np.all(np.abs(offset[:, :7]) > 0)
@@ -111,7 +111,7 @@ def test_batched_sweep_equals_python_loop(config, design, sweep):
 @pytest.mark.slow  # one more compile; the Python-loop test already checks the sharded path
 def test_mesh_of_one_device_equals_plain_vmap(config, design):
     states, masses = mc.initial_states(config), mc.run_masses(config)
-    batch = jax.jit(lambda *a: mc._batch(config, mc._solver_config(config), *a))
+    batch = jax.jit(lambda *a: sweep_batch._batch(config, sweep_config.solver_config(config), *a))
     plain = batch(design, jnp.asarray(states), jnp.asarray(masses), config.params, mc.window_steps(config))
     sharded = mc.evaluate_runs(config, states, masses, design=design, devices=jax.devices()[:1])
     for key in FIELDS:
@@ -239,8 +239,14 @@ def test_two_cpu_devices_match_one(config, sweep, tmp_path):
         jax.config.update("jax_enable_x64", True)
         jax.config.update("jax_num_cpu_devices", 2)
         from duhsls_jax import monte_carlo as mc
+        from duhsls_jax import sweep_batch
         report = mc.run_sweep(mc.SweepConfig(**{SMALL!r}), {str(tmp_path / "two")!r}, progress=False)
         assert report["settings"]["devices"] == 2, report["settings"]["devices"]
+        # No collective in the sharded program: a device that finishes first
+        # must not wait for the other inside XLA (its CPU runtime aborts after 40 s).
+        programs = [compiled.as_text() for compiled in sweep_batch._COMPILED.values()]
+        collectives = ("all-gather", "all-reduce", "all-to-all", "collective-permute")
+        assert programs and not any(op in text for text in programs for op in collectives)
     """)
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,
@@ -249,6 +255,15 @@ def test_two_cpu_devices_match_one(config, sweep, tmp_path):
     one, two = _chunks(out), _chunks(tmp_path / "two")
     _assert_runs_close(two, {k: one[k] for k in FIELDS})
     np.testing.assert_array_equal(two["diverged"], one["diverged"])
+
+
+def test_runs_are_dealt_round_robin_over_devices():
+    np.testing.assert_array_equal(sweep_batch.device_order(6, 2), [0, 2, 4, 1, 3, 5])
+    np.testing.assert_array_equal(sweep_batch.device_order(4, 1), np.arange(4))
+    # Each device's block (contiguous in the sharded batch) holds every mass of a mass-ordered chunk.
+    masses = np.repeat([500.0, 510.0, 520.0, 530.0], 2)
+    blocks = masses[sweep_batch.device_order(8, 2)].reshape(2, 4)
+    assert all(sorted(set(block)) == [500.0, 510.0, 520.0, 530.0] for block in blocks)
 
 
 def test_cli_entry_point(tmp_path, capsys):
@@ -272,7 +287,7 @@ def test_redesign_mode_equals_python_loop(tmp_path):
     solver = ilqr.ILQRConfig(ts=config.ts, max_iterations=config.max_iterations)
 
     def policy_for(x0, params):
-        problem = mc.scenarios.scenario_problem("hover", duration=config.duration, ts=config.ts,
+        problem = scenarios.scenario_problem("hover", duration=config.duration, ts=config.ts,
                                                 params=params, initial_state=x0)
         solution = ilqr.solve(problem, ilqr.initial_guess(problem, "lqr", solver), solver)
         return solution, ilqr.ilqr_policy(solution)
@@ -304,7 +319,7 @@ def test_redesign_solves_on_one_core_each_linearise_in_short_chunks():
     cpu, gpu = argparse.Namespace(platform="cpu"), argparse.Namespace(platform="gpu")
     default = ilqr.ILQRConfig().linearize_chunk
     assert default == 1024
-    assert mc._solver_config(config).linearize_chunk == default
-    assert mc._solver_config(config, [cpu]).linearize_chunk == default
-    assert mc._solver_config(config, [cpu, cpu]).linearize_chunk == 256
-    assert mc._solver_config(config, [gpu, gpu]).linearize_chunk == default
+    assert sweep_config.solver_config(config).linearize_chunk == default
+    assert sweep_config.solver_config(config, [cpu]).linearize_chunk == default
+    assert sweep_config.solver_config(config, [cpu, cpu]).linearize_chunk == 256
+    assert sweep_config.solver_config(config, [gpu, gpu]).linearize_chunk == default
