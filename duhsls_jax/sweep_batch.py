@@ -149,8 +149,10 @@ def _to_host(array) -> np.ndarray:
     """A sharded result as one NumPy array, gathered on the host (every process's shards, multi-host).
 
     Each shard is copied as its device finishes, so no device waits for
-    another inside XLA. Across processes the gather runs once every local
-    device is done.
+    another inside XLA. Across processes (`jax.distributed`) the gather is a
+    collective that runs once every local device is done; how long it may
+    wait for the other processes is the distributed runtime's setting (not
+    exercised on this one-host project's machines).
     """
     if array.is_fully_addressable:
         return np.asarray(array)
