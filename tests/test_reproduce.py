@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from duhsls_jax import reproduce
+from duhsls_jax import reproduce, reproduce_report
 
 TINY = dataclasses.replace(reproduce.QUICK, duration=2.0, ts=0.1, max_iterations=3, wind_window_s=0.5)
 
@@ -25,7 +25,7 @@ def test_quick_reproduce_writes_every_key(tmp_path):
     on_disk = json.loads((tmp_path / "results.json").read_text())
     assert on_disk["failed_stages"] == [] and results["failed_stages"] == []
     assert on_disk["settings"]["Ts_s"] == 0.1 and on_disk["settings"]["horizon_steps"] == 20
-    for c in reproduce.CONTROLLERS:
+    for c in reproduce_report.CONTROLLERS:
         hover = on_disk["hover"][c]
         assert set(hover["peaks_deg"]) == {"theta1", "theta2", "eta1", "eta2"}
         assert set(hover["peak_control"]) == {"P1", "P2", "lambda1_deg", "lambda2_deg"}
@@ -41,6 +41,10 @@ def test_quick_reproduce_writes_every_key(tmp_path):
     assert all(math.isfinite(v) for v in _finite_numbers(on_disk["hover"]))
     report = (tmp_path / "report.md").read_text()
     assert "Table 5" in report and "Eq. 44" in report
+    # The paper's numbers stand beside ours: Table 5's iLQR kappa theta1, the LMC tracking variances.
+    (kappa_row,) = [line for line in report.splitlines() if line.startswith("| kappa theta1 (deg)")]
+    assert kappa_row.split(" | ")[2] == "4.4" == f"{reproduce_report.PAPER_TABLE5['ilqr']['theta1']}"
+    assert "Paper: LMC variance 2.02 (condition 1) and 0.64 (condition 2)" in report
     figures = {p.name for p in (tmp_path / "figures").glob("*.png")}
     assert {"fig08_hover_position_swing.png", "fig10_hover_controls.png", "fig11_payload.png",
             "fig19_tracking_error.png"} <= figures

@@ -1,0 +1,165 @@
+"""The paper's published numbers that `duhsls reproduce` compares with, and its report.md.
+
+Table 5 (peak swing angles kappa and peak controls u_sigma of each controller
+in hover), the steady-state tracking errors e_ss of Section 4.2 and the LMC
+controller's tracking variance, as printed; `report_markdown` lays ours beside
+them from the results that `reproduce.run_reproduce` gathers.
+"""
+
+from __future__ import annotations
+
+import math
+
+CONTROLLERS = ("ilqr", "lqr", "lmc")
+ANGLES = ("theta1", "theta2", "eta1", "eta2")
+
+PAPER_TABLE5 = {  # kappa (deg) and u_sigma; the second lambda row is lambda2 (model.md)
+    "ilqr": {
+        "theta1": 4.4,
+        "theta2": 1.2,
+        "eta1": 2.6,
+        "eta2": 1.4,
+        "P1": 5589,
+        "lambda1_deg": -4,
+        "P2": 5862,
+        "lambda2_deg": 1.5,
+    },
+    "lqr": {
+        "theta1": 7.7,
+        "theta2": 5.1,
+        "eta1": 4.3,
+        "eta2": 3.2,
+        "P1": 5585,
+        "lambda1_deg": -8,
+        "P2": 5673,
+        "lambda2_deg": 1.7,
+    },
+    "lmc": {
+        "theta1": 9.7,
+        "theta2": 6.7,
+        "eta1": 4.8,
+        "eta2": 3.9,
+        "P1": 5528,
+        "lambda1_deg": -20,
+        "P2": 6426,
+        "lambda2_deg": -5.2,
+    },
+}
+PAPER_TRACKING_ESS = {
+    "condition1": {"ilqr": 0.02, "lqr": 3.57, "lmc": 3.86},
+    "condition2": {"ilqr": 0.14, "lqr": 4.13, "lmc": 3.11},
+}
+PAPER_TRACKING_VAR_LMC = {"condition1": 2.02, "condition2": 0.64}
+
+
+def _fmt(value, digits=2):
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "n/a"
+    return f"{value:.{digits}f}"
+
+
+def report_markdown(results: dict) -> str:
+    """report.md: every table and figure, ours beside the paper's, with the settings stated."""
+    s = results["settings"]
+    lines = [
+        "# duhsls_jax reproduction of Han, Li & Zhang (Aerospace 2026, 13, 329)",
+        "",
+        "## Settings the paper leaves open (ours)",
+        "",
+    ]
+    lines += [f"- {key}: {value}" for key, value in s.items() if key != "drag"]
+    lines += [
+        f"- drag constants: Cd = {s['drag']['Cd']}, rho = {s['drag']['rho']} kg/m^3, "
+        f"S1 = {s['drag']['S1']}, S2 = {s['drag']['S2']}, S3 = {s['drag']['S3']} m^2 (paper gives none)",
+        "",
+    ]
+    if "hover" in results:
+        h = results["hover"]
+        lines += [
+            "## Hover (Section 4.1): Table 5, Figures 8-10",
+            "",
+            f"iLQR: {h['solver']['status']} after {h['solver']['iterations']} iterations from the LQR "
+            f"guess (cost {h['solver']['initial_cost']:.6g} -> {h['solver']['cost']:.6g}).",
+            "",
+            "| quantity | iLQR (ours) | iLQR (paper) | LQR (ours) | LQR (paper) | LMC (ours) | LMC (paper) |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for a in ANGLES:
+            row = [f"kappa {a} (deg)"]
+            for c in CONTROLLERS:
+                row += [_fmt(h[c]["peaks_deg"][a], 1), _fmt(PAPER_TABLE5[c][a], 1)]
+            lines.append("| " + " | ".join(row) + " |")
+        for key, digits in (("P1", 0), ("lambda1_deg", 1), ("P2", 0), ("lambda2_deg", 1)):
+            row = [f"u_sigma {key}"]
+            for c in CONTROLLERS:
+                row += [_fmt(h[c]["peak_control"][key], digits), _fmt(PAPER_TABLE5[c][key], digits)]
+            lines.append("| " + " | ".join(row) + " |")
+        row = ["terminal position error (m)"]
+        for c in CONTROLLERS:
+            row += [_fmt(h[c]["terminal_position_error_m"], 4), "-"]
+        lines += [
+            "| " + " | ".join(row) + " |",
+            "",
+            "Figures: figures/fig08_hover_position_swing.png, fig09_hover_pitch.png, "
+            "fig10_hover_controls.png",
+            "",
+        ]
+    if "payload" in results:
+        lines += [
+            "## Payload robustness (Figure 11): iLQR designed for 300 kg",
+            "",
+            "| plant payload (kg) | terminal position error (m) |",
+            "|---|---|",
+        ]
+        lines += [
+            f"| {m} | {_fmt(v['ilqr']['terminal_position_error_m'], 4)} |"
+            for m, v in results["payload"].items()
+        ]
+        lines += ["", "The paper shows the 240 / 380 kg curves nearly identical to nominal (no numbers).", ""]
+    if "wind" in results:
+        lines += [
+            "## Wind (Figures 13-14): steady-state errors of the iLQR controller",
+            "",
+            f"Means over the last {s['wind_window_s']} s; % of the initial deviation. "
+            "The paper says all stay within 5 %.",
+            "",
+            "| wind | x_ss error (m) | (%) | theta1_ss error (deg) | (%) |",
+            "|---|---|---|---|---|",
+        ]
+        for name, v in results["wind"].items():
+            w = v["ilqr"]
+            lines.append(
+                f"| {name} | {_fmt(w['x_ss_error_m'], 3)} | {_fmt(w['x_ss_error_percent'], 1)} | "
+                f"{_fmt(w['theta1_ss_error_deg'], 3)} | {_fmt(w['theta1_ss_error_percent'], 1)} |"
+            )
+        lines.append("")
+    if "tracking" in results:
+        lines += [
+            "## Trajectory tracking (Section 4.2, Eq. 44, Figures 15-19)",
+            "",
+            f"e_ss and var_ss: {s['tracking_e_ss']}.",
+            "",
+            "| condition | controller | e_ss ours (m) | e_ss paper (m) | var_ss ours (m^2) "
+            "| e_ss whole run (m) | var_ss whole run (m^2) |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for cond, v in results["tracking"].items():
+            for c in CONTROLLERS:
+                lines.append(
+                    f"| {cond} | {c} | {_fmt(v[c]['e_ss_m'], 3)} | {_fmt(PAPER_TRACKING_ESS[cond][c], 2)} | "
+                    f"{_fmt(v[c]['var_ss_m2'], 3)} | {_fmt(v[c]['e_ss_whole_run_m'], 3)} | "
+                    f"{_fmt(v[c]['var_ss_whole_run_m2'], 3)} |"
+                )
+        paper_var = PAPER_TRACKING_VAR_LMC
+        lines += ["", f"Paper: LMC variance {paper_var['condition1']} (condition 1) and "
+                  f"{paper_var['condition2']} (condition 2); iLQR near zero.", ""]
+    if "montecarlo" in results and isinstance(results["montecarlo"], dict):
+        table = results["montecarlo"].get("table6_markdown")
+        if table:
+            lines += ["## Monte Carlo (Table 6, Figure 12)", "", table, ""]
+    if results.get("failed_stages"):
+        lines += ["## Failed stages", ""] + [
+            f"- {name}: {results.get('errors', {}).get(name, 'skipped')}" for name in results["failed_stages"]
+        ]
+    lines += ["", "## Timing (s)", ""] + [f"- {k}: {v:.1f}" for k, v in results["timing_s"].items()]
+    return "\n".join(lines) + "\n"
