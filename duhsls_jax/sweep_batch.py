@@ -3,9 +3,11 @@
 One code path runs on any set of devices: the batch axis is sharded over a
 1-D `Mesh` ("batch") of all devices (`jax.devices()`, every host's under
 `jax.distributed`), each batch padded to a multiple of the device count (the
-padding repeats the batch's last run and is dropped). Each device runs its
-share with `jax.shard_map`, its iLQR loops included, with no collective until
-the final gather. Runs are vmapped (robust mode) or mapped one after another
+padding repeats the batch's last run and is dropped), the runs dealt
+round-robin (`device_order`). Each device runs its share with
+`jax.shard_map`, its iLQR loops included, and keeps its results: the program
+has no collective; the host gathers them (`_to_host`). Runs are vmapped
+(robust mode) or mapped one after another
 (redesign mode), hence independent: a run that diverges yields NaN in its own
 metrics only; it is counted (`diverged`), never dropped.
 """
