@@ -46,7 +46,7 @@ from .tuning_objective import (
 from .wind import paper_wind_profiles
 
 __all__ = [  # the tuning's public names, from `tuning_objective` too
-    "QUICK", "ClosedLoopTerms", "LogWeights", "ObjectiveCoefficients", "StepRecord", "TuningConfig",
+    "ClosedLoopTerms", "LogWeights", "ObjectiveCoefficients", "QUICK", "StepRecord", "TuningConfig",
     "add_arguments", "closed_loop_objective", "closed_loop_terms", "heldout_evaluation", "objective_and_grad",
     "objective_value", "optimise", "paper_log_weights", "run", "run_tuning", "training_objective",
     "weighted_objective", "with_design_params",
