@@ -18,7 +18,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from duhsls_jax import scenarios  # noqa: E402
+from duhsls_jax.studies import scenarios  # noqa: E402
 
 from . import bench_batch, bench_ilqr  # noqa: E402
 from .common import RESULTS_DIR, machine_info, plot_iteration_times, write_json  # noqa: E402

@@ -5,7 +5,7 @@
 The base checkout's `duhsls_jax` is copied into a temporary directory as
 `duhsls_base` (the package imports itself relatively), so both versions load
 side by side. For each horizon (hover problem, Ts = 0.01 s, float64, RK4, the
-LQR guess) it compiles, in each version, `ilqr._solve`, one `ilqr._iteration`
+LQR guess) it compiles, in each version, `ilqr.solve_unchecked`, one `ilqr.iteration`
 and `linearize` (lowering and XLA compile times apart for the solver), then
 times them in rounds whose order alternates (base first in even rounds), so a
 drift of the shared machine's speed falls on both alike. Writes a JSON of
@@ -41,11 +41,11 @@ def _compiled(package: str, n: int) -> tuple[dict, dict]:
     guess = jax.block_until_ready(ilqr.initial_guess(problem, "lqr", config))
     loop = jax.block_until_ready(ilqr.initial_loop(problem, guess, config))
     start = time.perf_counter()
-    lowered = ilqr._solve.lower(problem, guess, config)
+    lowered = ilqr.solve_unchecked.lower(problem, guess, config)
     lowered_at = time.perf_counter()
     solve = lowered.compile()
     compiled_at = time.perf_counter()
-    iteration = jax.jit(lambda p, state: ilqr._iteration(config, p, state)).lower(problem, loop).compile()
+    iteration = jax.jit(lambda p, state: ilqr.iteration(config, p, state)).lower(problem, loop).compile()
     step = config.step
     linearize = jax.jit(lambda p, s: discretisation.linearize(step, s.states, s.controls, p.params))
     linearize = linearize.lower(problem, loop).compile()

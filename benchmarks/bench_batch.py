@@ -2,7 +2,7 @@
 
 Sections (each returns a list of JSON-ready records):
 
-- `bench_batch_solve`: `ilqr._solve` over a batch of hover problems
+- `bench_batch_solve`: `ilqr.solve_unchecked` over a batch of hover problems
   (payload masses m3 spread over 270-330 kg, seeded initial-state offsets),
   each from its own LQR guess, split over every device of the process with
   `jax.shard_map` (each device runs its own solver loops, no collective),
@@ -32,8 +32,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from duhsls_jax import ilqr, monte_carlo, scenarios, tuning
-from duhsls_jax.params import Params
+from duhsls_jax.control import ilqr
+from duhsls_jax.model.params import Params
+from duhsls_jax.studies import montecarlo as monte_carlo
+from duhsls_jax.studies import scenarios, tuning
 
 from .common import summary, time_calls
 
@@ -65,7 +67,7 @@ def batch_problems(batch: int, n: int, ts: float, dtype, seed: int = 0):
 def bench_batch_solve(n: int, ts: float, batch_sizes, repeats: int, dtype_name: str = "float64",
                       max_iterations: int = 100, map_batch: int | None = 1,
                       log=print) -> list[dict[str, Any]]:
-    """Full solves per second of `ilqr._solve` over stacked problems and LQR guesses.
+    """Full solves per second of `ilqr.solve_unchecked` over stacked problems and LQR guesses.
 
     The batch is split over every device (padded to a multiple of the device
     count by repeating its last problem; the padding is not counted). On each
@@ -90,7 +92,7 @@ def bench_batch_solve(n: int, ts: float, batch_sizes, repeats: int, dtype_name: 
         strategy = f"lax.map batch_size={map_batch}"
         mapped = lambda fn: (lambda a: jax.lax.map(fn, a, batch_size=map_batch))  # noqa: E731
     guess_fn = per_device(lambda p: ilqr.initial_guess(p, "lqr", config), jax.vmap)
-    solve_fn = per_device(lambda a: ilqr._solve(a[0], a[1], config), mapped)
+    solve_fn = per_device(lambda a: ilqr.solve_unchecked(a[0], a[1], config), mapped)
     records = []
     for batch in batch_sizes:
         problems, masses = batch_problems(batch, n, ts, dtype)
@@ -118,7 +120,7 @@ def bench_batch_solve(n: int, ts: float, batch_sizes, repeats: int, dtype_name: 
             "payload_mass_range_kg": [float(masses.min()), float(masses.max())],
             "compile_s": compile_s, "solve": run, "solves_per_s": batch / run["median_s"],
             "iterations_mean": float(iterations.mean()), "iterations_max": int(iterations.max()),
-            "converged_fraction": float(np.mean(status == ilqr.CONVERGED)),
+            "converged_fraction": float(np.mean(status == ilqr.SolverStatus.CONVERGED)),
             "cost_mean": float(np.mean(np.asarray(solution.cost)[:batch])),
         }
         records.append(record)
@@ -188,7 +190,7 @@ def bench_tuning(duration: float, ts: float, repeats: int, gradients=("implicit"
     """
     params = Params()
     problem = scenarios.scenario_problem("hover", duration=duration, ts=ts)
-    problems = tuning._stack([problem])
+    problems = tuning.stack_trees([problem])
     configs = {"implicit": ilqr.ILQRConfig(ts=ts, max_iterations=40, tolerance=1e-12),
                "unrolled": ilqr.ILQRConfig(ts=ts, max_iterations=10, tolerance=1e-12)}
     payloads = jnp.array([330.0])

@@ -8,12 +8,12 @@ Sections (each returns a list of JSON-ready records, one per figure set):
   trial), and the whole `_iteration` (linearise, backward, line search);
 - `bench_solve`: a whole solve from the LQR initial guess (iterations, time);
 - `bench_throughput`: closed-loop simulations per second, a vmap over
-  initial states of `simulation._simulate` with an LQR or iLQR policy;
+  initial states of `simulation.simulate_unchecked` with an LQR or iLQR policy;
 - `bench_baselines`: the plain NumPy iLQR and CasADi + Ipopt
   (`benchmarks.baselines`, when importable) against the JAX solver at the same
   small horizon, in the same run.
 
-Internals (`ilqr._iteration`, `ilqr._feedback_rollout`, `simulation._simulate`)
+Internals (`ilqr.iteration`, `ilqr.feedback_rollout`, `simulation.simulate_unchecked`)
 are timed on purpose: they are the units the solver is made of.
 """
 
@@ -29,9 +29,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from duhsls_jax import ilqr, lqr, scenarios, simulation
-from duhsls_jax.discretisation import linearize
-from duhsls_jax.dynamics import hover_control, hover_state
+from duhsls_jax.control import ilqr, lqr
+from duhsls_jax.model import simulation
+from duhsls_jax.model.discretisation import linearize
+from duhsls_jax.model.dynamics import hover_control, hover_state
+from duhsls_jax.studies import scenarios
 
 from .common import summary, time_calls, time_jitted
 
@@ -70,12 +72,12 @@ def _components(config: ilqr.ILQRConfig):
     def feedback_rollout(problem, loop, K, k):
         dtype = loop.states.dtype
         low, high = problem.control_lower.astype(dtype), problem.control_upper.astype(dtype)
-        xs, us = ilqr._feedback_rollout(step, problem, loop.states, loop.controls, K, k,
+        xs, us = ilqr.feedback_rollout(step, problem, loop.states, loop.controls, K, k,
                                         jnp.asarray(1.0, dtype), low, high)
-        return xs, us, ilqr._cost(problem, xs, us)
+        return xs, us, ilqr.trajectory_cost(problem, xs, us)
 
     def iteration(problem, loop):
-        return ilqr._iteration(config, problem, loop)
+        return ilqr.iteration(config, problem, loop)
 
     return jacobians, backward, feedback_rollout, iteration
 
@@ -115,9 +117,9 @@ def bench_iteration(horizons, dtypes, integrators, repeats: int, log=print) -> l
 
 
 def _timed_solve(problem, guess, config, repeats):
-    """Compile `ilqr._solve` for this problem, then time it: (compile_s, run figures, solution)."""
+    """Compile `ilqr.solve_unchecked` for this problem, then time it: (compile_s, run figures, solution)."""
     start = time.perf_counter()
-    compiled = ilqr._solve.lower(problem, guess, config).compile()
+    compiled = ilqr.solve_unchecked.lower(problem, guess, config).compile()
     compile_s = time.perf_counter() - start
     solution = jax.block_until_ready(compiled(problem, guess))
     run = time_calls(lambda: jax.block_until_ready(compiled(problem, guess)), repeats, warmup=0)
@@ -130,7 +132,7 @@ def bench_solve(horizons, dtypes, repeats: int, max_iterations: int = 100, scena
 
     In float64 the same solve is timed beside it with the paper's
     Gauss-Newton iLQR and Step 5 stop (`control_curvature=False`,
-    `stationarity_check=False`: the default until session 5), the same with
+    `stationarity_check=False`), the same with
     the stationarity check, and with the classical line search (alpha0 = 1 at
     every iteration, `line_search_warm_start=False`).
     """
@@ -187,7 +189,7 @@ def _batch_initial_states(problem, batch: int, seed: int = 0):
 
 
 def bench_throughput(n: int, batch_sizes, dtypes, repeats: int, solutions=None, log=print):
-    """Closed-loop simulations per second: vmap of `simulation._simulate` over initial states."""
+    """Closed-loop simulations per second: vmap of `simulation.simulate_unchecked` over initial states."""
     records = []
     config = ilqr.ILQRConfig(ts=TS)
     for dtype_name in dtypes:
@@ -201,7 +203,7 @@ def bench_throughput(n: int, batch_sizes, dtypes, repeats: int, solutions=None, 
             policies["ilqr"] = ilqr.ilqr_policy(solutions[(dtype_name, n)][2])
         for policy_name, policy in policies.items():
             def simulate_batch(policy, states, params):
-                run = functools.partial(simulation._simulate, steps=n, dt=TS, wind=None, substeps=1,
+                run = functools.partial(simulation.simulate_unchecked, steps=n, dt=TS, wind=None, substeps=1,
                                         method="rk4")
                 return jax.vmap(lambda x0: run(policy, x0, params).states)(states)
 

@@ -5,7 +5,7 @@
 Each measurement runs in its own Python process with the persistent
 compilation cache off and the checkout's directory first on `sys.path`, builds
 the hover problem (Ts = 0.01 s, float64, RK4, the LQR guess) and times
-lowering and XLA compilation of `ilqr._solve` apart. Base and this tree
+lowering and XLA compilation of `ilqr.solve_unchecked` apart. Base and this tree
 alternate, so a drift of the shared machine's speed falls on both alike.
 Writes `<output-dir>/<name>.json` (default `benchmarks/results/`).
 """
@@ -24,13 +24,14 @@ _CHILD = """
 import json, sys, time
 import jax, jax.numpy as jnp
 jax.config.update("jax_enable_x64", True)
-from duhsls_jax import ilqr, scenarios
+from duhsls_jax.control import ilqr
+from duhsls_jax.studies import scenarios
 n = int(sys.argv[1])
 config = ilqr.ILQRConfig(ts=0.01)
 problem = scenarios.scenario_problem("hover", duration=n * 0.01, ts=0.01, dtype=jnp.float64)
 guess = jax.block_until_ready(ilqr.initial_guess(problem, "lqr", config))
 start = time.perf_counter()
-lowered = ilqr._solve.lower(problem, guess, config)
+lowered = ilqr.solve_unchecked.lower(problem, guess, config)
 lowered_at = time.perf_counter()
 lowered.compile()
 print(json.dumps({"lower_s": lowered_at - start, "compile_s": time.perf_counter() - lowered_at}))

@@ -13,7 +13,8 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
-from duhsls_jax import ilqr, plotting, scenarios  # noqa: E402
+from duhsls_jax.control import ilqr  # noqa: E402
+from duhsls_jax.studies import plotting, scenarios
 
 
 def main():

@@ -16,6 +16,9 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+import contextlib  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
@@ -24,6 +27,23 @@ import duhsls_jax as dj  # noqa: E402
 
 DATA = Path(__file__).parent / "data"
 DEG = math.pi / 180.0
+
+_TRACES = [0]
+
+
+def _count_trace(event: str, duration: float, **kwargs) -> None:
+    if event == "/jax/core/compile/jaxpr_trace_duration":
+        _TRACES[0] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_count_trace)
+
+
+@contextlib.contextmanager
+def count_traces():
+    """Count the functions JAX traces (each `jit` cache miss is one) inside the block: `with ... as n: n()`."""
+    start = _TRACES[0]
+    yield lambda: _TRACES[0] - start
 
 
 class RandomInputs(NamedTuple):

@@ -67,7 +67,7 @@ def test_numpy_model_matches_jax_model():
             atol=1e-10,
         )
         np.testing.assert_allclose(
-            numpy_ilqr._state_derivative_point(state, control, params.to_dict()),
+            numpy_ilqr.state_derivative_point(state, control, params.to_dict()),
             expected,
             rtol=1e-10,
             atol=1e-10,

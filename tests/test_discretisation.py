@@ -213,10 +213,10 @@ def test_linearize_with_costates_adds_the_curvature_and_keeps_the_jacobians(star
     # apart (for the model, from the control Jacobian the linearisation has at hand).
     x0, u = start
     rng = np.random.default_rng(7)
-    states = jnp.asarray(x0 + rng.normal(0.0, 0.1, (3, 14)))
-    controls = jnp.asarray(u + rng.normal(0.0, 1.0, (3, 4)) * np.array([100.0, 100.0, 0.1, 0.1]))
+    states = jnp.asarray(x0[None] + rng.normal(0.0, 0.1, (3, 14)))
+    controls = jnp.asarray(u[None] + rng.normal(0.0, 1.0, (3, 4)) * np.array([[100.0, 100.0, 0.1, 0.1]]))
     costates = jnp.asarray(rng.uniform(-1e4, 1e4, (3, 14)))
-    from duhsls_jax.discretisation import control_curvature
+    from duhsls_jax.model.discretisation import control_curvature
 
     A, B, curvature = _linearize_with_costates(states, controls, costates, params)
     A_plain, B_plain = dj.linearize(SINE_STEP, states, controls, params)
@@ -242,7 +242,7 @@ def _hessian_diagonal(step, state, control, costate, params):
 
 
 def test_control_curvature_is_the_positive_diagonal_of_the_step_hessian(start, params):
-    from duhsls_jax.discretisation import control_curvature
+    from duhsls_jax.model.discretisation import control_curvature
 
     x0, u = start
     costate = jnp.asarray(np.random.default_rng(5).uniform(-1e4, 1e4, 14))

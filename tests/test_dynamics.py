@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 import duhsls_jax as dj
-from duhsls_jax import geometry
-from duhsls_jax import paper_equations as pe
-from duhsls_jax.wind import airspeed, drag_force
+from duhsls_jax.model import geometry
+from duhsls_jax.model import paper_equations as pe
+from duhsls_jax.model.wind import airspeed, drag_force
 
 # --- helpers -------------------------------------------------------------------------------------
 

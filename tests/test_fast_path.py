@@ -15,9 +15,10 @@ import pytest
 from jax.test_util import check_grads
 
 import duhsls_jax as dj
-from duhsls_jax import ilqr, scenarios
-from duhsls_jax.discretisation import LINEARIZE_CHUNK, Discretisation, ModelVectorField, linearize
-from duhsls_jax.dynamics import closed_form_jacobians, closed_form_state_derivative, spd_solve
+from duhsls_jax.control import ilqr
+from duhsls_jax.model.discretisation import LINEARIZE_CHUNK, Discretisation, ModelVectorField, linearize
+from duhsls_jax.model.dynamics import closed_form_jacobians, closed_form_state_derivative, spd_solve
+from duhsls_jax.studies import scenarios
 
 
 def _scaled_error(actual, expected):
@@ -88,7 +89,7 @@ def test_chunked_linearize_equals_one_vmap(params, chunk):
     # by default (1024) one chunk, no map.
     rng = np.random.default_rng(3)
     n = 600
-    states = jnp.asarray(scenarios.table4_state()) + 0.01 * jnp.asarray(rng.standard_normal((n + 1, 14)))
+    states = jnp.asarray(scenarios.table4_state())[None] + 0.01 * jnp.asarray(rng.standard_normal((n + 1, 14)))
     controls = jnp.tile(dj.hover_control(params), (n, 1))
     step = dj.model_step(0.01)
     A, B = linearize(step, states, controls, params, chunk=chunk)

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 import duhsls_jax as dj
-from duhsls_jax import ilqr, scenarios
-from duhsls_jax.cost import CostWeights, total_cost
-from duhsls_jax.discretisation import rollout
-from duhsls_jax.simulation import simulate
+from duhsls_jax.control import ilqr
+from duhsls_jax.control.cost import CostWeights, total_cost
+from duhsls_jax.model.discretisation import rollout
+from duhsls_jax.model.simulation import simulate
+from duhsls_jax.studies import scenarios
 
 # A short hover problem keeps compilation fast: 5 s at Ts = 0.05 s (100 steps).
 SHORT = dict(duration=5.0, ts=0.05)
@@ -223,14 +224,13 @@ def test_control_curvature_converges_in_fewer_iterations_to_a_stationary_point(o
     # Round-off picks between nearby local optima here (the open loop is unstable): moving the
     # start by 1e-9 m, 8 times, gave Gauss-Newton 33-50 iterations, 47-75 rollouts and a free
     # gradient of 1.2e-2 to 7.0e-2 of the guess's; the default 21-29, 25-36 and 2.9e-4 to 4.8e-3
-    # (session 7, the session-6 and the session-7 code alike: any change in the order of the
-    # sums moves a single solve around inside those ranges). Costs (session 9, 8 starts, each
-    # method, before and after the linearisation's chunk change): 3.0216e6 to 3.0239e6 (a spread
-    # of 7.7e-4), the median of the first five 1e-5 (before) and 3.4e-5 (after) apart between the
-    # two methods, in either direction. So the properties are held over five such starts:
+    # (any change in the order of the sums moves a single solve around inside those ranges).
+    # Costs (8 starts, each method, with the linearisation chunked and not): 3.0216e6 to 3.0239e6
+    # (a spread of 7.7e-4), the median of the first five 1e-5 and 3.4e-5 apart between the two
+    # methods, in either direction. So the properties are held over five such starts:
     # medians, every solve converged, and the default's cost not above Gauss-Newton's by more
     # than 1e-4 (a stop short of the optimum is larger: Gauss-Newton's Step-5 stop alone ended
-    # 1.4e-3 above the default at N = 1000 in session 7).
+    # 1.4e-3 above the default at N = 1000).
     problem, initial, _ = overshooting_hover
     default = ilqr.ILQRConfig(ts=0.01, max_iterations=100)
     gauss_newton = dataclasses.replace(default, control_curvature=False, stationarity_check=False)
@@ -362,7 +362,7 @@ def test_paper_variant_runs_and_reports_its_defect():
     config = ilqr.ILQRConfig(ts=SHORT["ts"], variant="paper", max_iterations=3)
     initial = ilqr.initial_guess(problem, "lqr", config)
     solution = ilqr.solve(problem, initial, config)
-    assert ilqr.status_name(solution.status) in ilqr.STATUS_NAMES
+    assert solution.solver_status in set(ilqr.SolverStatus)
     assert int(solution.iterations) >= 1
     # The linearly propagated states are not a rollout of the controls.
     assert float(solution.defect) > 0.0

@@ -4,12 +4,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import count_traces
 
 import duhsls_jax as dj
-from duhsls_jax import ilqr, scenarios
-from duhsls_jax._linalg import matmul
-from duhsls_jax.cost import CostWeights
-from duhsls_jax.lqr import design_lqr, riccati_backward
+from duhsls_jax.control import ilqr
+from duhsls_jax.control.cost import CostWeights
+from duhsls_jax.control.lqr import design_lqr, riccati_backward
+from duhsls_jax.linalg import matmul
+from duhsls_jax.studies import scenarios
 
 N_STEPS, N_STATES, N_CONTROLS = 6, 5, 3
 
@@ -147,9 +149,9 @@ def test_design_lqr_is_compiled_once_per_model_and_equals_its_eager_evaluation()
     args = (problem.reference, problem.control_ref, problem.weights, problem.params, dj.hover_state(),
             dj.hover_control(problem.params))
     first = design_lqr(ilqr.ILQRConfig(ts=0.1).step, *args)
-    compiled = design_lqr._cache_size()
-    again = design_lqr(ilqr.ILQRConfig(ts=0.1).step, *args)  # an equal step, another object: no retrace
-    assert design_lqr._cache_size() == compiled
+    with count_traces() as traces:
+        again = design_lqr(ilqr.ILQRConfig(ts=0.1).step, *args)  # an equal step, another object: no retrace
+    assert traces() == 0
     np.testing.assert_array_equal(again.K, first.K)
     with jax.disable_jit():
         eager = design_lqr(ilqr.ILQRConfig(ts=0.1).step, *args)

@@ -6,13 +6,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import count_traces
 
 import duhsls_jax as dj
-from duhsls_jax import lyapunov, metrics, scenarios
-from duhsls_jax.cost import paper_weights, total_cost
-from duhsls_jax.dynamics import thrust_vectors
-from duhsls_jax.params import control_limits
-from duhsls_jax.simulation import _simulate, simulate
+from duhsls_jax.control import lyapunov
+from duhsls_jax.control.cost import paper_weights, total_cost
+from duhsls_jax.model.dynamics import thrust_vectors
+from duhsls_jax.model.params import control_limits
+from duhsls_jax.model.simulation import simulate
+from duhsls_jax.studies import lmc_gains, metrics, scenarios
 
 HOVER_STEPS = 3000  # 30 s at Ts = 0.01 s, the tuning run
 GAINS = lyapunov.LMCGains()
@@ -34,7 +36,7 @@ def test_hover_equilibrium_is_held(params):
     start = dj.hover_state(15.0, 5.0)
     reference = scenarios.hover_reference(HOVER_STEPS)  # the hover run's shapes: compiled once
     run = simulate(lyapunov.lmc_policy(GAINS, reference, params), start, params, steps=HOVER_STEPS)
-    assert float(jnp.max(jnp.abs(run.states - start))) < 1e-9  # over 30 s
+    assert float(jnp.max(jnp.abs(run.states - start[None]))) < 1e-9  # over 30 s
     np.testing.assert_allclose(run.controls, jnp.tile(dj.hover_control(params), (HOVER_STEPS, 1)), atol=1e-9)
 
 
@@ -112,7 +114,7 @@ def test_lyapunov_function_decreases_along_the_hover_run(hover_run, params):
     assert increase.max() < 1e-6 * V[0]
     assert int(np.sum(increase > 0)) <= 1
     low, high = control_limits(params)
-    assert bool(jnp.all((run.controls > low) & (run.controls < high)))  # never saturated
+    assert bool(jnp.all((run.controls > low[None]) & (run.controls < high[None])))  # never saturated
 
 
 def test_hover_closed_loop_converges(hover_run, params):
@@ -150,10 +152,10 @@ def test_changing_gains_does_not_recompile(params):
     reference = scenarios.hover_reference(HOVER_STEPS)
     start = scenarios.table4_state()
     simulate(lyapunov.lmc_policy(GAINS, reference, params), start, params, steps=HOVER_STEPS)
-    size = _simulate._cache_size()
     other = lyapunov.LMCGains(*(2.0 * g for g in GAINS))
-    simulate(lyapunov.lmc_policy(other, reference, params), start, params, steps=HOVER_STEPS)
-    assert _simulate._cache_size() == size
+    with count_traces() as traces:
+        simulate(lyapunov.lmc_policy(other, reference, params), start, params, steps=HOVER_STEPS)
+    assert traces() == 0
 
 
 def test_float32_follows_the_input_dtype(hover_run, params):
@@ -176,7 +178,7 @@ def test_policy_rejects_a_bad_reference(params):
 @pytest.mark.slow
 def test_tuning_does_not_worsen_the_start(params):
     start = (99.0, 131.0, 414.0, 387.0, 51.4)
-    result = lyapunov.tune_lmc_gains(params, grid=tuple((g,) for g in start), steps=2, duration_s=2.0)
+    result = lmc_gains.tune_lmc_gains(params, grid=tuple((g,) for g in start), steps=2, duration_s=2.0)
     assert result.history.shape == (3,)
     assert float(result.cost) <= float(result.history[0])
     assert all(float(g) > 0 for g in result.gains)

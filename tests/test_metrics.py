@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from duhsls_jax import metrics
+from duhsls_jax.studies import metrics
 
 
 def test_table5_peak_of_hand_made_half_cycles():

@@ -15,10 +15,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from duhsls_jax import ilqr, metrics, scenarios, sweep_batch, sweep_config, sweep_report
-from duhsls_jax import monte_carlo as mc
-from duhsls_jax.params import Params
-from duhsls_jax.simulation import simulate
+from duhsls_jax import cli
+from duhsls_jax.cli.montecarlo import parse_masses
+from duhsls_jax.control import ilqr
+from duhsls_jax.model.params import Params
+from duhsls_jax.model.simulation import simulate
+from duhsls_jax.studies import metrics, scenarios
+from duhsls_jax.studies import montecarlo as mc
+from duhsls_jax.studies.montecarlo import batch as sweep_batch
+from duhsls_jax.studies.montecarlo import config as sweep_config
+from duhsls_jax.studies.montecarlo import report as sweep_report
 
 # 2 s at Ts = 0.05 s (40 steps), 3 masses x 3 runs in chunks of 4: the last chunk is padded.
 SMALL = dict(masses=(200.0, 300.0, 520.0), runs_per_mass=3, duration=2.0, ts=0.05, design_init="hover",
@@ -39,7 +45,7 @@ def design(config):
 @pytest.fixture(scope="module")
 def sweep(config, tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep")
-    return mc.run_sweep(config, out, progress=False), out
+    return mc.run_sweep(config, out), out
 
 
 def _chunks(out):
@@ -66,7 +72,7 @@ def _loop_metrics(config, policy_for, states, masses):
             saturation_fraction=at_max[-window:].mean(),
             saturated=bool(np.any(at_max | np.any(u[:, :2] <= params.thrust_min, axis=1))),
             diverged=not np.all(np.isfinite(s)),
-            converged=int(solution.status) == ilqr.CONVERGED,
+            converged=int(solution.status) == ilqr.SolverStatus.CONVERGED,
         ))
     return {k: np.array([r[k] for r in rows]) for k in rows[0]}
 
@@ -78,8 +84,8 @@ def _assert_runs_close(actual, expected, atol=1e-10):
 
 
 def test_config_and_draws(config):
-    assert mc.parse_masses("200:540:10") == mc.PAPER_MASSES and len(mc.PAPER_MASSES) == 35
-    assert mc.parse_masses("200, 510") == (200.0, 510.0)
+    assert parse_masses("200:540:10") == mc.PAPER_MASSES and len(mc.PAPER_MASSES) == 35
+    assert parse_masses("200, 510") == (200.0, 510.0)
     assert config.num_runs == 9 and config.steps == 40
     states = mc.initial_states(config)
     offset = states - np.asarray(scenarios.table4_state())
@@ -111,7 +117,7 @@ def test_batched_sweep_equals_python_loop(config, design, sweep):
 @pytest.mark.slow  # one more compile; the Python-loop test already checks the sharded path
 def test_mesh_of_one_device_equals_plain_vmap(config, design):
     states, masses = mc.initial_states(config), mc.run_masses(config)
-    batch = jax.jit(lambda *a: sweep_batch._batch(config, sweep_config.solver_config(config), *a))
+    batch = jax.jit(lambda *a: sweep_batch.run_batch(config, sweep_config.solver_config(config), *a))
     plain = batch(design, jnp.asarray(states), jnp.asarray(masses), config.params, mc.window_steps(config))
     sharded = mc.evaluate_runs(config, states, masses, design=design, devices=jax.devices()[:1])
     for key in FIELDS:
@@ -174,7 +180,7 @@ def test_report_files(config, sweep):
 
 def test_same_seed_is_bit_identical(config, sweep, tmp_path):
     _, out = sweep
-    mc.run_sweep(config, tmp_path, progress=False)
+    mc.run_sweep(config, tmp_path)
     first, second = _chunks(out), _chunks(tmp_path)
     for key in FIELDS:
         np.testing.assert_array_equal(first[key], second[key], err_msg=key)
@@ -206,11 +212,11 @@ def _interrupt_after_first(chunk):
 def test_interrupt_and_resume_lose_nothing(config, sweep, tmp_path):
     report, _ = sweep
     with pytest.raises(_Interrupt):
-        mc.run_sweep(config, tmp_path, progress=False, after_chunk=_interrupt_after_first)
+        mc.run_sweep(config, tmp_path, after_chunk=_interrupt_after_first)
     assert [f.name for f in sorted((tmp_path / "chunks").iterdir())] == ["chunk_0000.npz"]
     assert not (tmp_path / "montecarlo.json").exists()
     first = np.load(tmp_path / "chunks" / "chunk_0000.npz")["position_error_m"].copy()
-    resumed = mc.run_sweep(config, tmp_path, progress=False)
+    resumed = mc.run_sweep(config, tmp_path)
     assert resumed["timing_s"]["design"] == 0.0  # the design came back from design.npz
     strip = lambda r: {k: v for k, v in r.items() if k != "timing_s"}  # noqa: E731
     assert strip(resumed) == strip(report)
@@ -218,13 +224,13 @@ def test_interrupt_and_resume_lose_nothing(config, sweep, tmp_path):
     # A deleted chunk is recomputed; a chunk from other settings is not trusted.
     (tmp_path / "chunks" / "chunk_0001.npz").unlink()
     shutil.copy(tmp_path / "chunks" / "chunk_0000.npz", tmp_path / "chunks" / "chunk_0002.npz")
-    assert strip(mc.run_sweep(config, tmp_path, progress=False)) == strip(report)
+    assert strip(mc.run_sweep(config, tmp_path)) == strip(report)
     other = mc.SweepConfig(**SMALL | dict(seed=5))
     assert mc.settings_hash(other, np.float64) != mc.settings_hash(config, np.float64)
     # A new verdict threshold re-classifies the stored runs without recomputing them.
     strict = mc.SweepConfig(**SMALL | dict(marginal_position_error_m=1e-9))
     assert mc.settings_hash(strict, np.float64) == mc.settings_hash(config, np.float64)
-    reclassified = mc.run_sweep(strict, tmp_path, progress=False)
+    reclassified = mc.run_sweep(strict, tmp_path)
     assert reclassified["timing_s"]["simulate"] == 0.0
     assert all(row["counts"]["stable"] == 0 for row in reclassified["masses"].values())
 
@@ -238,13 +244,13 @@ def test_two_cpu_devices_match_one(config, sweep, tmp_path):
         import jax
         jax.config.update("jax_enable_x64", True)
         jax.config.update("jax_num_cpu_devices", 2)
-        from duhsls_jax import monte_carlo as mc
-        from duhsls_jax import sweep_batch
-        report = mc.run_sweep(mc.SweepConfig(**{SMALL!r}), {str(tmp_path / "two")!r}, progress=False)
+        from duhsls_jax.studies import montecarlo as mc
+        from duhsls_jax.studies.montecarlo import batch as sweep_batch
+        report = mc.run_sweep(mc.SweepConfig(**{SMALL!r}), {str(tmp_path / "two")!r})
         assert report["settings"]["devices"] == 2, report["settings"]["devices"]
         # No collective in the sharded program: a device that finishes first
         # must not wait for the other inside XLA (its CPU runtime aborts after 40 s).
-        programs = [compiled.as_text() for compiled in sweep_batch._COMPILED.values()]
+        programs = [compiled.as_text() for compiled in sweep_batch.COMPILED_BATCHES.values()]
         collectives = ("all-gather", "all-reduce", "all-to-all", "collective-permute")
         assert programs and not any(op in text for text in programs for op in collectives)
     """)
@@ -267,12 +273,11 @@ def test_runs_are_dealt_round_robin_over_devices():
 
 
 def test_cli_entry_point(tmp_path, capsys):
-    parser = argparse.ArgumentParser()
-    mc.add_arguments(parser)
-    args = parser.parse_args(["--masses", "300", "--runs-per-mass", "4", "--duration", "2", "--ts", "0.05",
-                              "--design-init", "hover", "--chunk-size", "4", "--out", str(tmp_path)])
+    argv = ["montecarlo", "--masses", "300", "--runs-per-mass", "4", "--duration", "2", "--ts", "0.05",
+            "--design-init", "hover", "--chunk-size", "4", "--out", str(tmp_path)]
+    args = cli.build_parser().parse_args(argv)
     assert args.devices == 2 and args.mode == "robust"
-    assert mc.run(args) == 0
+    assert cli.main(argv) == 0
     report = json.loads((tmp_path / "montecarlo.json").read_text())
     assert report["masses"]["300"]["runs"] == 4
     assert "| 300 |" in capsys.readouterr().out
@@ -282,7 +287,7 @@ def test_cli_entry_point(tmp_path, capsys):
 def test_redesign_mode_equals_python_loop(tmp_path):
     config = mc.SweepConfig(**SMALL | dict(masses=(250.0, 400.0), runs_per_mass=2, mode="redesign",
                                            redesign_init="lqr"))
-    report = mc.run_sweep(config, tmp_path, progress=False)
+    report = mc.run_sweep(config, tmp_path)
     assert report["design"] is None and not (tmp_path / "design.npz").exists()
     solver = ilqr.ILQRConfig(ts=config.ts, max_iterations=config.max_iterations)
 

@@ -6,7 +6,8 @@ import math
 
 import pytest
 
-from duhsls_jax import reproduce, reproduce_report
+from duhsls_jax.studies.reproduce import report as reproduce_report
+from duhsls_jax.studies.reproduce import run as reproduce
 
 TINY = dataclasses.replace(reproduce.QUICK, duration=2.0, ts=0.1, max_iterations=3, wind_window_s=0.5)
 

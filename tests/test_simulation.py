@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 
 import duhsls_jax as dj
-from duhsls_jax import ilqr, scenarios
-from duhsls_jax.lqr import design_lqr, lqr_policy
-from duhsls_jax.simulation import saturate, simulate, zero_order_hold_policy
+from duhsls_jax.control import ilqr
+from duhsls_jax.control.lqr import design_lqr, lqr_policy
+from duhsls_jax.model.simulation import saturate, simulate, zero_order_hold_policy
+from duhsls_jax.studies import scenarios
 
 TS = 0.05
 

@@ -13,10 +13,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import count_traces
 
-from duhsls_jax import ilqr, scenarios, tuning
-from duhsls_jax.cost import paper_weights
-from duhsls_jax.params import Params
+from duhsls_jax.control import ilqr
+from duhsls_jax.control.cost import paper_weights
+from duhsls_jax.model.params import Params
+from duhsls_jax.studies import scenarios, tuning
 
 TS, DURATION = 0.1, 1.0
 FD_RTOL = 1e-4  # central differences of a solve converged to ~1e-12 relative cost decrease
@@ -112,7 +114,7 @@ class Setup:
     def __init__(self):
         self.params = Params()
         problem = scenarios.scenario_problem("hover", duration=DURATION, ts=TS)
-        self.problems = tuning._stack([problem])
+        self.problems = tuning.stack_trees([problem])
         self.implicit = ilqr.ILQRConfig(ts=TS, max_iterations=40, tolerance=1e-12)
         self.unrolled = ilqr.ILQRConfig(ts=TS, max_iterations=10, tolerance=1e-12)
         self.u0 = ilqr.initial_guess(problem, "hover", self.implicit).controls[None]
@@ -161,7 +163,7 @@ def _fd_weights(setup, field, i, h=1e-5):
 def test_gradients_agree_with_finite_differences_and_each_other(setup, implicit, unrolled):
     (value_i, aux), grads_i = implicit
     (value_u, aux_u), grads_u = unrolled
-    assert int(aux["status"][0]) == ilqr.CONVERGED
+    assert int(aux["status"][0]) == ilqr.SolverStatus.CONVERGED
     assert value_i == pytest.approx(setup.value(), rel=1e-12)
     assert float(value_u) == pytest.approx(float(value_i), rel=1e-8)
     scale = max(float(jnp.max(jnp.abs(g))) for g in grads_i[0])
@@ -198,7 +200,6 @@ def test_gradients_wrt_initial_state_and_payload_mass(setup, implicit, unrolled)
 
 @pytest.mark.slow
 def test_new_weights_do_not_recompile_and_adam_lowers_the_objective(setup, implicit):
-    size = tuning.objective_and_grad._cache_size()
     state = {"u0": setup.u0}
 
     def value_and_grad(lw):
@@ -208,7 +209,10 @@ def test_new_weights_do_not_recompile_and_adam_lowers_the_objective(setup, impli
         state["u0"] = aux["controls"]
         return value, grads[0]
 
-    _, history = tuning.optimise(value_and_grad, setup.log_weights, steps=3, learning_rate=0.05, patience=5)
-    assert tuning.objective_and_grad._cache_size() == size
+    value_and_grad(setup.log_weights)  # compiled here, if no test before did
+    with count_traces() as traces:
+        _, history = tuning.optimise(value_and_grad, setup.log_weights, steps=3, learning_rate=0.05,
+                                     patience=5)
+    assert traces() == 0
     assert not any(r.skipped for r in history)
     assert history[-1].objective < history[0].objective

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import duhsls_jax as dj
-from duhsls_jax.wind import airspeed, drag_force, paper_arctan_drag
+from duhsls_jax.model.wind import airspeed, drag_force, paper_arctan_drag
 
 CD, RHO, AREA = 1.0, 1.225, 2.0
 

@@ -151,7 +151,7 @@ def numpy_state_derivative(state, control, params_dict: Mapping[str, float]) -> 
     return np.concatenate([np.broadcast_to(state[..., 7:], shape + (7,)), qddot], -1)
 
 
-def _state_derivative_point(state: np.ndarray, control: np.ndarray, p) -> np.ndarray:
+def state_derivative_point(state: np.ndarray, control: np.ndarray, p) -> np.ndarray:
     """`numpy_state_derivative` for one (14,) state, on Python floats (much less overhead)."""
     x, u = state.tolist(), control.tolist()
     rows, h = model_terms(x[:7], x[7:], u, p, math.sin, math.cos)
@@ -161,7 +161,7 @@ def _state_derivative_point(state: np.ndarray, control: np.ndarray, p) -> np.nda
 def rk4_step(state, control, ts: float, params_dict: Mapping[str, float]) -> np.ndarray:
     """One classical RK4 step of length ts (s), control held; batched like `numpy_state_derivative`."""
     state, control = np.asarray(state, float), np.asarray(control, float)
-    f = _state_derivative_point if state.shape == (14,) and control.shape == (4,) else numpy_state_derivative
+    f = state_derivative_point if state.shape == (14,) and control.shape == (4,) else numpy_state_derivative
     k1 = f(state, control, params_dict)
     k2 = f(state + 0.5 * ts * k1, control, params_dict)
     k3 = f(state + 0.5 * ts * k2, control, params_dict)

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from duhsls_jax.params import Params
+from duhsls_jax.model.params import Params
 
 DEG = math.pi / 180.0
 

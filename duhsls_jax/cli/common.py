@@ -1,0 +1,104 @@
+"""What every `duhsls` subcommand shares: JAX set-up, exit codes, strict whole-file JSON, progress bars.
+
+The CLI (not the library) turns on float64 and, for the batched commands,
+exposes the CPU cores as XLA host devices; both happen before JAX computes
+anything. JAX's persistent compilation cache is on (in
+~/.cache/duhsls_jax/jax, or $DUHSLS_CACHE_DIR) so a second run does not recompile.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+# Exit codes (README, "Errors and exit codes").
+OK = 0
+FAILED = 1  # a stage of the work failed (its error is in the outputs)
+BAD_INPUT = 2  # a flag or an input file was refused (the message names it)
+NOT_CONVERGED = 3  # the work finished, but a solve did not converge (its status is in the outputs)
+OUTPUT_ERROR = 4  # a file could not be read or written (the message names it)
+INTERRUPTED = 130  # Ctrl-C: what was written stays, a rerun resumes
+
+
+def configure_jax(devices: int | None = None) -> None:
+    """float64, `devices` CPU devices, and the persistent compilation cache."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    if devices:
+        try:
+            jax.config.update("jax_num_cpu_devices", int(devices))
+        except RuntimeError:  # JAX already started in this process (`main` called from Python): keep its devices
+            say(f"--devices {devices}: JAX is already running here with {jax.device_count()} device(s); using those")
+    cache = os.environ.get("DUHSLS_CACHE_DIR", str(Path.home() / ".cache" / "duhsls_jax" / "jax"))
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def say(message: str) -> None:
+    """One line for the user, on stderr."""
+    print(message, file=sys.stderr, flush=True)
+
+
+def strict_json(value):
+    """`value` with every non-finite float replaced by None, so that the JSON is standard (no NaN tokens)."""
+    if isinstance(value, dict):
+        return {k: strict_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [strict_json(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def write_text(path: Path, text: str) -> None:
+    """Write whole or not at all: a temporary file in the same folder, then renamed over `path`."""
+    path = Path(path)
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(text)
+    os.replace(partial, path)
+
+
+def write_json(path: Path, data) -> None:
+    """Strict JSON (non-finite numbers as null), written whole."""
+    write_text(path, json.dumps(strict_json(data), indent=2, allow_nan=False) + "\n")
+
+
+class ProgressBars:
+    """Renders `studies.progress.ProgressEvent`s: one bar per task and unit, with elapsed and remaining time.
+
+    tqdm draws the bars on stderr (a plain line per update when stderr is
+    not a terminal); an event whose `total` is 0 is printed as a line.
+    """
+
+    def __init__(self):
+        self._bars = {}
+        self._start = time.perf_counter()
+
+    def __call__(self, event) -> None:
+        from tqdm import tqdm
+
+        key = (event.task, event.unit)
+        if event.total <= 0:
+            tqdm.write(f"{event.task}: {event.message}", file=sys.stderr)
+            return
+        bar = self._bars.get(key)
+        if bar is None:
+            bar = self._bars[key] = tqdm(total=event.total, desc=f"{event.task} ({event.unit}s)",
+                                         unit=event.unit, file=sys.stderr, dynamic_ncols=True,
+                                         bar_format="{desc}: {n:g}/{total:g} |{bar}| {elapsed}<{remaining} "
+                                                    "{postfix}")
+        bar.set_postfix_str(event.message, refresh=False)
+        bar.update(event.done - bar.n)
+        if event.done >= event.total:
+            bar.close()
+            del self._bars[key]
+
+    def close(self) -> None:
+        for bar in self._bars.values():
+            bar.close()
+        self._bars.clear()

@@ -1,0 +1,56 @@
+"""The `duhsls` command line: simulate, solve, reproduce, montecarlo, tune (one module per subcommand)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import traceback
+
+from . import montecarlo, reproduce, simulate, solve, tune
+from .common import BAD_INPUT, FAILED, INTERRUPTED, OUTPUT_ERROR, ProgressBars, configure_jax, say
+
+SUBCOMMANDS = (simulate, solve, reproduce, montecarlo, tune)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="duhsls", description=__doc__.splitlines()[0])
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an unexpected error")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for command in SUBCOMMANDS:
+        command.add_parser(sub)
+    return parser
+
+
+def _failure(error: BaseException):
+    """(exit code, one line) for an error that ends a command; (None, "") for one to pass on."""
+    if isinstance(error, KeyboardInterrupt):
+        return INTERRUPTED, "interrupted; what was written is kept, and the same command resumes"
+    if isinstance(error, ValueError):
+        return BAD_INPUT, f"error: {error}"
+    if isinstance(error, OSError):
+        return OUTPUT_ERROR, f"error: {error}"
+    if isinstance(error, Exception):
+        return FAILED, f"unexpected error: {type(error).__name__}: {error} (--debug shows the traceback)"
+    return None, ""
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    configure_jax(getattr(args, "devices", None))
+    progress = ProgressBars()
+    try:
+        return args.func(args, progress)
+    except BaseException as error:  # noqa: BLE001 - one line for users, the traceback behind --debug
+        if args.debug:
+            traceback.print_exc()
+        code, text = _failure(error)
+        if code is None:
+            raise
+        say(f"duhsls {args.command}: {text}")
+        return code
+    finally:
+        progress.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,42 @@
+"""`duhsls reproduce`: every scenario of the paper; report.md, figures/*.png and results.json in --out."""
+
+from __future__ import annotations
+
+from .common import FAILED, OK, say
+
+
+def add_parser(sub) -> None:
+    rep = sub.add_parser("reproduce", help="every scenario of the paper, with a report")
+    rep.add_argument("--out", required=True)
+    rep.add_argument("--quick", action="store_true", help="short horizons (4 s at Ts = 0.05 s): a smoke run")
+    rep.add_argument("--duration", type=float, default=None, help="override the horizon, s")
+    rep.add_argument("--ts", type=float, default=None, help="override the sampling time, s")
+    rep.add_argument("--skip-montecarlo", action="store_true", help="leave out the Monte Carlo sweep")
+    rep.add_argument("--montecarlo-runs-per-mass", type=int, default=20, help="Monte Carlo runs per payload")
+    rep.add_argument("--devices", type=int, default=2, help="CPU cores exposed as XLA devices (CPU only)")
+    rep.set_defaults(func=run)
+
+
+def run(args, progress) -> int:
+    import dataclasses
+
+    from ..studies import montecarlo, reproduce
+
+    config = reproduce.QUICK if args.quick else reproduce.ReproduceConfig()
+    overrides = {k: v for k, v in (("duration", args.duration), ("ts", args.ts)) if v is not None}
+    config = dataclasses.replace(config, montecarlo=not args.skip_montecarlo, **overrides)
+    # Checked before any stage runs: a bad sweep setting fails in the first second.
+    sweep = montecarlo.SweepConfig(duration=config.duration, ts=config.ts,
+                                   runs_per_mass=args.montecarlo_runs_per_mass)
+
+    def run_montecarlo(out_dir):
+        report = montecarlo.run_sweep(sweep, out_dir, progress=progress)
+        return report | {"table6_markdown": montecarlo.table6_markdown(report)}
+
+    try:
+        results = reproduce.run_reproduce(args.out, config, montecarlo_runner=run_montecarlo, progress=progress)
+    except RuntimeError as error:
+        say(f"duhsls reproduce: {error}")
+        return FAILED
+    say(f"wrote {args.out}/report.md, results.json and figures/ in {results['timing_s']['total']:.0f} s")
+    return OK

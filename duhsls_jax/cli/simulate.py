@@ -1,0 +1,72 @@
+"""`duhsls simulate`: the open-loop response from Table 4 under constant hover thrust (Figure 5's setting)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .common import OK, say
+
+
+def add_parser(sub) -> None:
+    sim = sub.add_parser("simulate", help="open-loop response from Table 4 under hover thrust")
+    sim.add_argument(
+        "--duration",
+        type=float,
+        default=3.0,
+        help="simulated time, s (default 3: the open-loop hover tumbles within about 4 s)",
+    )
+    sim.add_argument("--ts", type=float, default=0.01, help="time step, s")
+    sim.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
+    sim.add_argument("--payload", type=float, default=300.0, help="load mass m3, kg")
+    sim.add_argument("--format", choices=("csv", "npz"), default="csv")
+    sim.add_argument("--chunk-s", type=float, default=1.0, help="the simulation is streamed in chunks of this, s")
+    sim.add_argument("--out", required=True)
+    sim.set_defaults(func=run)
+
+
+def run(args, progress) -> int:
+    import jax.numpy as jnp
+    import numpy as np
+
+    from ..model.dynamics import hover_control
+    from ..model.geometry import STATE_NAMES
+    from ..model.params import Params
+    from ..model.simulation import simulate, zero_order_hold_policy
+    from ..studies import plotting, scenarios
+    from ..studies.progress import notify
+
+    params = Params(m3=args.payload)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if not args.ts > 0:
+        raise ValueError(f"--ts {args.ts} s must be > 0")
+    steps = int(round(args.duration / args.ts))
+    if steps < 1:
+        raise ValueError(f"--duration {args.duration} s is shorter than one step of --ts {args.ts} s")
+    u = hover_control(params)
+    chunk = max(1, int(round(args.chunk_s / args.ts)))
+    states, state, done = [scenarios.table4_state()[None]], scenarios.table4_state(), 0
+    while done < steps:
+        n = min(chunk, steps - done)
+        run_ = simulate(zero_order_hold_policy(jnp.tile(u, (n, 1))), state, params, steps=n, dt=args.ts,
+                        method=args.integrator)
+        states.append(run_.states[1:])
+        state, done = run_.states[-1], done + n
+        notify(progress, "simulate", done, steps, "step", f"{done * args.ts:.2f} s")
+        if not bool(jnp.all(jnp.isfinite(state))):
+            say("simulate: the state is no longer finite; stopping")
+            break
+    states = np.asarray(jnp.concatenate(states))
+    times = args.ts * np.arange(states.shape[0])
+    if args.format == "npz":
+        np.savez(out / "simulation.npz", times=times, states=states, control=np.asarray(u))
+    else:
+        header = "t," + ",".join(STATE_NAMES)
+        np.savetxt(out / "simulation.csv", np.column_stack([times, states]), delimiter=",", header=header,
+                   comments="")
+    plotting.open_loop_figure(times, states, out / "open_loop.png")
+    finite = np.all(np.isfinite(states))
+    max_angle = float(np.degrees(np.max(np.abs(states[:, 2:7])))) if finite else float("nan")
+    say(f"wrote {out}/simulation.{args.format} and {out}/open_loop.png; largest angle {max_angle:.1f} deg "
+        "(open-loop hover is unstable: the helicopters tumble within about 4 s)")
+    return OK

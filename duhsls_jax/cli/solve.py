@@ -1,0 +1,126 @@
+"""`duhsls solve`: one problem solved by iLQR; solution.json (strict JSON) and solution.npz."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from .common import NOT_CONVERGED, OK, say, write_json
+
+
+def add_parser(sub) -> None:
+    solve = sub.add_parser("solve", help="solve one problem by iLQR")
+    solve.add_argument("--scenario", choices=("hover", "tracking1", "tracking2"), default="hover")
+    solve.add_argument("--duration", type=float, default=50.0, help="horizon, s")
+    solve.add_argument("--ts", type=float, default=0.01, help="sampling time, s")
+    solve.add_argument("--init", choices=("lqr", "hover", "zero"), default="lqr")
+    solve.add_argument("--variant", choices=("robust", "paper"), default="robust")
+    solve.add_argument(
+        "--control-ref",
+        choices=("hover", "zero"),
+        default="hover",
+        help="u_ref of the cost: hover (deviation cost, default) or zero (paper-literal)",
+    )
+    solve.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
+    solve.add_argument("--payload", type=float, default=300.0, help="load mass m3, kg")
+    solve.add_argument("--max-iterations", type=int, default=100)
+    solve.add_argument("--tolerance", type=float, default=1e-6, help="relative cost decrease to stop")
+    solve.add_argument("--dtype", choices=("float64", "float32"), default="float64",
+                       help="precision of the problem and the solve (float32: about 2x faster at N = 5000)")
+    solve.add_argument("--gauss-newton", action="store_true",
+                       help="the paper's Gauss-Newton iLQR and Step 5 stop: no control curvature, "
+                            "no stationarity check (see ILQRConfig)")
+    solve.add_argument("--out", required=True)
+    solve.set_defaults(func=run)
+
+
+def run(args, progress) -> int:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from ..control import ilqr
+    from ..model.params import Params, require_feasible_payload
+    from ..studies import scenarios
+
+    params = Params(m3=args.payload)
+    require_feasible_payload(params)
+    problem = scenarios.scenario_problem(
+        args.scenario, duration=args.duration, ts=args.ts, params=params, control_ref=args.control_ref,
+        dtype=jnp.dtype(args.dtype),
+    )
+    config = ilqr.ILQRConfig(
+        ts=args.ts,
+        integrator=args.integrator,
+        variant=args.variant,
+        max_iterations=args.max_iterations,
+        tolerance=args.tolerance,
+        control_curvature=not args.gauss_newton,
+        stationarity_check=not args.gauss_newton,
+    )
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    say(f"solve: {args.scenario}, {problem.control_ref.shape[0]} steps, init {args.init}, "
+        f"variant {args.variant}, control_ref {args.control_ref}")
+    initial = jax.block_until_ready(ilqr.initial_guess(problem, args.init, config))
+    ilqr.validate_problem(problem, initial)
+    start = time.perf_counter()
+    compiled = ilqr.solve_unchecked.lower(problem, initial, config).compile()  # compile timed apart
+    compile_s = time.perf_counter() - start
+    start = time.perf_counter()
+    solution = jax.block_until_ready(compiled(problem, initial))
+    solve_s = time.perf_counter() - start
+    report = solution_report(problem, config, solution, compile_s, solve_s)
+    report["init"] = args.init
+    write_json(out / "solution.json", report)
+    np.savez(
+        out / "solution.npz",
+        states=np.asarray(solution.states),
+        controls=np.asarray(solution.controls),
+        reference=np.asarray(problem.reference),
+        gains=np.asarray(solution.gains),
+        feedforward=np.asarray(solution.feedforward),
+    )
+    error = report["terminal_position_error_m"]
+    say(f"status {report['status']} after {report['iterations']} iterations, cost {report['cost']:.6g}, "
+        f"terminal position error {error:.4g} m, compile {compile_s:.1f} s, solve {solve_s:.1f} s -> {out}")
+    return OK if solution.solver_status == ilqr.SolverStatus.CONVERGED else NOT_CONVERGED
+
+
+def solution_report(problem, config, solution, compile_s, solve_s) -> dict:
+    """solution.json's content: status (label, code, message), costs, timing and the whole problem."""
+    import numpy as np
+
+    states = np.asarray(solution.states)
+    command = np.asarray(problem.reference[-1, :2])
+    return solution.solver_status.to_dict() | {
+        "iterations": int(solution.iterations),
+        "cost": float(solution.cost),
+        # J after each attempt (rejected ones repeat the last value), padded with the final J.
+        "cost_history": [float(c) for c in np.asarray(solution.cost_history)],
+        "line_search_rollouts": int(solution.rollouts),
+        "terminal_position_error_m": float(np.hypot(*(states[-1, :2] - command))),
+        "dynamics_defect": float(solution.defect),
+        "compile_s": compile_s,
+        "solve_s": solve_s,
+        "ts": config.ts,
+        "horizon_steps": int(problem.control_ref.shape[0]),
+        "integrator": config.integrator,
+        "dtype": str(states.dtype),
+        "variant": config.variant,
+        "control_curvature": config.control_curvature,
+        "stationarity_check": config.stationarity_check,
+        "tolerance": config.tolerance,
+        "max_iterations": config.max_iterations,
+        "initial_state": np.asarray(problem.initial_state).tolist(),
+        "Q": np.diag(np.asarray(problem.weights.Q)).tolist(),
+        "R": np.diag(np.asarray(problem.weights.R)).tolist(),
+        "F": np.diag(np.asarray(problem.weights.F)).tolist(),
+        "weights_are_diagonals": True,
+        "control_ref": np.asarray(problem.control_ref[0]).tolist(),
+        "control_limits": {
+            "lower": np.asarray(problem.control_lower).tolist(),
+            "upper": np.asarray(problem.control_upper).tolist(),
+        },
+        "params": problem.params.to_dict(),
+    }

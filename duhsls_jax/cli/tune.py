@@ -1,0 +1,36 @@
+"""`duhsls tune`: Q, R, F tuned by gradient through the iLQR design and the closed loop."""
+
+from __future__ import annotations
+
+from .common import OK, say
+
+
+def add_parser(sub) -> None:
+    from ..control.ilqr import GRADIENTS
+
+    parser = sub.add_parser("tune", help="gradient-based tuning of Q, R, F through iLQR and the closed loop")
+    parser.add_argument("--out", default="tuning", help="output directory")
+    parser.add_argument("--steps", type=int, default=None, help="optimiser steps (default 30, quick 3)")
+    parser.add_argument("--learning-rate", type=float, default=None, help="Adam step, log-weight units")
+    parser.add_argument("--duration", type=float, default=None, help="horizon of every scenario, s")
+    parser.add_argument("--ts", type=float, default=None, help="sampling time, s")
+    parser.add_argument("--gradient", choices=GRADIENTS, default=None, help="gradient path")
+    parser.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
+    parser.set_defaults(func=run)
+
+
+def run(args, progress) -> int:
+    """Run `run_tuning` with the options; print the held-out totals."""
+    import dataclasses
+
+    from ..studies.tuning import QUICK, TuningConfig, run_tuning
+
+    config = QUICK if args.quick else TuningConfig()
+    changes = {"steps": args.steps, "learning_rate": args.learning_rate, "duration": args.duration,
+               "ts": args.ts, "gradient": args.gradient}
+    config = dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
+    result = run_tuning(config, args.out, progress=progress)
+    total = result["heldout"]["total"]
+    say(f"tune: held-out total objective: paper {total['paper']:.6g}, tuned {total['tuned']:.6g}; "
+        f"wrote {args.out}/tuning.json, objective.png, summary.md")
+    return OK

@@ -1,0 +1,232 @@
+"""The iLQR solver's data: the problem (Eq. 15), its settings, its status, its state and its result.
+
+`solver` solves; these are what goes in and comes out (pytrees, and the
+frozen, hashable `ILQRConfig` that shapes the compiled code). Every name here
+is importable from `duhsls_jax.ilqr` too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from ...model.discretisation import LINEARIZE_CHUNK, Discretisation, model_step
+from ...model.params import Params
+from ...validation import check_count
+from ..cost import CostWeights
+
+VARIANTS = ("robust", "paper")
+
+
+class SolverStatus(enum.IntEnum):
+    """How a solve ended. The code is what `ILQRSolution.status` holds (an int array under `jit`).
+
+    Each member has a `label` (lowercase name, as written to JSON beside the
+    code) and a `message` for people.
+    """
+
+    CONVERGED = 0, "converged: the relative cost decrease and the predicted decrease fell below the tolerance"
+    ITERATION_LIMIT = 1, "stopped at the iteration cap before the stopping test was met"
+    DIVERGED = 2, "diverged: the cost, the trajectory or the gains are no longer finite"
+    STALLED = 3, "stalled: no step lowered the cost even at the largest regularisation"
+    INFEASIBLE = 4, "not solved: the design model cannot hover (payload above the thrust limit's hover limit)"
+
+    def __new__(cls, code: int, message: str):
+        member = int.__new__(cls, code)
+        member._value_ = code
+        member.message = message
+        return member
+
+    @property
+    def label(self) -> str:
+        """The lowercase name ("converged", "iteration_limit", ...)."""
+        return self.name.lower()
+
+    def to_dict(self) -> dict:
+        """{"status": label, "status_code": code, "status_message": message}, for JSON outputs."""
+        return {"status": self.label, "status_code": int(self), "status_message": self.message}
+
+
+def status_name(status) -> str:
+    """The label of a status code (an int, a 0-d array or a `SolverStatus`)."""
+    return SolverStatus(int(status)).label
+
+
+class ILQRProblem(NamedTuple):
+    """An optimal control problem of the form of Eq. (15)."""
+
+    initial_state: jnp.ndarray  # X_1, (14,)
+    reference: jnp.ndarray  # Xc_k, (N + 1, 14)
+    control_ref: jnp.ndarray  # u_ref_k, (N, 4): hover control (default) or 0 (paper-literal)
+    weights: CostWeights  # Q, R, F
+    params: Params  # the design model's parameters (any pytree for custom `dynamics`)
+    control_lower: jnp.ndarray  # (4,) control limits, N and rad (see `params.control_limits`)
+    control_upper: jnp.ndarray  # (4,)
+
+
+@dataclasses.dataclass(frozen=True)
+class ILQRConfig:
+    """Static solver settings (they shape the compiled code).
+
+    Attributes:
+        ts: sampling time Ts, s.
+        integrator: "rk4" or "euler" (the paper's Eq. 13).
+        variant: "robust" or "paper" (module doc).
+        max_iterations: cap on backward/forward attempts.
+        tolerance: stop when (J_old - J_new) / J_old < tolerance (Step 5).
+        enforce_limits: box-constrained backward pass at the control limits.
+        regularization_init, regularization_min, regularization_max: mu schedule.
+        regularization_factor: mu is multiplied/divided by this on failure/success.
+        line_search_steps: step sizes tried per iteration, halving: alpha0, alpha0 / 2, ...
+        line_search_warm_start: alpha0 = the previous iteration's accepted
+            alpha, doubled (at most 1) when it was accepted at the first
+            trial; after a rejection, and when False, alpha0 = 1 (the
+            classical schedule). On the hover problem the accepted alpha
+            settles at 1/8, so the classical schedule spends four rollouts per
+            iteration where the warm start spends one or two.
+        armijo: accept when actual decrease >= armijo * expected decrease.
+        dynamics: a custom discrete step `(state, control, t, params) -> next`
+            with a `dt` attribute (e.g. a `Discretisation`); None means the
+            DUH-SLS model at `ts` with `integrator`.
+        differentiable: fixed-count loops throughout, so reverse-mode
+            differentiation through `max_iterations` unrolled iterations works.
+        control_curvature: add to Q_uu's diagonal the positive part of the
+            dynamics' second derivatives along each control, weighted by the
+            previous backward pass's V_x (`discretisation.control_curvature`,
+            computed with the linearisation: `linearize(..., costates=...)`):
+            the curvature that Gauss-Newton (the paper's iLQR) drops. On the
+            hover problem it is the thrust angles' (about 3.8 at hover
+            against R = 0.001): without it the full step overshoots and the
+            accepted alpha settles at 1/8. It shapes the steps, never the
+            optimality conditions. "robust" only, and not with `differentiable`
+            (the unrolled solve for `jax.grad` is plain iLQR: the extra
+            terms inside a reverse-mode graph would add to its long compile).
+        curvature_after: the curvature is used from the iteration after the
+            first accepted one that lowers J by less than this fraction (plain
+            iLQR before; >= 1: from the second iteration, the first has no V_x).
+            Far from the optimum V_x is large and the positive part alone
+            over-damps the steps: from the hover or zero initial guess the
+            solve then stalled at the iteration cap (J = 4.1e8 and 6.5e7
+            against 3.04e6 at 10 s).
+        stationarity_check: "converged" also needs the model's predicted
+            decrease of the full step, relative to J, below `tolerance`: a
+            small decrease from a short step (small alpha) is not taken for
+            convergence. Without it (the paper's Step 5 alone, as in the
+            "paper" variant) the Gauss-Newton solve of tracking condition 2
+            (N = 5000) stops at 19 iterations 0.28 % above the cost it
+            reaches later.
+        linearize_chunk: time steps linearised together (vmapped) in one
+            chunk of the horizon (`discretisation.linearize`). Larger chunks
+            launch fewer kernels, smaller ones stay in cache: on the 2-core
+            test machine 1024 (the default) is fastest for a solve that has
+            both cores and 256 for one that has one core (each device of a
+            sharded CPU sweep, which the Monte Carlo sets; docs/performance.md).
+            It changes only the order of operations (round-off).
+    """
+
+    ts: float = 0.01
+    integrator: str = "rk4"
+    variant: str = "robust"
+    max_iterations: int = 100
+    tolerance: float = 1e-6
+    enforce_limits: bool = True
+    regularization_init: float = 0.0
+    regularization_min: float = 1e-9
+    regularization_max: float = 1e10
+    regularization_factor: float = 10.0
+    line_search_steps: int = 10
+    line_search_warm_start: bool = True
+    armijo: float = 1e-4
+    dynamics: Discretisation | None = None
+    differentiable: bool = False
+    control_curvature: bool = True
+    curvature_after: float = 1e-2
+    stationarity_check: bool = True
+    linearize_chunk: int = LINEARIZE_CHUNK
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant {self.variant!r} is unknown: use one of {VARIANTS}")
+        if self.max_iterations < 1:
+            raise ValueError(f"max_iterations = {self.max_iterations} must be >= 1")
+        if not self.tolerance > 0:
+            raise ValueError(f"tolerance = {self.tolerance} must be > 0")
+        if not self.curvature_after > 0:
+            raise ValueError(f"curvature_after = {self.curvature_after} must be > 0")
+        check_count("linearize_chunk", self.linearize_chunk)
+
+    @property
+    def step(self) -> Discretisation:
+        """The design model's discrete dynamics F_d (no wind)."""
+        return self.dynamics or model_step(self.ts, self.integrator)
+
+
+class ILQRSolution(NamedTuple):
+    """The result of `solve`; `status` is never hidden: check it."""
+
+    states: jnp.ndarray  # X_opt, (N + 1, 14)
+    controls: jnp.ndarray  # u_opt, (N, 4)
+    gains: jnp.ndarray  # K_k, (N, 4, 14): du = K (x - x_opt), online law (the guess's before a backward pass)
+    feedforward: jnp.ndarray  # k_k of the last backward pass, (N, 4)
+    cost: jnp.ndarray  # J at the solution
+    cost_history: jnp.ndarray  # (max_iterations + 1,): J after each attempt, padded with the last value
+    iterations: jnp.ndarray  # accepted updates
+    rollouts: jnp.ndarray  # nonlinear line-search rollouts tried, all iterations together (0 for "paper")
+    status: jnp.ndarray  # a `SolverStatus` code
+    regularization: jnp.ndarray  # final mu
+    defect: jnp.ndarray  # max |X_{k+1} - F_d(X_k, u_k)|: > 0 for "paper", 0 for "robust" (a rollout)
+
+    @property
+    def solver_status(self) -> SolverStatus:
+        """`status` as a `SolverStatus` (concrete solutions only, not under `jit`)."""
+        return SolverStatus(int(self.status))
+
+
+class InitialGuess(NamedTuple):
+    """Where `solve` starts: the policy u_k = clip(controls_k + gains_k (x_k - states_k)), rolled out.
+
+    The solver's first trajectory is this law flown on the design model from
+    the problem's initial state. With zero gains it is the open-loop replay of
+    `controls` (what `solve` does with a bare (N, 4) array). The open-loop
+    DUH-SLS is unstable: replaying a closed loop's controls open-loop amplifies
+    round-off (a relative 1e-15 change of the LQR controls takes the 50 s
+    hover start from J = 3.27e6 to 8e8, the load tumbling), so a closed-loop
+    guess keeps its gains and the replay stays on its trajectory.
+    """
+
+    controls: jnp.ndarray  # (N, 4) N and rad
+    states: jnp.ndarray  # (N + 1, 14) the trajectory the gains act around
+    gains: jnp.ndarray  # (N, 4, 14) du/dx of the guess's law (zero: open loop)
+
+
+def open_loop_guess(problem: ILQRProblem, controls) -> InitialGuess:
+    """A bare (N, 4) control sequence as an `InitialGuess`: zero gains, replayed open-loop."""
+    controls = jnp.asarray(controls)
+    n = controls.shape[0]
+    states = jnp.broadcast_to(problem.initial_state, (n + 1,) + problem.initial_state.shape)
+    return InitialGuess(controls, states.astype(controls.dtype),
+                        jnp.zeros(controls.shape + problem.initial_state.shape, controls.dtype))
+
+
+
+class SolverLoop(NamedTuple):
+    """The solver's state between iterations (`solver.iteration` maps one to the next)."""
+
+    states: jnp.ndarray  # (N + 1, 14) the accepted trajectory
+    controls: jnp.ndarray  # (N, 4)
+    gains: jnp.ndarray  # (N, 4, 14) K of the last successful backward pass (the guess's before)
+    feedforward: jnp.ndarray  # (N, 4) k of the last successful backward pass
+    cost: jnp.ndarray  # J of the accepted trajectory
+    history: jnp.ndarray  # (max_iterations + 1,) J after each attempt
+    attempt: jnp.ndarray  # iterations attempted
+    accepted: jnp.ndarray  # iterations whose update was accepted
+    rollouts: jnp.ndarray  # line-search rollouts tried
+    alpha0: jnp.ndarray  # the next line search's first step size
+    status: jnp.ndarray  # a `SolverStatus` code
+    done: jnp.ndarray  # the loop ends
+    mu: jnp.ndarray  # Levenberg-Marquardt regularisation of Q_uu
+    value_gradient: jnp.ndarray  # (N, 14) V_x at steps 1..N of the last successful backward pass (zero before)
+    curvature_on: jnp.ndarray  # an accepted iteration has decreased J by less than `curvature_after`

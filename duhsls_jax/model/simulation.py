@@ -1,0 +1,105 @@
+"""Closed-loop simulation of any policy, with actuator saturation and wind, under `lax.scan`.
+
+A policy is a function `(k, t, state) -> control` (time index, time in s,
+measured state (14,)) returning the commanded control (4,). Make it a pytree
+with `jax.tree_util.Partial(fn, *data)` so its gains are traced data, not
+constants baked into the compiled code: then changing gains does not
+recompile, and a batch of policies vmaps. The plant is the model integrated
+with RK4 (or Euler) with `substeps` integration steps per sampling interval,
+the control held over the interval (zero-order hold).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ..validation import check_count, check_finite, check_shape
+from .discretisation import model_step
+from .geometry import NUM_STATES
+from .params import Params, control_limits
+from .wind import WindProfile
+
+Policy = Callable[[jnp.ndarray, jnp.ndarray, jnp.ndarray], jnp.ndarray]
+
+
+class SimulationResult(NamedTuple):
+    """Histories of one closed-loop run."""
+
+    times: jnp.ndarray  # (N + 1,), s
+    states: jnp.ndarray  # (N + 1, 14)
+    controls: jnp.ndarray  # (N, 4), applied (saturated) controls, N and rad
+    wind_speed: jnp.ndarray  # (N,), V_air at each sampling instant, m/s (0 without wind)
+
+
+def saturate(control, params: Params):
+    """Clip [P1, P2, lambda1, lambda2] to the actuator limits of `params`."""
+    return jnp.clip(control, *control_limits(params, control.dtype))
+
+
+def zero_order_hold_policy(controls) -> Policy:
+    """An open-loop policy that replays `controls` (N, 4): u_k = controls[k]."""
+    return jax.tree_util.Partial(_replay, controls)
+
+
+def _replay(controls, k, t, state):
+    return controls[k]
+
+
+@functools.partial(jax.jit, static_argnames=("steps", "dt", "wind", "substeps", "method"))
+def simulate_unchecked(policy, initial_state, params, *, steps, dt, wind, substeps, method):
+    step = model_step(dt, method, wind=wind, substeps=substeps)
+    dtype = initial_state.dtype
+    times = dt * jnp.arange(steps + 1, dtype=dtype)
+
+    def body(state, k):
+        t = times[k]
+        control = saturate(policy(k, t, state), params)
+        return step(state, control, t, params), (state, control)
+
+    final, (states, controls) = jax.lax.scan(body, initial_state, jnp.arange(steps))
+    wind_speed = jnp.zeros(steps, dtype) if wind is None else wind(times[:-1]).astype(dtype)
+    return SimulationResult(times, jnp.concatenate([states, final[None]]), controls, wind_speed)
+
+
+def simulate(
+    policy: Policy,
+    initial_state,
+    params: Params,
+    *,
+    steps: int,
+    dt: float = 0.01,
+    wind: WindProfile | None = None,
+    substeps: int = 1,
+    method: str = "rk4",
+) -> SimulationResult:
+    """Run `policy` in closed loop on the model for `steps` sampling intervals.
+
+    Args:
+        policy: `(k, t, state) -> control`; a pytree (see module doc).
+        initial_state: (14,).
+        params: the plant's parameters (may differ from the design model's).
+        steps: number of sampling intervals N.
+        dt: sampling time Ts, s.
+        wind: V_air(t) profile, or None for no aerodynamic force.
+        substeps: plant integration steps per sampling interval.
+        method: "rk4" (default) or "euler".
+
+    Returns:
+        SimulationResult. A run that blows up returns non-finite states from
+        then on (it never raises inside a batch); check `jnp.isfinite`.
+
+    Raises:
+        ValueError: a wrong shape or a concrete non-finite initial state.
+    """
+    check_shape("initial_state", initial_state, (NUM_STATES,))
+    check_finite("initial_state", initial_state)
+    check_count("steps", steps)
+    return simulate_unchecked(
+        policy, jnp.asarray(initial_state), params,
+        steps=int(steps), dt=float(dt), wind=wind, substeps=int(substeps), method=method,
+    )

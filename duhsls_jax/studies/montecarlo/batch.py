@@ -1,0 +1,208 @@
+"""The batched, sharded evaluation of a sweep's runs: per-run metrics of (initial state, payload mass) pairs.
+
+One code path runs on any set of devices: the batch axis is sharded over a
+1-D `Mesh` ("batch") of all devices (`jax.devices()`, every host's under
+`jax.distributed`), each batch padded to a multiple of the device count (the
+padding repeats the batch's last run and is dropped), the runs dealt
+round-robin (`device_order`). Each device runs its share with
+`jax.shard_map`, its iLQR loops included, and keeps its results: the program
+has no collective; the host gathers them (`_to_host`). Runs are vmapped
+(robust mode) or mapped one after another
+(redesign mode), hence independent: a run that diverges yields NaN in its own
+metrics only; it is counted (`diverged`), never dropped.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ...control import ilqr
+from ...model.simulation import simulate_unchecked
+from .. import metrics
+from .config import SweepConfig, design_nominal, run_problem, solver_config
+
+_ANGLES = slice(2, 7)  # eps, theta1, theta2, eta1, eta2 in the state
+_THETA1 = 3
+
+
+class RunMetrics(NamedTuple):
+    """Per-run results (leading axis: runs), computed inside the batch."""
+
+    position_error_m: jnp.ndarray  # e_p = |(x_s, y_s)_N - command| (Eq. 36), m
+    theta1_error_deg: jnp.ndarray  # |theta1_N|, deg
+    max_thrust_N: jnp.ndarray  # (.., 2) largest applied P1, P2, N
+    max_angle_deg: jnp.ndarray  # largest |eps|, |theta_i|, |eta_i| over the run, deg
+    saturation_fraction: jnp.ndarray  # share of the last window's samples with a thrust at P_max
+    saturated: jnp.ndarray  # bool: a thrust at P_min or P_max at some sample
+    diverged: jnp.ndarray  # bool: a non-finite state
+    converged: jnp.ndarray  # bool: the iLQR behind the run's law converged
+    solver_status: jnp.ndarray  # ilqr status code of that design
+    solver_iterations: jnp.ndarray  # its accepted iterations
+
+
+def _run_metrics(run, params, command_xy, window, solution) -> RunMetrics:
+    thrusts = run.controls[:, :2]
+    at_max = jnp.any(thrusts >= params.thrust_max, axis=1)
+    in_window = jnp.arange(thrusts.shape[0]) >= thrusts.shape[0] - window
+    late_at_max = (at_max & in_window).astype(thrusts.dtype)
+    at_limit = at_max | jnp.any(thrusts <= params.thrust_min, axis=1)
+    return RunMetrics(
+        position_error_m=metrics.terminal_position_error(run.states, command_xy),
+        theta1_error_deg=jnp.degrees(metrics.terminal_angle_error(run.states, _THETA1)),
+        max_thrust_N=jnp.max(thrusts, axis=0),
+        max_angle_deg=jnp.degrees(jnp.max(jnp.abs(run.states[:, _ANGLES]))),
+        saturation_fraction=jnp.sum(late_at_max) / jnp.asarray(window, thrusts.dtype),
+        saturated=jnp.any(at_limit),
+        diverged=~jnp.all(jnp.isfinite(run.states)),
+        converged=solution.status == ilqr.SolverStatus.CONVERGED,
+        solver_status=solution.status,
+        solver_iterations=solution.iterations,
+    )
+
+
+def window_steps(config: SweepConfig) -> int:
+    """Samples in the stability rule's last window (at least 1, at most the horizon)."""
+    return max(1, min(config.steps, int(round(config.marginal_window_s / config.ts))))
+
+
+def run_batch(config: SweepConfig, solver: ilqr.ILQRConfig, design, initial_state, payload_mass, base_params,
+           window):
+    """Metrics of a batch of runs: mapped over initial_state (B, 14) and payload_mass (B,).
+
+    `solver`: the redesign solves' settings (`sweep_config.solver_config`).
+
+    Robust mode vmaps the runs; redesign mode maps them in batches of
+    `config.redesign_batch_size` (`SweepConfig`).
+
+    `window` (traced, so a new threshold does not recompile) is `window_steps(config)`.
+    """
+    def one(x0, m3):
+        p = base_params.replace(m3=m3)
+        problem = run_problem(config, p, x0, x0.dtype)
+        if config.mode == "robust":
+            solution = design
+        else:
+            solution = ilqr.solve_unchecked(problem, ilqr.initial_guess(problem, config.redesign_init, solver), solver)
+        run = simulate_unchecked(ilqr.ilqr_policy(solution), x0, p, steps=config.steps, dt=config.ts, wind=None,
+                        substeps=1, method=config.integrator)
+        return _run_metrics(run, p, problem.reference[-1, :2], window, solution)
+
+    if config.mode == "robust":
+        return jax.vmap(one)(initial_state, payload_mass)
+    return jax.lax.map(lambda run: one(*run), (initial_state, payload_mass),
+                       batch_size=config.redesign_batch_size)
+
+
+COMPILED_BATCHES: dict = {}
+
+
+def _global(array, sharding):
+    """A global array from a host array that every process holds in full (works across hosts)."""
+    array = np.asarray(array)
+    return jax.make_array_from_callback(array.shape, sharding, lambda index: array[index])
+
+
+def _compiled_batch(config, mesh, args):
+    """The jitted, sharded `run_batch` for these shapes, compiled once per process (seconds spent)."""
+    devices = tuple(d.id for d in mesh.devices.flat)
+    shapes = jax.tree.map(lambda x: (x.shape, str(x.dtype)), args)
+    # The fields `run_batch` reads; the others leave the compiled code alone.
+    traced = ("mode", "scenario", "duration", "ts", "integrator", "redesign_init", "redesign_batch_size",
+              "max_iterations", "tolerance")
+    key = (tuple(getattr(config, name) for name in traced), devices, str(shapes))
+    if key in COMPILED_BATCHES:
+        return COMPILED_BATCHES[key], 0.0
+    start = time.perf_counter()
+    batch, replicated = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
+    # shard_map: every device runs its own runs' loops (a redesign's iLQR
+    # while loop included) and keeps its results: no collective at all. An
+    # all-gather in the program made the devices that finish first wait for
+    # the others inside XLA, and XLA's CPU runtime aborts the process after
+    # 40 s of such waiting (`_to_host`).
+    solver = solver_config(config, list(mesh.devices.flat))
+    per_device = jax.shard_map(lambda *a: run_batch(config, solver, *a), mesh=mesh, check_vma=False,
+                               in_specs=(PartitionSpec(), PartitionSpec("batch"), PartitionSpec("batch"),
+                                         PartitionSpec(), PartitionSpec()),
+                               out_specs=PartitionSpec("batch"))
+    fn = jax.jit(per_device, out_shardings=batch,
+                 in_shardings=(replicated, batch, batch, replicated, replicated))
+    COMPILED_BATCHES[key] = fn.lower(*args).compile()
+    return COMPILED_BATCHES[key], time.perf_counter() - start
+
+
+def device_order(padded: int, devices: int) -> np.ndarray:
+    """The run at each position of a sharded batch (padded,): device d gets runs d, d + devices, ...
+
+    The runs of a sweep come in mass order, and solves near the thrust limit
+    take many more iterations: in contiguous blocks one device got all of a
+    chunk's heaviest runs (in the last chunk of the 700-run redesign sweep,
+    500-540 kg, one device finished more than 40 s before the other). Dealt
+    round-robin, every device gets a share of every mass.
+    """
+    return np.arange(padded).reshape(-1, devices).T.ravel()
+
+
+def _to_host(array) -> np.ndarray:
+    """A sharded result as one NumPy array, gathered on the host (every process's shards, multi-host).
+
+    Each shard is copied as its device finishes, so no device waits for
+    another inside XLA. Across processes (`jax.distributed`) the gather is a
+    collective that runs once every local device is done; how long it may
+    wait for the other processes is the distributed runtime's setting (not
+    exercised on this one-host project's machines).
+    """
+    if array.is_fully_addressable:
+        return np.asarray(array)
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(jax.block_until_ready(array), tiled=True))
+
+
+def evaluate_chunk(config, initial_state, payload_mass, design, mesh, padded):
+    """Per-run metrics of these runs on `mesh`, padded to `padded` runs: (values, compile_s, run_s)."""
+    n = payload_mass.shape[0]
+    order = device_order(padded, mesh.devices.size)
+    take = np.concatenate([np.arange(n), np.full(padded - n, n - 1)])[order]
+    back = np.argsort(order)  # position of each padded run in the batch
+    dtype = initial_state.dtype
+    batch, replicated = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
+    args = (jax.tree.map(lambda x: _global(x, replicated), design),
+            _global(initial_state[take], batch), _global(payload_mass[take], batch),
+            jax.tree.map(lambda x: _global(np.asarray(x, dtype), replicated), config.params),
+            _global(np.asarray(window_steps(config)), replicated))
+    compiled, compile_s = _compiled_batch(config, mesh, args)
+    start = time.perf_counter()
+    values = {k: _to_host(v)[back][:n] for k, v in compiled(*args)._asdict().items()}
+    return values, compile_s, time.perf_counter() - start
+
+
+def evaluate_runs(config: SweepConfig, initial_state, payload_mass, *, design=None, devices=None) -> dict:
+    """Per-run metrics (`RunMetrics` fields, NumPy) of arbitrary runs, batched and sharded like `run_sweep`.
+
+    Args:
+        config: the sweep settings (mode, horizon, solver, stability window).
+        initial_state: (B, 14) initial states.
+        payload_mass: (B,) plant payload masses, kg.
+        design: the robust mode's `ILQRSolution`; default `design_nominal(config)`.
+        devices: devices of the mesh; default every device.
+    """
+    initial_state = np.asarray(initial_state)
+    if not jnp.issubdtype(initial_state.dtype, jnp.floating):
+        initial_state = initial_state.astype(jnp.result_type(float))
+    payload_mass = np.asarray(payload_mass, initial_state.dtype)
+    if np.shape(initial_state)[1:] != (14,) or payload_mass.shape != initial_state.shape[:1]:
+        raise ValueError(f"initial_state {initial_state.shape} must be (B, 14) and payload_mass (B,), "
+                         f"got {payload_mass.shape}")
+    if config.mode == "robust" and design is None:
+        design = design_nominal(config, initial_state.dtype)
+    devices = list(jax.devices() if devices is None else devices)
+    padded = -(-payload_mass.shape[0] // len(devices)) * len(devices)
+    mesh = Mesh(np.array(devices), ("batch",))
+    return evaluate_chunk(config, initial_state, payload_mass, design, mesh, padded)[0]
+

@@ -1,0 +1,189 @@
+"""A Monte Carlo sweep as data: its settings, its runs' masses and initial disturbances, its iLQR settings.
+
+Run j of mass m starts from the scenario's initial state (Table 4 for
+"hover") plus independent uniform offsets drawn from a NumPy generator
+seeded with (seed, m in g, j), so a run's disturbance depends on nothing
+else (not on the mass grid, the chunking or the device count).
+
+Modes:
+- "robust" (default, the paper's robustness test): one iLQR design for the
+  nominal payload (300 kg) from the nominal initial state; every run drives a
+  plant with its own payload mass and initial disturbance with that design's
+  feedback law u = u* + K (x - x*).
+- "redesign": every run re-solves the iLQR for its own mass and initial state,
+  then flies its own law.
+
+`sweep_batch` evaluates the runs, `monte_carlo.run_sweep` runs a whole sweep.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from ...control import ilqr
+from ...model.params import DEG, Params
+from ...validation import check_count
+from .. import scenarios
+
+MODES = ("robust", "redesign")
+PAPER_MASSES = tuple(float(m) for m in range(200, 541, 10))  # 35 conditions, kg
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """A Monte Carlo sweep as data. Units: kg, m, deg, s.
+
+    Disturbances (the paper gives no distribution): independent uniform
+    offsets on the scenario's initial state, +-`position_disturbance_m` on
+    x_s, y_s, +-`angle_disturbance_deg` on eps, theta1, theta2, eta1, eta2,
+    +-`velocity_disturbance_m_s` on the load velocity and
+    +-`angular_rate_disturbance_deg_s` on the five angle rates.
+
+    Stability rule, per run (thresholds are fields; the verdict is about
+    stability, the error statistics report accuracy):
+    - unstable: a non-finite state (`diverged`), or |eps|, |theta_i| or
+      |eta_i| above `unstable_angle_deg` (90: tumbled) at any time, or a
+      terminal position error above `unstable_position_error_m` (20 m: the
+      load is lost; the Table 4 start is 11.2 m from the command);
+    - marginally stable: not unstable, and a thrust at P_max for more than
+      `marginal_saturation_fraction` (5 %) of the samples of the last
+      `marginal_window_s` (10 s), or an angle above `marginal_angle_deg`
+      (60) at some time, or a terminal position error above
+      `marginal_position_error_m` (default inf: off; set e.g. 1 m to count a
+      steady offset as marginal);
+    - stable otherwise.
+    A mass's verdict is its worst run's.
+
+    Attributes (others): `mode` "robust" or "redesign"; `nominal_mass` the
+    robust design's payload; `design_init` the robust design's initial guess
+    ("lqr", "hover", "zero"); `redesign_init` the per-run guess ("lqr", the
+    paper's strategy, or "hover": cheaper, but from Table 4 the constant
+    hover thrust tumbles within 4 s and some solves then stall);
+    `max_iterations`, `tolerance` the iLQR's; `chunk_size` runs per chunk
+    (one compiled batch, one file); `redesign_batch_size` the redesign
+    solves vmapped together on each device (`lax.map` with that batch size:
+    1, the default, solves one after another, fastest on CPU, where a
+    vmapped batch of solves runs every member to the slowest one's
+    iterations and measured 1.58 solves/s at batch 700 against 2.42 one by
+    one; raise it on a GPU); `params` the plant apart from m3.
+    """
+
+    masses: tuple[float, ...] = PAPER_MASSES
+    runs_per_mass: int = 20
+    seed: int = 0
+    scenario: str = "hover"
+    duration: float = scenarios.DEFAULT_DURATION
+    ts: float = scenarios.DEFAULT_TS
+    integrator: str = "rk4"
+    mode: str = "robust"
+    nominal_mass: float = 300.0
+    design_init: str = "lqr"
+    redesign_init: str = "lqr"
+    redesign_batch_size: int = 1
+    max_iterations: int = 100
+    tolerance: float = 1e-6
+    gauss_newton: bool = False  # designs by the paper's Gauss-Newton iLQR and Step 5 stop (see ILQRConfig)
+    chunk_size: int = 100
+    position_disturbance_m: float = 0.5
+    angle_disturbance_deg: float = 2.0
+    velocity_disturbance_m_s: float = 0.0
+    angular_rate_disturbance_deg_s: float = 0.0
+    unstable_position_error_m: float = 20.0
+    unstable_angle_deg: float = 90.0
+    marginal_angle_deg: float = 60.0
+    marginal_position_error_m: float = math.inf
+    marginal_window_s: float = 10.0
+    marginal_saturation_fraction: float = 0.05
+    params: Params = Params()
+
+    def __post_init__(self):
+        object.__setattr__(self, "masses", tuple(float(m) for m in self.masses))
+        if self.mode not in MODES:
+            raise ValueError(f"mode {self.mode!r} is unknown: use one of {MODES}")
+        if self.scenario not in scenarios.SCENARIOS:
+            raise ValueError(f"scenario {self.scenario!r} is unknown: use one of {scenarios.SCENARIOS}")
+        if self.redesign_init not in ("hover", "lqr"):
+            raise ValueError(f"redesign_init {self.redesign_init!r} is unknown: use 'hover' or 'lqr'")
+        if not self.masses or any(not m > 0 for m in self.masses):
+            raise ValueError(f"masses = {self.masses!r} must be a non-empty list of positive kg")
+        for name in ("runs_per_mass", "chunk_size", "max_iterations", "redesign_batch_size"):
+            check_count(name, getattr(self, name))
+        if not self.ts > 0 or self.steps < 1:
+            raise ValueError(f"duration = {self.duration} s and ts = {self.ts} s give no whole step")
+        for name in ("unstable_position_error_m", "unstable_angle_deg", "marginal_angle_deg",
+                     "marginal_position_error_m", "marginal_window_s", "nominal_mass"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} = {getattr(self, name)!r} must be > 0")
+        for name in ("position_disturbance_m", "angle_disturbance_deg", "velocity_disturbance_m_s",
+                     "angular_rate_disturbance_deg_s", "marginal_saturation_fraction"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} = {getattr(self, name)!r} must be >= 0")
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration / self.ts))
+
+    @property
+    def num_runs(self) -> int:
+        return len(self.masses) * self.runs_per_mass
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self) | {"masses": list(self.masses), "steps": self.steps}
+
+
+def run_masses(config: SweepConfig) -> np.ndarray:
+    """Payload mass of every run (num_runs,), kg: run i has mass masses[i // runs_per_mass]."""
+    return np.repeat(np.asarray(config.masses), config.runs_per_mass)
+
+
+def disturbance_half_widths(config: SweepConfig) -> np.ndarray:
+    """Half-widths (14,) of the uniform initial-state offsets, SI units (m, rad, m/s, rad/s)."""
+    p, a = config.position_disturbance_m, config.angle_disturbance_deg * DEG
+    v, w = config.velocity_disturbance_m_s, config.angular_rate_disturbance_deg_s * DEG
+    return np.array([p, p, a, a, a, a, a, v, v, w, w, w, w, w])
+
+
+def initial_states(config: SweepConfig) -> np.ndarray:
+    """Initial state of every run (num_runs, 14): the scenario's plus a uniform offset."""
+    nominal = np.asarray(run_problem(config, config.params).initial_state, dtype=float)
+    widths = disturbance_half_widths(config)
+    rows = []
+    for i, mass in enumerate(run_masses(config)):
+        rng = np.random.default_rng([config.seed, int(round(mass * 1000)), i % config.runs_per_mass])
+        rows.append(nominal + widths * rng.uniform(-1.0, 1.0, nominal.size))
+    return np.stack(rows)
+
+
+def run_problem(config: SweepConfig, params: Params, initial_state=None, dtype=None) -> ilqr.ILQRProblem:
+    """The iLQR problem of a run: the sweep's scenario and horizon with these parameters and start.
+
+    `initial_state` (14,) defaults to the scenario's; `dtype` to that of `initial_state` (or JAX's default).
+    """
+    return scenarios.scenario_problem(config.scenario, duration=config.duration, ts=config.ts, params=params,
+                                      initial_state=initial_state, dtype=dtype)
+
+
+def solver_config(config: SweepConfig, devices=()) -> ilqr.ILQRConfig:
+    """The iLQR settings of the sweep's designs; `devices`: the mesh a redesign solve runs on, one per device.
+
+    On several CPU devices each solve has one core, where 256-step chunks
+    linearise fastest (`ILQRConfig.linearize_chunk`; measured:
+    four redesign runs at N = 5000 on two devices took 3.6-4.2 s with 256
+    against 4.0-4.7 s with the default 1024).
+    """
+    one_core_each = len(devices) > 1 and all(d.platform == "cpu" for d in devices)
+    return ilqr.ILQRConfig(ts=config.ts, integrator=config.integrator, max_iterations=config.max_iterations,
+                           tolerance=config.tolerance, control_curvature=not config.gauss_newton,
+                           stationarity_check=not config.gauss_newton,
+                           linearize_chunk=256 if one_core_each else ilqr.ILQRConfig.linearize_chunk)
+
+
+def design_nominal(config: SweepConfig, dtype=None) -> ilqr.ILQRSolution:
+    """The robust mode's single iLQR design: nominal payload, nominal initial state."""
+    problem = run_problem(config, config.params.replace(m3=config.nominal_mass), dtype=dtype)
+    solver = solver_config(config)
+    return ilqr.solve(problem, ilqr.initial_guess(problem, config.design_init, solver), solver)
+

@@ -1,0 +1,8 @@
+"""`duhsls reproduce`: every scenario of the paper (`run`) and the report beside the paper's numbers (`report`)."""
+
+from .report import report_markdown as report_markdown
+from .run import QUICK as QUICK
+from .run import ReproduceConfig as ReproduceConfig
+from .run import run_reproduce as run_reproduce
+
+__all__ = ["QUICK", "ReproduceConfig", "report_markdown", "run_reproduce"]

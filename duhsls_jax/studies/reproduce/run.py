@@ -1,0 +1,384 @@
+"""`duhsls reproduce`: every scenario of the paper, with our numbers beside the paper's.
+
+Stages (each timed, each written as soon as it is done): hover (Figures 8-10,
+Table 5), payload robustness (Figure 11), wind (Figures 13-14), trajectory
+tracking (Figures 15-19, Eq. 44), and the Monte Carlo sweep (Table 6,
+Figure 12) when requested. Settings the paper leaves open are in
+`ReproduceConfig` and are written into `results.json` and `report.md`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+import traceback
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from ...control import ilqr
+from ...control.cost import paper_weights
+from ...control.lqr import design_lqr, lqr_policy
+from ...control.lyapunov import LMCGains, lmc_policy
+from ...model.dynamics import hover_control, hover_state
+from ...model.params import Params
+from ...model.simulation import simulate
+from ...model.wind import paper_wind_profiles
+from .. import metrics, plotting, scenarios
+from ..progress import ProgressCallback, notify
+from .report import ANGLES, report_markdown
+
+_ANGLE_INDEX = {"eps": 2, "theta1": 3, "theta2": 4, "eta1": 5, "eta2": 6}
+
+
+@dataclasses.dataclass(frozen=True)
+class ReproduceConfig:
+    """Settings the paper leaves open (our defaults), stated beside every result.
+
+    Attributes:
+        duration: horizon and simulated time of every scenario, s.
+        ts: sampling time, s (iLQR, LQR and the simulated controllers).
+        integrator: the plant and design model integrator.
+        terminal_scale: F = terminal_scale * Q.
+        control_ref: "hover" (deviation cost) or "zero" (paper-literal).
+        max_iterations, tolerance: iLQR stopping rule.
+        wind_window_s: steady-state errors are means over the last window.
+        tracking_steady_s: t_s of Eq. (44): e_ss and var_ss average over
+            t >= t_s (the printed t in [0, 50] would average the 12 m start-up
+            transient too; that whole-run value is reported beside it).
+        gust_reading: "literal" or "smooth" (model.md).
+        montecarlo: also run the Monte Carlo sweep (Table 6).
+    """
+
+    duration: float = 50.0
+    ts: float = 0.01
+    integrator: str = "rk4"
+    terminal_scale: float = 1.0
+    control_ref: str = "hover"
+    max_iterations: int = 100
+    tolerance: float = 1e-6
+    wind_window_s: float = 10.0
+    tracking_steady_s: float = 10.0
+    gust_reading: str = "literal"
+    montecarlo: bool = True
+
+    def __post_init__(self):
+        if not self.ts > 0 or self.steps < 1:
+            raise ValueError(f"duration = {self.duration} s and ts = {self.ts} s give no whole step")
+        for name in ("tracking_steady_s", "wind_window_s"):
+            if not 0 <= getattr(self, name) < self.duration:
+                raise ValueError(
+                    f"{name} = {getattr(self, name)} s must lie in [0, duration = {self.duration} s)"
+                )
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration / self.ts))
+
+    def ilqr_config(self) -> ilqr.ILQRConfig:
+        return ilqr.ILQRConfig(
+            ts=self.ts,
+            integrator=self.integrator,
+            max_iterations=self.max_iterations,
+            tolerance=self.tolerance,
+        )
+
+
+QUICK = ReproduceConfig(
+    duration=4.0, ts=0.05, max_iterations=15, tolerance=1e-4, wind_window_s=1.0, tracking_steady_s=1.0,
+    montecarlo=False,
+)
+
+
+def _design(name, config: ReproduceConfig, params: Params):
+    """The iLQR solution, the LQR controller and the problem for one scenario."""
+    problem = scenarios.scenario_problem(
+        name,
+        duration=config.duration,
+        ts=config.ts,
+        params=params,
+        control_ref=config.control_ref,
+        weights=paper_weights(config.terminal_scale),
+    )
+    ilqr_config = config.ilqr_config()
+    initial = ilqr.initial_guess(problem, "lqr", ilqr_config)
+    start = time.perf_counter()
+    solution = jax.block_until_ready(ilqr.solve(problem, initial, ilqr_config))
+    solve_s = time.perf_counter() - start
+    controller = design_lqr(
+        ilqr_config.step,
+        problem.reference,
+        problem.control_ref,
+        problem.weights,
+        params,
+        hover_state(dtype=problem.initial_state.dtype),
+        hover_control(params),
+    )
+    return problem, solution, controller, solve_s
+
+
+def _policies(problem, solution, controller, params):
+    return {
+        "ilqr": ilqr.ilqr_policy(solution),
+        "lqr": lqr_policy(controller),
+        "lmc": lmc_policy(LMCGains(), problem.reference, params),
+    }
+
+
+def _run(policy, x0, params, config, wind=None):
+    run = simulate(policy, x0, params, steps=config.steps, dt=config.ts, wind=wind, method=config.integrator)
+    return {key: np.asarray(value) for key, value in run._asdict().items()}
+
+
+def _terminal_error(run, command):
+    return float(metrics.terminal_position_error(run["states"], command))
+
+
+def _solver_summary(solution, solve_s):
+    return {
+        "status": ilqr.status_name(solution.status),
+        "iterations": int(solution.iterations),
+        "cost": float(solution.cost),
+        "initial_cost": float(solution.cost_history[0]),
+        "solve_s": solve_s,
+    }
+
+
+def stage_hover(config, out, params):
+    problem, solution, controller, solve_s = _design("hover", config, params)
+    runs = {
+        name: _run(policy, problem.initial_state, params, config)
+        for name, policy in _policies(problem, solution, controller, params).items()
+    }
+    command = scenarios.HOVER_COMMAND
+    result = {"solver": _solver_summary(solution, solve_s)}
+    for name, run in runs.items():
+        peaks = {
+            a: abs(metrics.table5_peaks(run["times"], np.degrees(run["states"][:, _ANGLE_INDEX[a]])).kappa)
+            for a in ANGLES
+        }
+        u = metrics.peak_controls(run["controls"])
+        result[name] = {
+            "peaks_deg": peaks,
+            "peak_control": {"P1": u.P1, "P2": u.P2, "lambda1_deg": u.lambda1, "lambda2_deg": u.lambda2},
+            "terminal_position_error_m": _terminal_error(run, command),
+            "finite": bool(np.all(np.isfinite(run["states"]))),
+        }
+    labelled = {name.upper(): (run["times"], run["states"]) for name, run in runs.items()}
+    reference = (runs["ilqr"]["times"], np.asarray(problem.reference))
+    plotting.compare_states_figure(
+        labelled,
+        ("x_s", "y_s", "theta1", "theta2"),
+        out / "fig08_hover_position_swing.png",
+        "Hover: position and swing angles (Figure 8)",
+        reference,
+    )
+    plotting.compare_states_figure(
+        labelled, ("eta1", "eta2", "eps"), out / "fig09_hover_pitch.png", "Hover: pitch angles (Figure 9)"
+    )
+    plotting.controls_figure(
+        {name.upper(): (run["times"][:-1], run["controls"]) for name, run in runs.items()},
+        out / "fig10_hover_controls.png",
+        "Hover: controls (Figure 10)",
+    )
+    return result, (problem, solution)
+
+
+def stage_payload(config, out, design):
+    problem, solution = design
+    policy = ilqr.ilqr_policy(solution)
+    runs, result = {}, {}
+    for mass in (240, 300, 380):
+        run = _run(policy, problem.initial_state, problem.params.replace(m3=float(mass)), config)
+        runs[f"{mass} kg"] = (run["times"], run["states"])
+        result[str(mass)] = {
+            "ilqr": {
+                "terminal_position_error_m": _terminal_error(run, scenarios.HOVER_COMMAND),
+                "finite": bool(np.all(np.isfinite(run["states"]))),
+            }
+        }
+    plotting.compare_states_figure(
+        runs,
+        ("x_s", "y_s", "theta1", "theta2"),
+        out / "fig11_payload.png",
+        "iLQR designed for 300 kg, plants of 240 / 300 / 380 kg (Figure 11)",
+    )
+    return result
+
+
+def stage_wind(config, out, design):
+    problem, solution = design
+    policy = ilqr.ilqr_policy(solution)
+    runs, result = {}, {}
+    for name, profile in paper_wind_profiles(config.gust_reading).items():
+        run = _run(policy, problem.initial_state, problem.params, config, wind=profile)
+        runs[name] = (run["times"], run["states"])
+        x = metrics.steady_state_error(
+            run["times"], run["states"][:, 0], scenarios.HOVER_COMMAND[0], config.wind_window_s
+        )
+        th = metrics.steady_state_error(
+            run["times"], np.degrees(run["states"][:, 3]), 0.0, config.wind_window_s
+        )
+        result[name] = {
+            "ilqr": {
+                "x_ss_error_m": x.mean,
+                "x_ss_error_percent": x.relative_percent,
+                "theta1_ss_error_deg": th.mean,
+                "theta1_ss_error_percent": th.relative_percent,
+                "terminal_position_error_m": _terminal_error(run, scenarios.HOVER_COMMAND),
+                "finite": bool(np.all(np.isfinite(run["states"]))),
+            }
+        }
+    reference = np.asarray(problem.reference)
+    plotting.trajectory_figure(
+        runs, reference, out / "fig13a_wind_trajectory.png", "Load path in wind (Figure 13a)"
+    )
+    plotting.compare_states_figure(
+        runs, ("x_s", "y_s"), out / "fig13_wind_position.png", "iLQR in wind: position (Figure 13)"
+    )
+    plotting.compare_states_figure(
+        runs, ("theta1", "theta2"), out / "fig14_wind_swing.png", "iLQR in wind: swing angles (Figure 14)"
+    )
+    return result
+
+
+def stage_tracking(config, out, params):
+    result = {}
+    errors = {}
+    for condition, figures in (("condition1", ("fig15", "fig16")), ("condition2", ("fig17", "fig18"))):
+        name = "tracking" + condition[-1]
+        problem, solution, controller, solve_s = _design(name, config, params)
+        runs = {
+            c: _run(p, problem.initial_state, params, config)
+            for c, p in _policies(problem, solution, controller, params).items()
+        }
+        reference = np.asarray(problem.reference)
+        result[condition] = {"solver": _solver_summary(solution, solve_s)}
+        for c, run in runs.items():
+            e = metrics.tracking_error(run["states"], reference)
+            stats = metrics.steady_state_stats(run["times"], e, config.tracking_steady_s)
+            whole = metrics.steady_state_stats(run["times"], e)
+            result[condition][c] = {
+                "e_ss_m": stats.mean,
+                "var_ss_m2": stats.variance,
+                "e_ss_whole_run_m": whole.mean,
+                "var_ss_whole_run_m2": whole.variance,
+                "finite": bool(np.all(np.isfinite(run["states"]))),
+            }
+            errors[f"{c.upper()} {condition}"] = (run["times"], e)
+        labelled = {c.upper(): (run["times"], run["states"]) for c, run in runs.items()}
+        plotting.trajectory_figure(
+            labelled,
+            reference,
+            out / f"{figures[0]}a_{condition}_path.png",
+            f"Tracking {condition}: load path",
+        )
+        plotting.compare_states_figure(
+            labelled,
+            ("x_s", "y_s"),
+            out / f"{figures[0]}_{condition}_position.png",
+            f"Tracking {condition}: position",
+            (runs["ilqr"]["times"], reference),
+        )
+        plotting.compare_states_figure(
+            labelled,
+            ("theta1", "theta2", "eps"),
+            out / f"{figures[1]}_{condition}_angles.png",
+            f"Tracking {condition}: swing and load pitch",
+            (runs["ilqr"]["times"], reference),
+        )
+    plotting.series_figure(
+        errors, out / "fig19_tracking_error.png", "t (s)", "e(t) (m)", "Tracking error, Eq. (44) (Figure 19)"
+    )
+    return result
+
+
+def _settings(config: ReproduceConfig) -> dict:
+    return {
+        "Ts_s": config.ts,
+        "horizon_s": config.duration,
+        "horizon_steps": config.steps,
+        "integrator": config.integrator,
+        "F": f"{config.terminal_scale} * Q",
+        "Q_diagonal": [float(v) for v in np.diag(np.asarray(paper_weights().Q))],
+        "R_diagonal": [float(v) for v in np.diag(np.asarray(paper_weights().R))],
+        "control_ref": config.control_ref,
+        "ilqr_init": "lqr",
+        "ilqr_variant": "robust",
+        "ilqr_hessian": "Gauss-Newton plus the dynamics' curvature along each control (control_curvature)",
+        "ilqr_stop": "relative decrease and predicted full-step decrease below the tolerance",
+        "ilqr_tolerance": config.tolerance,
+        "ilqr_max_iterations": config.max_iterations,
+        "lqr": "finite-horizon tracking LQR, paper Q, R, F, linearised at hover",
+        "lmc_gains": LMCGains()._asdict(),
+        "online_law": "u = u_opt_k + K_k (x - x_opt_k), saturated",
+        "wind_window_s": config.wind_window_s,
+        "gust_reading": config.gust_reading,
+        "drag": Params().to_dict() | {"note": "Cd, rho, S1..S3 are our defaults; the paper gives none"},
+        "table5_kappa": "metrics.table5_peaks: |angle| at the last significant peak of the deviation "
+        "from the final value (10 % of the largest peak after the first crossing)",
+        "tracking_e_ss": f"Eq. (44) over t >= t_s = {config.tracking_steady_s} s (whole run beside it)",
+    }
+
+
+def run_reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, montecarlo_runner=None,
+                  progress: ProgressCallback | None = None) -> dict:
+    """Run every stage, writing results.json after each; returns the results.
+
+    Args:
+        out_dir: output folder (created); figures go to out_dir/figures.
+        config: settings.
+        montecarlo_runner: `f(out_dir) -> dict` for the sweep stage, or None.
+        progress: called with a `ProgressEvent` as each stage starts and ends.
+
+    Raises:
+        RuntimeError: after writing what it has, when a stage failed.
+    """
+    out = Path(out_dir)
+    figures = out / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    params = Params()
+    results = {"settings": _settings(config), "timing_s": {}, "failed_stages": []}
+
+    def save():
+        (out / "results.json").write_text(json.dumps(results, indent=2, default=float) + "\n")
+        (out / "report.md").write_text(report_markdown(results))
+
+    design = None
+    stages = [
+        ("hover", lambda: stage_hover(config, figures, params)),
+        ("payload", lambda: stage_payload(config, figures, design)),
+        ("wind", lambda: stage_wind(config, figures, design)),
+        ("tracking", lambda: stage_tracking(config, figures, params)),
+    ]
+    if config.montecarlo and montecarlo_runner is not None:
+        stages.append(("montecarlo", lambda: montecarlo_runner(out / "montecarlo")))
+    for index, (name, stage) in enumerate(stages):
+        if name in ("payload", "wind") and design is None:
+            results["failed_stages"].append(name)
+            continue
+        notify(progress, "reproduce", index, len(stages), "stage", f"{name} ...")
+        start = time.perf_counter()
+        try:
+            value = stage()
+        except Exception as error:  # noqa: BLE001 - report, keep what we have, go on
+            results["failed_stages"].append(name)
+            results.setdefault("errors", {})[name] = "".join(traceback.format_exception_only(error)).strip()
+            notify(progress, "reproduce", index, len(stages), "stage", f"{name} FAILED: {error}")
+        else:
+            if name == "hover":
+                value, design = value
+            results[name] = value
+        results["timing_s"][name] = time.perf_counter() - start
+        notify(progress, "reproduce", index + 1, len(stages), "stage",
+               f"{name} done in {results['timing_s'][name]:.1f} s")
+        save()
+    results["timing_s"]["total"] = sum(results["timing_s"].values())
+    save()
+    if results["failed_stages"]:
+        raise RuntimeError(
+            f"stages failed: {', '.join(results['failed_stages'])} (see {out / 'results.json'})"
+        )
+    return results

@@ -1,0 +1,41 @@
+"""Tuning Q, R, F by gradient through the iLQR design and the closed loop: the objective and the run."""
+
+from .objective import ClosedLoopTerms as ClosedLoopTerms
+from .objective import LogWeights as LogWeights
+from .objective import ObjectiveCoefficients as ObjectiveCoefficients
+from .objective import StepRecord as StepRecord
+from .objective import closed_loop_objective as closed_loop_objective
+from .objective import closed_loop_terms as closed_loop_terms
+from .objective import objective_and_grad as objective_and_grad
+from .objective import objective_value as objective_value
+from .objective import optimise as optimise
+from .objective import paper_log_weights as paper_log_weights
+from .objective import training_objective as training_objective
+from .objective import weighted_objective as weighted_objective
+from .objective import with_design_params as with_design_params
+from .run import QUICK as QUICK
+from .run import TuningConfig as TuningConfig
+from .run import heldout_evaluation as heldout_evaluation
+from .run import run_tuning as run_tuning
+from .run import stack_trees as stack_trees
+
+__all__ = [
+    "QUICK",
+    "ClosedLoopTerms",
+    "LogWeights",
+    "ObjectiveCoefficients",
+    "StepRecord",
+    "TuningConfig",
+    "closed_loop_objective",
+    "closed_loop_terms",
+    "heldout_evaluation",
+    "objective_and_grad",
+    "objective_value",
+    "optimise",
+    "paper_log_weights",
+    "run_tuning",
+    "stack_trees",
+    "training_objective",
+    "weighted_objective",
+    "with_design_params",
+]

@@ -1,0 +1,269 @@
+"""The tuning objective: closed-loop scores of iLQR designs, differentiable in the weights; its optimiser.
+
+A design for a scenario is the iLQR solution of that scenario's problem with
+candidate weights; the design is scored by closed-loop runs of its online law
+(`ilqr.ilqr_policy`) on one or more plants (`closed_loop_terms`,
+`ObjectiveCoefficients`). The weights are positive diagonals, optimised in
+log coordinates (`LogWeights`) by optax (`optimise`).
+
+Gradients of the score w.r.t. the weights (and the initial state and the
+design model's parameters, e.g. the payload mass m3) go through the solve
+by the implicit function theorem or by unrolled iterations
+(`design_gradient.design(..., gradient=...)`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ...control import ilqr
+from ...control.cost import CostWeights, paper_weights
+from ...control.ilqr.gradient import Design, design
+from ...model.dynamics import hover_control
+from ...model.params import DEG, Params, control_limits
+from ...model.simulation import simulate
+from ..progress import notify
+
+_THETA1, _THETA2 = 3, 4  # state indices of the swing angles
+
+
+class LogWeights(NamedTuple):
+    """Log-diagonals of the cost weights: Q = diag(exp(log_q)), and so on (positive by construction)."""
+
+    log_q: jnp.ndarray  # (14,), log of diag Q
+    log_r: jnp.ndarray  # (4,), log of diag R
+    log_f: jnp.ndarray  # (14,), log of diag F
+
+    @classmethod
+    def from_weights(cls, weights: CostWeights) -> LogWeights:
+        """The log-diagonals of `weights` (off-diagonal entries are dropped)."""
+        return cls(*(jnp.log(jnp.diag(m)) for m in weights))
+
+    def to_weights(self) -> CostWeights:
+        return CostWeights(*(jnp.diag(jnp.exp(v)) for v in self))
+
+    def to_dict(self) -> dict[str, list[float]]:
+        """The diagonals of Q, R, F as plain floats (for JSON)."""
+        return {name: np.exp(np.asarray(v)).tolist() for name, v in zip(("Q", "R", "F"), self)}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> LogWeights:
+        return cls(*(jnp.log(jnp.asarray(data[name], dtype=float)) for name in ("Q", "R", "F")))
+
+
+def paper_log_weights(dtype=None) -> LogWeights:
+    """The starting point: the paper's Q and R, F = Q."""
+    return LogWeights.from_weights(paper_weights(dtype=dtype))
+
+
+class ObjectiveCoefficients(NamedTuple):
+    """Coefficients of the outer objective (`weighted_objective`); defaults make each term 1 at its scale.
+
+    Scales: 1 m RMS position error, 5 deg RMS swing error, a thrust peak 10 %
+    of hover thrust above hover, 10 deg/s RMS thrust-angle rate.
+    """
+
+    tracking: float = 1.0  # per m^2 of mean squared position error
+    swing: float = 1.0 / (5.0 * DEG) ** 2  # per rad^2 of mean squared theta1, theta2 error
+    peak_thrust: float = 10.0  # per unit of smooth-max (P - P_hover) / P_hover
+    thrust_angle_rate: float = 1.0 / (10.0 * DEG) ** 2  # per (rad/s)^2 of mean squared lambda rate
+    temperature: float = 0.01  # of the smooth max, in units of hover thrust
+
+
+class ClosedLoopTerms(NamedTuple):
+    """The unweighted terms of the outer objective for one closed-loop run."""
+
+    tracking: jnp.ndarray  # mean over k of |(x_s, y_s) - (x_c, y_c)|^2, m^2
+    swing: jnp.ndarray  # mean over k of (theta1 - theta1c)^2 + (theta2 - theta2c)^2, rad^2
+    peak_thrust: jnp.ndarray  # smooth max over k, i of (P_i - P_hover_i) / P_hover_i, -
+    thrust_angle_rate: jnp.ndarray  # mean over k of |lambda_{k+1} - lambda_k|^2 / Ts^2, (rad/s)^2
+
+
+def closed_loop_terms(states, controls, reference, hover_thrust, ts, temperature) -> ClosedLoopTerms:
+    """The objective's terms for states (N + 1, 14), applied controls (N, 4), reference (N + 1, 14).
+
+    The smooth max is a log-mean-exp, T log(mean exp(z / T)): between the mean
+    and the max of z, within T log(2N) of the max.
+    """
+    position = states[:, :2] - reference[:, :2]
+    swing = states[:, _THETA1:_THETA2 + 1] - reference[:, _THETA1:_THETA2 + 1]
+    hover_thrust = jnp.broadcast_to(hover_thrust, controls[:, :2].shape)
+    excess = (controls[:, :2] - hover_thrust) / hover_thrust
+    smooth_max = temperature * (jax.nn.logsumexp(excess / temperature) - math.log(excess.size))
+    rate = jnp.diff(controls[:, 2:], axis=0) / ts
+    return ClosedLoopTerms(
+        tracking=jnp.mean(jnp.sum(position**2, axis=1)),
+        swing=jnp.mean(jnp.sum(swing**2, axis=1)),
+        peak_thrust=smooth_max,
+        thrust_angle_rate=jnp.mean(jnp.sum(rate**2, axis=1)) if rate.shape[0] else jnp.zeros_like(smooth_max),
+    )
+
+
+def weighted_objective(terms: ClosedLoopTerms, coefficients: ObjectiveCoefficients):
+    """c_e tracking + c_theta swing + c_P peak_thrust + c_lambda thrust_angle_rate."""
+    return (coefficients.tracking * terms.tracking + coefficients.swing * terms.swing
+            + coefficients.peak_thrust * terms.peak_thrust
+            + coefficients.thrust_angle_rate * terms.thrust_angle_rate)
+
+
+
+
+def with_design_params(problem: ilqr.ILQRProblem, weights: CostWeights, params: Params) -> ilqr.ILQRProblem:
+    """`problem` with new weights and design params (and their hover control reference and limits)."""
+    dtype = problem.initial_state.dtype
+    u_ref = jnp.broadcast_to(hover_control(params, dtype), problem.control_ref.shape)
+    return problem._replace(weights=weights, params=params, control_ref=u_ref,
+                            control_lower=control_limits(params, dtype)[0],
+                            control_upper=control_limits(params, dtype)[1])
+
+
+def closed_loop_objective(design_: Design, problem: ilqr.ILQRProblem, plant: Params, coefficients, *,
+                          ts: float, integrator: str = "rk4", initial_offset=None, wind=None):
+    """The weighted objective of one closed-loop run of the design's online law on `plant`.
+
+    Returns (objective, ClosedLoopTerms). The plant starts at the problem's
+    initial state plus `initial_offset` (14,), optionally in `wind`.
+    """
+    x0 = problem.initial_state if initial_offset is None else problem.initial_state + initial_offset
+    run = simulate(ilqr.ilqr_policy(design_), x0, plant, steps=problem.control_ref.shape[0],
+                   dt=ts, method=integrator, wind=wind)
+    hover = hover_control(plant, x0.dtype)[:2]
+    terms = closed_loop_terms(run.states, run.controls, problem.reference, hover, ts,
+                              coefficients.temperature)
+    return weighted_objective(terms, coefficients), terms
+
+
+def training_objective(log_weights: LogWeights, design_params: Params, problems: ilqr.ILQRProblem,
+                       initial_controls, plant_payloads, coefficients: ObjectiveCoefficients, *,
+                       config: ilqr.ILQRConfig, gradient: str = "implicit"):
+    """Sum over scenarios of the mean over plants of the closed-loop objective.
+
+    Args:
+        log_weights: the candidate weights.
+        design_params: the design model's parameters (the plants are these
+            with m3 replaced by each of `plant_payloads`).
+        problems: the scenarios' problems stacked on a leading axis S (initial
+            states, references; their weights, params, control references and
+            limits are replaced).
+        initial_controls: (S, N, 4) solver starts.
+        plant_payloads: (P,) plant payload masses, kg.
+        coefficients: the objective's coefficients.
+        config: static solver settings; gradient: "implicit" or "unrolled".
+
+    Returns:
+        (objective, aux) with aux = {"per_scenario": (S,), "controls": (S, N, 4),
+        "status": (S,)}.
+    """
+    weights = log_weights.to_weights()
+
+    def one_scenario(problem, u0):
+        problem = with_design_params(problem, weights, design_params)
+        design_ = design(problem, u0, config, gradient)
+
+        def one_plant(m3):
+            plant = dataclasses.replace(design_params, m3=m3)
+            return closed_loop_objective(design_, problem, plant, coefficients, ts=config.ts,
+                                         integrator=config.integrator)[0]
+
+        return jnp.mean(jax.vmap(one_plant)(plant_payloads)), design_.controls, design_.status
+
+    per_scenario, controls, status = jax.vmap(one_scenario)(problems, initial_controls)
+    return jnp.sum(per_scenario), {"per_scenario": per_scenario, "controls": controls, "status": status}
+
+
+@functools.partial(jax.jit, static_argnames=("config", "gradient"))
+def objective_value(log_weights, design_params, problems, initial_controls, plant_payloads, coefficients,
+                    *, config, gradient="implicit"):
+    """Jitted `training_objective` (forward only)."""
+    return training_objective(log_weights, design_params, problems, initial_controls, plant_payloads,
+                              coefficients, config=config, gradient=gradient)
+
+
+@functools.partial(jax.jit, static_argnames=("config", "gradient"))
+def objective_and_grad(log_weights, design_params, problems, initial_controls, plant_payloads, coefficients,
+                       *, config, gradient="implicit"):
+    """((objective, aux), (d/d log_weights, d/d design_params, d/d problems)), jitted.
+
+    Changing the weights, params or problems' values does not recompile.
+    """
+    return jax.value_and_grad(training_objective, argnums=(0, 1, 2), has_aux=True)(
+        log_weights, design_params, problems, initial_controls, plant_payloads, coefficients,
+        config=config, gradient=gradient,
+    )
+
+
+
+
+class StepRecord(NamedTuple):
+    """One entry of the optimisation history."""
+
+    step: int
+    objective: float  # at the weights before this step's update
+    grad_norm: float  # of d objective / d log-weights (NaN when skipped)
+    skipped: bool  # True: a non-finite objective or gradient, no update made
+    reason: str  # why it was skipped ("" when not)
+
+    def to_dict(self) -> dict:
+        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                for k, v in self._asdict().items()}
+
+
+def optimise(value_and_grad, initial: LogWeights, *, steps: int, learning_rate: float, patience: int,
+             optimizer=None, checkpoint=None, checkpoint_every: int = 5, progress=None):
+    """Gradient descent on the log-weights with optax (Adam by default).
+
+    Args:
+        value_and_grad: log_weights -> (objective, gradient LogWeights).
+        initial: the starting log-weights.
+        steps: the most updates to try.
+        learning_rate: Adam's step size (in log-weight units) when `optimizer` is None.
+        patience: stop after this many steps without a new best objective.
+        optimizer: an optax GradientTransformation (default `optax.adam`).
+        checkpoint: called as checkpoint(step, best_log_weights, history)
+            every `checkpoint_every` steps and at the end.
+        progress: called with a `ProgressEvent` per step.
+
+    Returns:
+        (best log-weights, history: list of StepRecord). A non-finite
+        objective or gradient skips the update and is recorded, never hidden.
+    """
+    import optax
+
+    optimizer = optimizer or optax.adam(learning_rate)
+    weights, state = initial, optimizer.init(initial)
+    best, best_value, since_best, history = initial, math.inf, 0, []
+    for step in range(steps):
+        value, grad = value_and_grad(weights)
+        value = float(value)
+        grad_norm = float(jnp.sqrt(sum(jnp.sum(g**2) for g in jax.tree_util.tree_leaves(grad))))
+        finite = math.isfinite(value) and math.isfinite(grad_norm)
+        reason = ("" if finite else "non-finite objective" if not math.isfinite(value)
+                  else "non-finite gradient")
+        history.append(StepRecord(step, value, grad_norm, not finite, reason))
+        if finite and value < best_value:
+            best, best_value, since_best = weights, value, 0
+        else:
+            since_best += 1
+        mark = f"  SKIPPED ({reason})" if reason else ""
+        notify(progress, "tune", step + 1, steps, "step",
+               f"step {step:3d}  objective {value:.6g}  |grad| {grad_norm:.3g}  best {best_value:.6g}{mark}")
+        if finite:
+            # optax mixes weakly typed scalars with the weights; strict promotion refuses that.
+            with jax.numpy_dtype_promotion("standard"):
+                updates, state = optimizer.update(grad, state, weights)
+                weights = optax.apply_updates(weights, updates)
+        if checkpoint and (step + 1) % checkpoint_every == 0:
+            checkpoint(step, best, history)
+        if since_best >= patience:
+            notify(progress, "tune", steps, steps, "step", f"no improvement for {patience} steps: stopping")
+            break
+    if checkpoint:
+        checkpoint(len(history) - 1, best, history)
+    return best, history

@@ -1,0 +1,295 @@
+"""Tuning the cost weights Q, R, F by gradient descent through the iLQR solve and the closed loop: the run.
+
+`objective` holds the objective (closed-loop scores of iLQR designs,
+differentiable in the log-weights) and its optax loop; this module runs a
+tuning as `duhsls tune` does: the training set (`TuningConfig`), the held-out
+evaluation, the checkpoints, report and figure.
+
+On the nominal plant without disturbance the closed loop reproduces the open
+loop, so the gains only matter on perturbed plants: the training set flies
+every design on plants with other payload masses too (`TuningConfig`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ...control import ilqr
+from ...control.ilqr.gradient import GRADIENTS, design
+from ...model.params import DEG, Params
+from ...model.wind import paper_wind_profiles
+from .. import scenarios
+from ..progress import ProgressCallback, notify
+from .objective import (
+    LogWeights,
+    ObjectiveCoefficients,
+    closed_loop_objective,
+    objective_and_grad,
+    optimise,
+    paper_log_weights,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class TuningConfig:
+    """Settings of `run_tuning` (all written into tuning.json).
+
+    Attributes:
+        scenarios: training scenarios (`scenarios.SCENARIOS` names).
+        plant_payloads: m3 of the training plants, kg: every design flies on
+            each (nominal 300 kg and +-10 %; the held-out set keeps 240 and 380).
+        duration, ts, integrator: horizon (s), sampling time (s), integrator.
+        gradient: "implicit" or "unrolled".
+        steps, learning_rate, patience, checkpoint_every: the optax loop.
+        max_iterations, tolerance: the forward solver ("implicit").
+        unrolled_iterations: K of the unrolled solve ("unrolled").
+        coefficients: the outer objective.
+        heldout_payloads: plant m3 of the held-out payload cases, kg.
+        montecarlo_payloads, montecarlo_draws: the reduced Monte Carlo
+            (hover, nominal design, payloads x random initial disturbances).
+        montecarlo_position, montecarlo_angle: disturbance half-widths, m and rad.
+        winds: evaluate the paper's wind profiles (hover) too.
+        seed: of the Monte Carlo disturbances.
+    """
+
+    scenarios: tuple[str, ...] = ("hover", "tracking1", "tracking2")
+    plant_payloads: tuple[float, ...] = (300.0, 270.0, 330.0)
+    duration: float = 10.0
+    ts: float = 0.05
+    integrator: str = "rk4"
+    gradient: str = "implicit"
+    steps: int = 30
+    learning_rate: float = 0.1
+    patience: int = 8
+    checkpoint_every: int = 5
+    max_iterations: int = 60
+    tolerance: float = 1e-9
+    unrolled_iterations: int = 15
+    coefficients: ObjectiveCoefficients = ObjectiveCoefficients()
+    heldout_payloads: tuple[float, ...] = (240.0, 380.0)
+    montecarlo_payloads: tuple[float, ...] = (250.0, 320.0, 370.0)
+    montecarlo_draws: int = 3
+    montecarlo_position: float = 1.0
+    montecarlo_angle: float = 3.0 * DEG
+    winds: bool = True
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.gradient not in GRADIENTS:
+            raise ValueError(f"gradient {self.gradient!r} is unknown: use one of {GRADIENTS}")
+        if not self.ts > 0 or int(round(self.duration / self.ts)) < 2:
+            raise ValueError(f"duration {self.duration} s must hold at least two steps of ts {self.ts} s")
+
+    def solver(self) -> ilqr.ILQRConfig:
+        iterations = self.max_iterations if self.gradient == "implicit" else self.unrolled_iterations
+        return ilqr.ILQRConfig(ts=self.ts, integrator=self.integrator, max_iterations=iterations,
+                               tolerance=self.tolerance)
+
+
+QUICK = TuningConfig(duration=1.0, ts=0.1, steps=3, max_iterations=30, unrolled_iterations=8,
+                     montecarlo_payloads=(260.0, 340.0), montecarlo_draws=2, winds=False)
+
+
+def stack_trees(trees):
+    """Stack pytrees of the same structure along a new leading axis (a batch of problems)."""
+    return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+
+
+_design_jit = jax.jit(design, static_argnames=("config", "gradient"))
+
+
+@functools.partial(jax.jit, static_argnames=("ts", "integrator", "wind"))
+def _evaluate(design_, problem, plants, offsets, coefficients, *, ts, integrator, wind=None):
+    """Closed-loop objectives of one design on a batch of (plant, initial offset) pairs."""
+    def one(plant, offset):
+        return closed_loop_objective(design_, problem, plant, coefficients, ts=ts, integrator=integrator,
+                                     initial_offset=offset, wind=wind)[0]
+
+    return jax.vmap(one)(plants, offsets)
+
+
+def heldout_evaluation(log_weights: LogWeights, config: TuningConfig, params: Params | None = None) -> dict:
+    """Objective values of the design with `log_weights` on cases the tuning did not see.
+
+    Cases: each training scenario on plants with m3 = `heldout_payloads`
+    ("<scenario>_payload<m3>"), hover in each of the paper's wind profiles
+    ("hover_wind_<name>", if `winds`), and a reduced Monte Carlo ("montecarlo":
+    the mean over hover with m3 in `montecarlo_payloads` x `montecarlo_draws`
+    uniform initial disturbances, the nominal design flown on all).
+    Returns {case: objective}.
+    """
+
+    params = params or Params()
+    solver = dataclasses.replace(config.solver(), max_iterations=config.max_iterations, differentiable=False)
+    weights = log_weights.to_weights()
+    zero = jnp.zeros((1, 14))
+    out = {}
+    for name in config.scenarios + (() if "hover" in config.scenarios else ("hover",)):
+        problem = scenarios.scenario_problem(name, duration=config.duration, ts=config.ts, params=params,
+                                             weights=weights)
+        guess = ilqr.initial_guess(problem, "lqr", solver).controls
+        design_ = _design_jit(problem, guess, solver, "implicit")
+        kwargs = {"ts": config.ts, "integrator": config.integrator}
+        if name in config.scenarios:
+            for m3 in config.heldout_payloads:
+                plant = stack_trees([params.replace(m3=m3)])
+                out[f"{name}_payload{m3:g}"] = float(_evaluate(design_, problem, plant, zero,
+                                                               config.coefficients, **kwargs)[0])
+        if name != "hover":
+            continue
+        if config.winds:
+            for wind_name, wind in paper_wind_profiles().items():
+                out[f"hover_wind_{wind_name}"] = float(_evaluate(
+                    design_, problem, stack_trees([params]), zero, config.coefficients, wind=wind, **kwargs)[0])
+        rng = np.random.default_rng(config.seed)
+        n = config.montecarlo_draws
+        offsets = np.zeros((n, 14))
+        offsets[:, :2] = rng.uniform(-config.montecarlo_position, config.montecarlo_position, (n, 2))
+        offsets[:, 2:7] = rng.uniform(-config.montecarlo_angle, config.montecarlo_angle, (n, 5))
+        plants = stack_trees([params.replace(m3=m3) for m3 in config.montecarlo_payloads for _ in range(n)])
+        offsets = jnp.asarray(np.tile(offsets, (len(config.montecarlo_payloads), 1)))
+        values = _evaluate(design_, problem, plants, offsets, config.coefficients, **kwargs)
+        out["montecarlo"] = float(jnp.mean(values))
+    return out
+
+
+def _plot_objective(history, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [r.step for r in history if not r.skipped]
+    values = [r.objective for r in history if not r.skipped]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(steps, values, "o-", ms=3)
+    for r in history:
+        if r.skipped:
+            ax.axvline(r.step, color="tab:red", lw=0.8, ls=":")
+    ax.set_xlabel("step")
+    ax.set_ylabel("training objective")
+    ax.set_title("Weight tuning (red: skipped, non-finite)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _summary(result: dict) -> str:
+    held = result["heldout"]
+    cases = [k for k in held if k != "total"]
+    wins = [k for k in cases if held[k]["tuned"] < held[k]["paper"]]
+    losses = [k for k in cases if held[k]["tuned"] > held[k]["paper"]]
+    s = result["settings"]
+    hist = [h for h in result["history"] if not h["skipped"]]
+    lines = [
+        "# Weight tuning",
+        "",
+        f"Training: {', '.join(s['scenarios'])} on plants m3 = {s['plant_payloads']} kg, "
+        f"{s['duration']} s at Ts {s['ts']} s, {s['gradient']} gradients, {len(result['history'])} steps "
+        f"({sum(h['skipped'] for h in result['history'])} skipped).",
+        f"Training objective: {hist[0]['objective']:.6g} (paper weights) -> best "
+        f"{min(h['objective'] for h in hist):.6g}." if hist else "No finite step.",
+        "",
+        "| held-out case | paper | tuned | change |",
+        "|---|---|---|---|",
+    ]
+    for k in cases + ["total"]:
+        p, t = held[k]["paper"], held[k]["tuned"]
+        lines.append(f"| {k} | {p:.6g} | {t:.6g} | {100 * (t - p) / abs(p):+.1f} % |")
+    lines += [
+        "",
+        f"The tuned weights win on {len(wins)} of {len(cases)} held-out cases"
+        + (f" ({', '.join(wins)})" if wins else "") + f" and lose on {len(losses)}"
+        + (f" ({', '.join(losses)})" if losses else "") + ".",
+        "Lower is better; each value is the same outer objective as in training (tracking, swing, "
+        "peak thrust, thrust-angle rate terms, see `tuning.ObjectiveCoefficients`). The held-out runs "
+        f"last {s['duration']} s: wind events after that time (the step at 25 s, the gust at 20-25 s) "
+        "are not in them.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | None = None) -> dict:
+    """Tune the weights, evaluate them held out, write DIR/tuning.json, objective.png, summary.md.
+
+    Returns the dict written to tuning.json: `weights` (Q, R, F diagonals,
+    the best found), `history`, `heldout.<case>.<paper|tuned>` and
+    `heldout.total.<paper|tuned>`, `settings`, `timing_s`, `solver_status`.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    params = Params()
+    solver = config.solver()
+    problems = [scenarios.scenario_problem(n, duration=config.duration, ts=config.ts, params=params)
+                for n in config.scenarios]
+    guess_solver = dataclasses.replace(solver, differentiable=False)
+    controls = jnp.stack([ilqr.initial_guess(p, "lqr", guess_solver).controls for p in problems])
+    problems = stack_trees(problems)
+    payloads = jnp.asarray(config.plant_payloads)
+    state = {"controls": controls, "status": None, "step_s": []}
+
+    def value_and_grad(log_weights):
+        t0 = time.perf_counter()
+        (value, aux), grads = objective_and_grad(log_weights, params, problems, state["controls"], payloads,
+                                                 config.coefficients, config=solver, gradient=config.gradient)
+        value = float(value)
+        state["step_s"].append(time.perf_counter() - t0)
+        state["status"] = [ilqr.status_name(s) for s in np.asarray(aux["status"]).round().astype(int)]
+        # Warm start the next solve, implicit path only: an unrolled solve started at its optimum stops
+        # after one Gauss-Newton step, and its derivative is then that step's, not the optimum's.
+        finite = math.isfinite(value) and bool(jnp.all(jnp.isfinite(aux["controls"])))
+        if config.gradient == "implicit" and finite:
+            state["controls"] = aux["controls"]
+        return value, grads[0]
+
+    def checkpoint(step, best, history):
+        data = {"step": step, "weights": best.to_dict(), "history": [r.to_dict() for r in history]}
+        (out / "checkpoint.json").write_text(json.dumps(data, indent=2) + "\n")
+
+    initial = paper_log_weights()
+    best, history = optimise(value_and_grad, initial, steps=config.steps, learning_rate=config.learning_rate,
+                             patience=config.patience, checkpoint=checkpoint,
+                             checkpoint_every=config.checkpoint_every, progress=progress)
+    tuning_s = time.perf_counter() - start
+    notify(progress, "tune", config.steps, config.steps, "step", "held-out evaluation")
+    t0 = time.perf_counter()
+    paper, tuned = heldout_evaluation(initial, config, params), heldout_evaluation(best, config, params)
+    heldout = {k: {"paper": paper[k], "tuned": tuned[k]} for k in paper}
+    heldout["total"] = {"paper": sum(paper.values()), "tuned": sum(tuned.values())}
+    heldout_s = time.perf_counter() - t0
+    settings = {k: (v._asdict() if isinstance(v, ObjectiveCoefficients) else v)
+                for k, v in dataclasses.asdict(config).items()}
+    settings["coefficients"] = config.coefficients._asdict()
+    settings["dtype"] = str(controls.dtype)
+    settings["device"] = jax.devices()[0].device_kind
+    result = {
+        "weights": best.to_dict(),
+        "paper_weights": initial.to_dict(),
+        "history": [r.to_dict() for r in history],
+        "heldout": heldout,
+        "solver_status": state["status"],
+        "settings": settings,
+        "timing_s": {
+            "first_step_with_compile": state["step_s"][0] if state["step_s"] else None,
+            "per_step_after_first": float(np.mean(state["step_s"][1:])) if len(state["step_s"]) > 1 else None,
+            "tuning": tuning_s,
+            "heldout": heldout_s,
+            "total": time.perf_counter() - start,
+        },
+    }
+    (out / "tuning.json").write_text(json.dumps(result, indent=2) + "\n")
+    _plot_objective(history, out / "objective.png")
+    (out / "summary.md").write_text(_summary(result))
+    return result
