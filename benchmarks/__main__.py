@@ -1,9 +1,13 @@
-"""Run the benchmark suite: `python -m benchmarks [--quick] [--horizons 500,1000] [--repeats 5] ...`.
+"""Run the benchmark suite: `python -m benchmarks [--quick] [--sections iteration,solve] [--repeats 5] ...`.
 
-Writes `benchmarks/results/<name>.json` (every figure, with the machine, the
-library versions, dtype, horizon and batch size) and `<name>.png` (iteration
-time against horizon). Enables float64 itself; float32 figures come from
-problems built with dtype float32.
+Writes one file per section, `<output-dir>/<section>.json` (every figure,
+with the machine, the library versions, the command, dtype, horizon and batch
+size), each as soon as its section finishes, and `iteration.png` (iteration
+time against horizon). The default output folder is `benchmarks/results`
+(the committed, current figures); `--quick` writes to
+`benchmarks/results/quick` (not committed). Enables float64 itself; float32
+figures come from problems built with dtype float32. benchmarks/README.md
+says which section backs which figure of the README and docs.
 """
 
 from __future__ import annotations
@@ -70,8 +74,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--sections", type=_names, default=[s for s in SECTIONS if s not in OPT_IN],
                         help=f"comma-separated subset of {','.join(SECTIONS)} (default all but "
                              f"{','.join(OPT_IN)})")
-    parser.add_argument("--name", default=None, help="result file stem (default 'ilqr', or 'quick')")
-    parser.add_argument("--output-dir", type=Path, default=RESULTS_DIR)
+    parser.add_argument("--output-dir", type=Path, default=None,
+                        help="where <section>.json go (default benchmarks/results, --quick: .../quick)")
     parser.add_argument("--no-plot", action="store_true")
     args = parser.parse_args(argv)
     quick = args.quick
@@ -93,7 +97,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         mc_redesign_batches=[2] if quick else [4],
         tuning_duration=1.0,
         tuning_ts=0.1,
-        name=("quick" if quick else "ilqr") + (f"_devices{args.devices}" if args.devices else ""),
+        output_dir=RESULTS_DIR / "quick" if quick else RESULTS_DIR,
     )
     for key, value in defaults.items():
         if getattr(args, key) is None:
@@ -120,9 +124,8 @@ def main(argv=None) -> dict:
         # Before anything builds an array: the CPU backend reads it once, when it starts.
         jax.config.update("jax_num_cpu_devices", args.devices)
     log = lambda text: print(text, flush=True)  # noqa: E731
-    started = time.perf_counter()
-    payload = {
-        "suite": "duhsls_jax iLQR benchmarks",
+    header = {
+        "suite": "duhsls_jax benchmarks",
         "command": "python -m benchmarks " + " ".join(sys.argv[1:] if argv is None else argv),
         "date_utc": datetime.now(UTC).isoformat(timespec="seconds"),
         "machine": {**machine_info(), "jax_num_cpu_devices_requested": args.devices},
@@ -130,54 +133,62 @@ def main(argv=None) -> dict:
         "notes": "times in s: median/min/max over `repeats` calls after one warm-up call, "
                  "block_until_ready; compile_s is lowering + XLA compilation, apart.",
     }
-    log(f"machine: {payload['machine']['cpu_model']}, {payload['machine']['cpu_count']} cores, "
-        f"{payload['machine']['device_kind']}; jax {payload['machine']['jax_version']}")
-    solutions = {}
-    out = args.output_dir / f"{args.name}.json"
-    # Written after every section too, so a long or interrupted run keeps what it measured.
-    checkpoint = lambda: write_json(out, payload)  # noqa: E731
+    log(f"machine: {header['machine']['cpu_model']}, {header['machine']['cpu_count']} cores, "
+        f"{header['machine']['device_kind']}; jax {header['machine']['jax_version']}")
+    results, solutions = {}, {}
+
+    def finish(section: str, data, started: float, **extra) -> None:
+        """Keep a section's figures and write its file at once: an interrupted run keeps what it measured."""
+        results[section] = data
+        out = args.output_dir / f"{section}.json"
+        write_json(out, header | {"section": section, "wall_s": time.perf_counter() - started,
+                                  section: data, **extra})
+        log(f"wrote {out}")
+
+    def start() -> float:
+        return time.perf_counter()
+
     if "iteration" in args.sections:
-        payload["iteration"] = bench_ilqr.bench_iteration(args.horizons, args.dtypes, args.integrators,
-                                                          args.repeats, log=log)
-        checkpoint()
+        t = start()
+        finish("iteration", bench_ilqr.bench_iteration(args.horizons, args.dtypes, args.integrators,
+                                                       args.repeats, log=log), t)
     if "solve" in args.sections:
-        payload["solve"], solutions = bench_ilqr.bench_solve(args.solve_horizons, args.dtypes,
-                                                             args.solve_repeats,
-                                                             scenario_names=args.solve_scenarios, log=log)
-        checkpoint()
+        t = start()
+        data, solutions = bench_ilqr.bench_solve(args.solve_horizons, args.dtypes, args.solve_repeats,
+                                                 scenario_names=args.solve_scenarios, log=log)
+        finish("solve", data, t)
     if "throughput" in args.sections:
-        payload["throughput"] = bench_ilqr.bench_throughput(args.sim_horizon, args.batch_sizes, args.dtypes,
-                                                            args.repeats, solutions, log=log)
-        checkpoint()
+        t = start()
+        finish("throughput", bench_ilqr.bench_throughput(args.sim_horizon, args.batch_sizes, args.dtypes,
+                                                         args.repeats, solutions, log=log), t)
     if "baselines" in args.sections:
-        payload["baselines"] = bench_ilqr.bench_baselines(args.baseline_horizon, max(args.repeats, 2),
-                                                          args.baseline_solve, not args.no_casadi, log=log)
-        payload["baseline_ratios"] = _ratios(payload)
-        for line in payload["baseline_ratios"]:
+        t = start()
+        data = bench_ilqr.bench_baselines(args.baseline_horizon, max(args.repeats, 2), args.baseline_solve,
+                                          not args.no_casadi, log=log)
+        ratios = _ratios(results | {"baselines": data})
+        for line in ratios:
             log(f"ratio: {line}")
+        finish("baselines", data, t, baseline_ratios=ratios)
     if "batch_solve" in args.sections:
-        payload["batch_solve"] = bench_batch.bench_batch_solve(
+        t = start()
+        finish("batch_solve", bench_batch.bench_batch_solve(
             args.batch_solve_horizon, args.batch_solve_ts, args.batch_solve_sizes, args.solve_repeats,
-            map_batch=args.batch_solve_map or None, log=log)
-        checkpoint()
+            map_batch=args.batch_solve_map or None, log=log), t)
     if "monte_carlo" in args.sections:
-        payload["monte_carlo"] = bench_batch.bench_monte_carlo(
+        t = start()
+        finish("monte_carlo", bench_batch.bench_monte_carlo(
             args.mc_steps, bench_ilqr.TS, args.mc_robust_batches, args.mc_redesign_batches,
-            args.solve_repeats, log=log)
-        checkpoint()
+            args.solve_repeats, log=log), t)
     if "tuning" in args.sections:
-        payload["tuning"] = bench_batch.bench_tuning(args.tuning_duration, args.tuning_ts, args.repeats,
-                                                     log=log)
-        checkpoint()
-    payload["total_wall_s"] = time.perf_counter() - started
-    write_json(out, payload)
-    log(f"wrote {out}")
-    if not args.no_plot and payload.get("iteration"):
-        png = out.with_suffix(".png")
-        plot_iteration_times(png, payload["iteration"],
-                             [b for b in payload.get("baselines", []) if b.get("benchmark") == "baseline"])
+        t = start()
+        data = bench_batch.bench_tuning(args.tuning_duration, args.tuning_ts, args.repeats, log=log)
+        finish("tuning", data, t)
+    if not args.no_plot and results.get("iteration"):
+        png = args.output_dir / "iteration.png"
+        plot_iteration_times(png, results["iteration"],
+                             [b for b in results.get("baselines", []) if b.get("benchmark") == "baseline"])
         log(f"wrote {png}")
-    return payload
+    return results
 
 
 def _ratios(payload) -> list[dict]:

@@ -102,10 +102,11 @@ def machine_info() -> dict[str, Any]:
 
 
 def write_json(path: Path, payload: dict[str, Any]) -> None:
+    """Write whole: a temporary file beside `path`, then renamed over it."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(payload, f, indent=2, default=_jsonable)
-        f.write("\n")
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(json.dumps(payload, indent=2, default=_jsonable) + "\n")
+    os.replace(partial, path)
 
 
 def _jsonable(value):

@@ -41,7 +41,7 @@ jax.monitoring.register_event_duration_secs_listener(_count_trace)
 
 @contextlib.contextmanager
 def count_traces():
-    """Count the functions JAX traces (each `jit` cache miss is one) inside the block: `with ... as n: n()`."""
+    """Count the functions JAX traces (a `jit` cache miss is one) in the block: `with ... as n: n()`."""
     start = _TRACES[0]
     yield lambda: _TRACES[0] - start
 

@@ -17,12 +17,13 @@ def test_quick_benchmark_run_writes_well_formed_results(tmp_path):
     command = [
         sys.executable, "-m", "benchmarks", "--quick", "--sections", "iteration,baselines",
         "--dtypes", "float64", "--integrators", "euler", "--horizons", "10", "--repeats", "2",
-        "--output-dir", str(tmp_path), "--name", "smoke",
+        "--output-dir", str(tmp_path),
     ]
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-4000:]
-    payload = json.loads((tmp_path / "smoke.json").read_text())
-    assert (tmp_path / "smoke.png").stat().st_size > 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["baselines.json", "iteration.json", "iteration.png"]
+    payload = json.loads((tmp_path / "iteration.json").read_text())
+    assert payload["section"] == "iteration"
 
     machine = payload["machine"]
     for key in ("cpu_model", "cpu_count", "device_kind", "num_devices", "jax_version", "jaxlib_version"):
@@ -39,7 +40,7 @@ def test_quick_benchmark_run_writes_well_formed_results(tmp_path):
         assert figures["compile_s"] > 0
     assert record["cost_after"] <= record["cost_before"]
 
-    baselines = {b["name"]: b for b in payload["baselines"]}
+    baselines = {b["name"]: b for b in json.loads((tmp_path / "baselines.json").read_text())["baselines"]}
     numpy_baseline = baselines["numpy_ilqr"]
     assert "skipped" in numpy_baseline or numpy_baseline["iteration"]["median_s"] > 0
 
@@ -49,11 +50,12 @@ def test_options_devices_name_and_opt_in_sections():
     from benchmarks.__main__ import OPT_IN, parse_args
 
     args = parse_args(["--quick", "--devices", "2"])
-    assert args.devices == 2 and args.name == "quick_devices2"
+    assert args.devices == 2 and args.output_dir.name == "quick"
     assert "tuning" in OPT_IN and "tuning" not in args.sections
     assert {"batch_solve", "monte_carlo"} <= set(args.sections)
     assert args.batch_solve_sizes == [1, 2] and args.batch_solve_horizon == 10
-    assert parse_args([]).name == "ilqr" and parse_args(["--sections", "tuning"]).sections == ["tuning"]
+    assert parse_args([]).output_dir.name == "results"
+    assert parse_args(["--sections", "tuning"]).sections == ["tuning"]
 
 
 def test_batch_solve_map_option():

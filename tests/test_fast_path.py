@@ -89,7 +89,8 @@ def test_chunked_linearize_equals_one_vmap(params, chunk):
     # by default (1024) one chunk, no map.
     rng = np.random.default_rng(3)
     n = 600
-    states = jnp.asarray(scenarios.table4_state())[None] + 0.01 * jnp.asarray(rng.standard_normal((n + 1, 14)))
+    noise = 0.01 * jnp.asarray(rng.standard_normal((n + 1, 14)))
+    states = jnp.asarray(scenarios.table4_state())[None] + noise
     controls = jnp.tile(dj.hover_control(params), (n, 1))
     step = dj.model_step(0.01)
     A, B = linearize(step, states, controls, params, chunk=chunk)

@@ -32,8 +32,8 @@ def configure_jax(devices: int | None = None) -> None:
     if devices:
         try:
             jax.config.update("jax_num_cpu_devices", int(devices))
-        except RuntimeError:  # JAX already started in this process (`main` called from Python): keep its devices
-            say(f"--devices {devices}: JAX is already running here with {jax.device_count()} device(s); using those")
+        except RuntimeError:  # JAX already started in this process (`main` called from Python)
+            say(f"--devices {devices}: JAX already has {jax.device_count()} device(s) here; using those")
     cache = os.environ.get("DUHSLS_CACHE_DIR", str(Path.home() / ".cache" / "duhsls_jax" / "jax"))
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

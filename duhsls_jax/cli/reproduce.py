@@ -34,7 +34,8 @@ def run(args, progress) -> int:
         return report | {"table6_markdown": montecarlo.table6_markdown(report)}
 
     try:
-        results = reproduce.run_reproduce(args.out, config, montecarlo_runner=run_montecarlo, progress=progress)
+        results = reproduce.run_reproduce(args.out, config, montecarlo_runner=run_montecarlo,
+                                          progress=progress)
     except RuntimeError as error:
         say(f"duhsls reproduce: {error}")
         return FAILED

@@ -19,7 +19,7 @@ def add_parser(sub) -> None:
     sim.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
     sim.add_argument("--payload", type=float, default=300.0, help="load mass m3, kg")
     sim.add_argument("--format", choices=("csv", "npz"), default="csv")
-    sim.add_argument("--chunk-s", type=float, default=1.0, help="the simulation is streamed in chunks of this, s")
+    sim.add_argument("--chunk-s", type=float, default=1.0, help="simulated in chunks of this, s")
     sim.add_argument("--out", required=True)
     sim.set_defaults(func=run)
 

@@ -1,4 +1,4 @@
-"""The plant: parameters, geometry, wind, Lagrangian dynamics, the paper's printed equations, discretisation, rollout."""
+"""The plant: parameters, geometry, wind, Lagrangian dynamics, printed equations, discretisation, rollout."""
 
 from . import discretisation as discretisation
 from . import dynamics as dynamics

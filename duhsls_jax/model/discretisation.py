@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from ..validation import check_count, check_shape
 from .dynamics import (
-    _state_derivative,
+    autodiff_state_derivative,
     closed_form_jacobians,
     closed_form_state_derivative,
     second_derivatives_along_axes,
@@ -55,7 +55,7 @@ class ModelVectorField:
         wind_speed = None if self.wind is None else self.wind(t)
         if self.form == "closed":
             return closed_form_state_derivative(state, control, params, wind_speed)
-        return _state_derivative(state, control, params, wind_speed)
+        return autodiff_state_derivative(state, control, params, wind_speed)
 
     def jacobians(self, state, control, t, params: Params):
         """(f, df/dstate (14, 14), df/dcontrol (14, 4)) at one point."""

@@ -121,7 +121,8 @@ def generalized_acceleration(state, control, params: Params, wind_speed=None):
     return jnp.linalg.solve(m.mass_matrix, rhs)
 
 
-def _state_derivative(state, control, params, wind_speed):
+def autodiff_state_derivative(state, control, params, wind_speed):
+    """dX/dt (14,) from the energies by automatic differentiation (`mechanics`), unchecked and traceable."""
     qddot = generalized_acceleration(state, control, params, wind_speed)
     return jnp.concatenate([state[NUM_COORDINATES:], qddot])
 
@@ -274,7 +275,7 @@ def state_derivative(state, control, params: Params, wind_speed=None):
     check_finite("control", control)
     if wind_speed is not None:
         check_finite("wind_speed", wind_speed)
-    return _state_derivative(jnp.asarray(state), jnp.asarray(control), params, wind_speed)
+    return autodiff_state_derivative(jnp.asarray(state), jnp.asarray(control), params, wind_speed)
 
 
 def energy(state, params: Params):

@@ -1,4 +1,4 @@
-"""iLQR (the paper's Section 3.2): the problem and result types, the solver, its forward pass and its gradients."""
+"""iLQR (the paper's Section 3.2): problem and result types, the solver, its forward pass, its gradients."""
 
 from .gradient import GRADIENTS as GRADIENTS
 from .gradient import Design as Design

@@ -166,7 +166,8 @@ def design(problem: ILQRProblem, initial_controls, config: ILQRConfig,
         controls, status = optimal_controls(problem, initial_controls, config)
         states = rollout(step, problem.initial_state, controls, problem.params)
     elif gradient == "unrolled":
-        solution = solve_unchecked(problem, initial_controls, dataclasses.replace(config, differentiable=True))
+        unrolled = dataclasses.replace(config, differentiable=True)
+        solution = solve_unchecked(problem, initial_controls, unrolled)
         states, controls, status = solution.states, solution.controls, solution.status
     else:
         raise ValueError(f"gradient {gradient!r} is unknown: use one of {GRADIENTS}")

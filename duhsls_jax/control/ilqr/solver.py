@@ -69,11 +69,14 @@ def backward_pass(config: ILQRConfig, problem: ILQRProblem, loop: SolverLoop, lo
                                     costates=loop.value_gradient, chunk=config.linearize_chunk)
         curvature = jnp.where(loop.curvature_on, curvature, 0.0)
     else:
-        A, B = linearize(config.step, loop.states, loop.controls, problem.params, chunk=config.linearize_chunk)
+        A, B = linearize(config.step, loop.states, loop.controls, problem.params,
+                         chunk=config.linearize_chunk)
     lx = (loop.states[:-1] - problem.reference[:-1]) @ Q
     lu = (loop.controls - problem.control_ref) @ R
     terminal_gradient = F @ (loop.states[-1] - problem.reference[-1])
-    bounds = (low[None] - loop.controls, high[None] - loop.controls) if config.enforce_limits else (None, None)
+    bounds = (None, None)
+    if config.enforce_limits:
+        bounds = (low[None] - loop.controls, high[None] - loop.controls)
     back = riccati_backward(A, B, lx, lu, problem.weights, terminal_gradient, loop.mu, *bounds,
                             k_init=loop.feedforward, control_curvature=curvature,
                             differentiable=config.differentiable)
@@ -260,7 +263,8 @@ def solve(problem: ILQRProblem, initial, config: ILQRConfig = ILQRConfig()) -> I
         ValueError: a wrong shape, a NaN input or a non-PSD weight (concrete inputs).
     """
     validate_problem(problem, initial)
-    return solve_unchecked(problem, initial if isinstance(initial, InitialGuess) else jnp.asarray(initial), config)
+    initial = initial if isinstance(initial, InitialGuess) else jnp.asarray(initial)
+    return solve_unchecked(problem, initial, config)
 
 
 def _online_law(states, controls, gains, k, t, state):

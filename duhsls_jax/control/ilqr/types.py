@@ -228,5 +228,5 @@ class SolverLoop(NamedTuple):
     status: jnp.ndarray  # a `SolverStatus` code
     done: jnp.ndarray  # the loop ends
     mu: jnp.ndarray  # Levenberg-Marquardt regularisation of Q_uu
-    value_gradient: jnp.ndarray  # (N, 14) V_x at steps 1..N of the last successful backward pass (zero before)
+    value_gradient: jnp.ndarray  # (N, 14) V_x at steps 1..N of the last good backward pass (zero before)
     curvature_on: jnp.ndarray  # an accepted iteration has decreased J by less than `curvature_after`

@@ -1,4 +1,4 @@
-"""`duhsls reproduce`: every scenario of the paper (`run`) and the report beside the paper's numbers (`report`)."""
+"""`duhsls reproduce`: every scenario of the paper (`run`) and the report beside its numbers (`report`)."""
 
 from .report import report_markdown as report_markdown
 from .run import QUICK as QUICK

@@ -149,7 +149,8 @@ def heldout_evaluation(log_weights: LogWeights, config: TuningConfig, params: Pa
         if config.winds:
             for wind_name, wind in paper_wind_profiles().items():
                 out[f"hover_wind_{wind_name}"] = float(_evaluate(
-                    design_, problem, stack_trees([params]), zero, config.coefficients, wind=wind, **kwargs)[0])
+                    design_, problem, stack_trees([params]), zero, config.coefficients, wind=wind,
+                    **kwargs)[0])
         rng = np.random.default_rng(config.seed)
         n = config.montecarlo_draws
         offsets = np.zeros((n, 14))

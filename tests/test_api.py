@@ -1,0 +1,118 @@
+"""The package's shape: the front door, the public/private boundary, the layers' import order, the CLI."""
+
+import ast
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import duhsls_jax as dj
+from duhsls_jax import cli
+
+PACKAGE = Path(dj.__file__).parent
+DATA = Path(__file__).parent / "data"
+# Each layer imports only from the layers before it.
+LAYERS = ("validation", "linalg", "model", "control", "studies", "cli")
+NAMEDTUPLE_API = {"_fields", "_replace", "_asdict", "_make"}  # public, despite the underscore
+
+
+def test_every_public_name_imports_and_all_is_literal_and_sorted():
+    assert dj.__all__ == sorted(dj.__all__) and len(set(dj.__all__)) == len(dj.__all__)
+    for name in dj.__all__:
+        assert getattr(dj, name) is not None, name
+    tree = ast.parse((PACKAGE / "__init__.py").read_text())
+    (assign,) = [n for n in tree.body if isinstance(n, ast.Assign) and n.targets[0].id == "__all__"]
+    assert isinstance(assign.value, ast.List)  # a literal list, not computed
+
+
+def test_import_prints_nothing_and_changes_no_jax_setting():
+    script = (
+        "import jax\n"
+        "names = ('jax_enable_x64', 'jax_numpy_dtype_promotion', 'jax_numpy_rank_promotion',"
+        " 'jax_num_cpu_devices', 'jax_compilation_cache_dir', 'jax_platforms')\n"
+        "before = {n: getattr(jax.config, n) for n in names}\n"
+        "import duhsls_jax, duhsls_jax.studies.montecarlo, duhsls_jax.studies.tuning\n"
+        "after = {n: getattr(jax.config, n) for n in names}\n"
+        "assert before == after, (before, after)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout == "" and done.stderr == ""
+
+
+def _modules():
+    for path in sorted(PACKAGE.rglob("*.py")):
+        parts = path.relative_to(PACKAGE).with_suffix("").parts
+        yield path, parts[:-1] if parts[-1] == "__init__" else parts, parts[-1] == "__init__"
+
+
+def _imports(path, parts, is_package):
+    """(module below duhsls_jax as a list, imported names) for every import of the package's own modules."""
+    package = list(parts if is_package else parts[:-1])
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.level:
+            base = package[: len(package) - node.level + 1] if node.level > 1 else package
+            module = base + (node.module.split(".") if node.module else [])
+            yield module, [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("duhsls_jax"):
+            yield node.module.split(".")[1:], [a.name for a in node.names]
+
+
+def test_no_module_imports_a_private_name_from_another():
+    offences = []
+    for path, parts, is_package in _modules():
+        for module, names in _imports(path, parts, is_package):
+            offences += [f"{'.'.join(parts)}: {'.'.join(module)}.{n}" for n in names if n.startswith("_")
+                         and n != "__version__"]
+            offences += [f"{'.'.join(parts)}: {'.'.join(module)}" for m in module if m.startswith("_")]
+    assert offences == []
+
+
+def test_no_attribute_access_to_private_names_of_other_modules():
+    offences = []
+    for path, parts, is_package in _modules():
+        tree = ast.parse(path.read_text())
+        imported = {a.asname or a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level
+                    for a in n.names}
+        for node in ast.walk(tree):
+            if (isinstance(node, ast.Attribute) and node.attr.startswith("_")
+                    and not node.attr.startswith("__") and node.attr not in NAMEDTUPLE_API
+                    and isinstance(node.value, ast.Name) and node.value.id in imported):
+                offences.append(f"{'.'.join(parts)}: {node.value.id}.{node.attr}")
+    assert offences == []
+
+
+def test_subpackages_import_only_downwards():
+    offences = []
+    for path, parts, is_package in _modules():
+        if not parts or parts[0] not in LAYERS:
+            continue  # the front door imports from everything
+        layer = LAYERS.index(parts[0])
+        for module, _ in _imports(path, parts, is_package):
+            if module and module[0] in LAYERS and LAYERS.index(module[0]) > layer:
+                offences.append(f"{'.'.join(parts)} imports {'.'.join(module)}")
+    assert offences == []
+
+
+@pytest.mark.parametrize("command", ["simulate", "solve", "reproduce", "montecarlo", "tune"])
+def test_every_subcommand_has_help(command, capsys):
+    with pytest.raises(SystemExit) as stop:
+        cli.build_parser().parse_args([command, "--help"])
+    assert stop.value.code == 0
+    assert f"usage: duhsls {command}" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_quick_reproduce_keeps_every_results_key(tmp_path):
+    assert cli.main(["reproduce", "--quick", "--out", str(tmp_path)]) == 0
+
+    def paths(tree, prefix=""):
+        out = set()
+        for key, value in tree.items() if isinstance(tree, dict) else ():
+            out |= {f"{prefix}/{key}"} | paths(value, f"{prefix}/{key}")
+        return out
+
+    written = paths(json.loads((tmp_path / "results.json").read_text()))
+    assert set(json.loads((DATA / "reproduce_quick_keys.json").read_text())) <= written
