@@ -33,9 +33,8 @@ SOLVE_ROUNDS = 5  # whole solves take seconds: fewer rounds
 
 
 def _compiled(package: str, n: int) -> tuple[dict, dict]:
-    ilqr = importlib.import_module(package + ".ilqr")
-    scenarios = importlib.import_module(package + ".scenarios")
-    discretisation = importlib.import_module(package + ".discretisation")
+    front = importlib.import_module(package)  # the front door's names are the stable API
+    ilqr, scenarios, linearize_fn = front.ilqr, front.scenarios, front.linearize
     config = ilqr.ILQRConfig(ts=0.01)
     problem = scenarios.scenario_problem("hover", duration=n * 0.01, ts=0.01, dtype=jnp.float64)
     guess = jax.block_until_ready(ilqr.initial_guess(problem, "lqr", config))
@@ -47,7 +46,7 @@ def _compiled(package: str, n: int) -> tuple[dict, dict]:
     compiled_at = time.perf_counter()
     iteration = jax.jit(lambda p, state: ilqr.iteration(config, p, state)).lower(problem, loop).compile()
     step = config.step
-    linearize = jax.jit(lambda p, s: discretisation.linearize(step, s.states, s.controls, p.params))
+    linearize = jax.jit(lambda p, s: linearize_fn(step, s.states, s.controls, p.params))
     linearize = linearize.lower(problem, loop).compile()
     solution = solve(problem, guess)
     record = {"solver_lower_s": lowered_at - start, "solver_compile_s": compiled_at - lowered_at,

@@ -24,8 +24,7 @@ _CHILD = """
 import json, sys, time
 import jax, jax.numpy as jnp
 jax.config.update("jax_enable_x64", True)
-from duhsls_jax.control import ilqr
-from duhsls_jax.studies import scenarios
+from duhsls_jax import ilqr, scenarios
 n = int(sys.argv[1])
 config = ilqr.ILQRConfig(ts=0.01)
 problem = scenarios.scenario_problem("hover", duration=n * 0.01, ts=0.01, dtype=jnp.float64)

@@ -6,6 +6,8 @@ skipped, so checked functions stay composable.
 
 from __future__ import annotations
 
+import os
+
 import jax
 import numpy as np
 
@@ -38,3 +40,46 @@ def check_finite(name: str, value) -> None:
     if np.any(bad):
         index = tuple(int(i) for i in np.argwhere(bad)[0])
         raise ValueError(f"{name}{list(index)} = {array[index]!r} is not finite")
+
+
+def check_real_number(name: str, value, *, positive: bool = False) -> float:
+    """A finite real scalar as a float (ints converted); ValueError naming `name`, the value and the rule."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        array = np.asarray(value) if not isinstance(value, str) else None
+        if array is None or array.shape != () or array.dtype.kind not in "iuf":
+            raise ValueError(f"{name} = {value!r} must be a real number")
+        value = array.item()
+    value = float(value)
+    if not np.isfinite(value):
+        raise ValueError(f"{name} = {value!r} must be finite")
+    if positive and not value > 0:
+        raise ValueError(f"{name} = {value!r} must be > 0")
+    return value
+
+
+def check_float_array(name: str, value) -> None:
+    """Raise ValueError unless a concrete array holds real floats (ints, bools, complex, objects refused)."""
+    if not is_concrete(value):
+        return
+    kind = np.asarray(value).dtype.kind
+    if kind != "f":
+        raise ValueError(f"{name} has dtype {np.asarray(value).dtype}: it must be a real float array "
+                         "(convert with numpy.asarray(..., dtype=float))")
+
+
+DEFAULT_MEMORY_LIMIT_GB = 8.0
+
+
+def memory_limit_bytes() -> float:
+    """The most memory one call may ask for: $DUHSLS_MEMORY_LIMIT_GB GB (default 8), in bytes."""
+    text = os.environ.get("DUHSLS_MEMORY_LIMIT_GB", str(DEFAULT_MEMORY_LIMIT_GB))
+    return check_real_number("DUHSLS_MEMORY_LIMIT_GB", float(text), positive=True) * 1e9
+
+
+def check_memory(what: str, estimate_bytes: float) -> None:
+    """Refuse work whose arrays would need more than `memory_limit_bytes()`, naming both figures."""
+    limit = memory_limit_bytes()
+    if estimate_bytes > limit:
+        raise ValueError(f"{what} would need about {estimate_bytes / 1e9:.3g} GB of arrays, above the "
+                         f"limit of {limit / 1e9:.3g} GB (raise it with DUHSLS_MEMORY_LIMIT_GB or the CLI's "
+                         "--memory-limit-gb, or use fewer steps)")

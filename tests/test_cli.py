@@ -87,4 +87,4 @@ def test_infeasible_payload_is_refused_with_value_and_limit(tmp_path, capsys):
 
 def test_bad_time_step_is_refused(tmp_path, capsys):
     assert cli.main(["simulate", "--ts", "-1", "--out", str(tmp_path)]) == 2
-    assert "--ts -1.0 s must be > 0" in capsys.readouterr().err
+    assert "argument --ts: '-1' must be a finite number > 0" in capsys.readouterr().err

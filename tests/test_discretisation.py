@@ -62,7 +62,7 @@ def test_rollout_equals_loop_of_steps(start, params):
     x0, u = start
     step = SINE_STEP  # time-dependent, so the step times matter
     rng = np.random.default_rng(3)
-    controls = jnp.asarray(u + rng.normal(0.0, 1.0, (12, 4)) * np.array([100.0, 100.0, 0.05, 0.05]))
+    controls = jnp.asarray(u[None] + rng.normal(0.0, 1.0, (12, 4)) * np.array([[100.0, 100.0, 0.05, 0.05]]))
     states = rollout(step, x0, controls, params, 2.0)
     jitted = jax.jit(step)
     state, expected = x0, [x0]
@@ -131,8 +131,8 @@ def test_linearize_matches_finite_differences(start, params):
     x0, u = start
     step = dj.model_step(0.05, "euler", wind=dj.constant_wind(5.0))
     rng = np.random.default_rng(5)
-    controls = jnp.asarray(u + rng.normal(0.0, 1.0, (3, 4)) * np.array([100.0, 100.0, 0.05, 0.05]))
-    states = jnp.asarray(x0 + rng.normal(0.0, 0.1, (4, 14)))  # (N + 1, 14): the last state is not used
+    controls = jnp.asarray(u[None] + rng.normal(0.0, 1.0, (3, 4)) * np.array([[100.0, 100.0, 0.05, 0.05]]))
+    states = jnp.asarray(x0[None] + rng.normal(0.0, 0.1, (4, 14)))  # (N + 1, 14): the last is not used
     A, B = jax.jit(dj.linearize, static_argnums=0)(step, states, controls, params)
     assert A.shape == (3, 14, 14) and B.shape == (3, 14, 4)
 

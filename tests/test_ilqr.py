@@ -130,14 +130,14 @@ def test_cost_never_increases_and_solution_is_first_order_optimal(hover_solution
         states = dj.rollout(config.step, problem.initial_state, controls, problem.params)
         return total_cost(states, controls, problem.reference, problem.control_ref, problem.weights)
 
-    low, high = problem.control_lower, problem.control_upper
+    low, high = problem.control_lower[None], problem.control_upper[None]  # (1, 4) against (N, 4)
     at_limit = (solution.controls <= low + 1e-9) | (solution.controls >= high - 1e-9)
 
     def free_gradient_norm(controls):
         grad = np.asarray(jax.grad(cost_of)(controls))
         free = ~np.asarray((controls <= low + 1e-9) | (controls >= high - 1e-9))
         # Scale each channel by its typical size so thrust and angle gradients compare.
-        scale = np.array([1000.0, 1000.0, 0.1, 0.1])
+        scale = np.array([[1000.0, 1000.0, 0.1, 0.1]])
         return np.linalg.norm(np.where(free, grad * scale, 0.0))
 
     initial_norm = free_gradient_norm(jnp.clip(initial.controls, low, high))
@@ -235,7 +235,7 @@ def test_control_curvature_converges_in_fewer_iterations_to_a_stationary_point(o
     default = ilqr.ILQRConfig(ts=0.01, max_iterations=100)
     gauss_newton = dataclasses.replace(default, control_curvature=False, stationarity_check=False)
     configs = {"default": default, "gauss_newton": gauss_newton}
-    step, low, high = dj.model_step(0.01), problem.control_lower, problem.control_upper
+    step, low, high = dj.model_step(0.01), problem.control_lower[None], problem.control_upper[None]
 
     @jax.jit
     def free_gradient_norm(controls, problem):
@@ -244,7 +244,7 @@ def test_control_curvature_converges_in_fewer_iterations_to_a_stationary_point(o
             return total_cost(states, c, problem.reference, problem.control_ref, problem.weights)
 
         free = (controls > low + 1e-9) & (controls < high - 1e-9)
-        scale = jnp.array([1000.0, 1000.0, 0.1, 0.1])  # thrust and angle gradients on one footing
+        scale = jnp.array([[1000.0, 1000.0, 0.1, 0.1]])  # thrust and angle gradients on one footing
         return jnp.linalg.norm(jnp.where(free, jax.grad(cost_of)(controls) * scale, 0.0))
 
     start = free_gradient_norm(jnp.clip(initial.controls, low, high), problem)

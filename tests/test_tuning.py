@@ -7,6 +7,7 @@ gradient path; FD is central differences in float64.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -66,11 +67,17 @@ def test_optimise_lowers_a_quadratic_and_checkpoints():
     target = jax.tree.map(lambda v: v + 0.5, start)
     saved = []
     best, history = tuning.optimise(_quadratic(target), start, steps=20, learning_rate=0.02, patience=5,
-                                    checkpoint=lambda step, w, h: saved.append(step), checkpoint_every=5)
+                                    checkpoint=saved.append, checkpoint_every=5)
     assert len(history) == 20 and not any(r.skipped for r in history)
     assert history[-1].objective < 0.2 * history[0].objective
-    assert saved == [4, 9, 14, 19, 19]
+    assert [state.step for state in saved] == [5, 10, 15, 20]
     assert isinstance(best, tuning.LogWeights)
+    # Resumed from the step-10 checkpoint, the run ends exactly where the uninterrupted one did.
+    resumed_best, resumed = tuning.optimise(_quadratic(target), start, steps=20, learning_rate=0.02,
+                                            patience=5, resume=saved[1])
+    assert resumed == history
+    for a, b in zip(resumed_best, best):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_optimise_skips_and_records_a_non_finite_gradient():
@@ -216,3 +223,31 @@ def test_new_weights_do_not_recompile_and_adam_lowers_the_objective(setup, impli
     assert traces() == 0
     assert not any(r.skipped for r in history)
     assert history[-1].objective < history[0].objective
+
+
+# The gradient tests' problem and solver settings, so that the compiled objective is reused.
+TINY = tuning.TuningConfig(scenarios=("hover",), plant_payloads=(330.0,), duration=DURATION, ts=TS, steps=3,
+                           checkpoint_every=1, max_iterations=40, tolerance=1e-12, heldout_payloads=(240.0,),
+                           montecarlo_payloads=(300.0,), montecarlo_draws=1, winds=False)
+
+
+@pytest.mark.slow
+def test_tuning_resumes_from_its_checkpoint_and_refuses_other_settings(tmp_path):
+    whole = tuning.run_tuning(TINY, tmp_path / "whole")
+
+    def stop_after_two_steps(event):
+        if event.unit == "step" and event.done == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        tuning.run_tuning(TINY, tmp_path / "cut", progress=stop_after_two_steps)
+    assert not (tmp_path / "cut" / "tuning.json").exists()
+    resumed = tuning.run_tuning(TINY, tmp_path / "cut")
+    assert resumed["resumed_from_step"] == 1  # the last checkpoint before the interrupt
+    assert resumed["history"] == whole["history"] and resumed["weights"] == whole["weights"]
+    assert resumed["heldout"] == whole["heldout"]
+
+    other = dataclasses.replace(TINY, learning_rate=0.2)
+    with pytest.raises(ValueError, match=r"other settings \(differing: learning_rate\).*--overwrite"):
+        tuning.run_tuning(other, tmp_path / "cut")
+    assert tuning.run_tuning(other, tmp_path / "cut", overwrite=True)["settings"]["learning_rate"] == 0.2

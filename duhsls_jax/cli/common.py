@@ -8,7 +8,7 @@ anything. JAX's persistent compilation cache is on (in
 
 from __future__ import annotations
 
-import json
+import argparse
 import math
 import os
 import sys
@@ -39,33 +39,51 @@ def configure_jax(devices: int | None = None) -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
-def say(message: str) -> None:
-    """One line for the user, on stderr."""
-    print(message, file=sys.stderr, flush=True)
-
-
-def strict_json(value):
-    """`value` with every non-finite float replaced by None, so that the JSON is standard (no NaN tokens)."""
-    if isinstance(value, dict):
-        return {k: strict_json(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [strict_json(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
+def _number(text: str, rule: str, test) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value) or not test(value):
+        raise argparse.ArgumentTypeError(f"{text!r} must be {rule}")
     return value
 
 
-def write_text(path: Path, text: str) -> None:
-    """Write whole or not at all: a temporary file in the same folder, then renamed over `path`."""
-    path = Path(path)
-    partial = path.with_name(path.name + ".partial")
-    partial.write_text(text)
-    os.replace(partial, path)
+def finite(text: str) -> float:
+    """argparse type: a finite number."""
+    return _number(text, "a finite number", lambda v: True)
 
 
-def write_json(path: Path, data) -> None:
-    """Strict JSON (non-finite numbers as null), written whole."""
-    write_text(path, json.dumps(strict_json(data), indent=2, allow_nan=False) + "\n")
+def positive(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    return _number(text, "a finite number > 0", lambda v: v > 0)
+
+
+def non_negative(text: str) -> float:
+    """argparse type: a finite number >= 0."""
+    return _number(text, "a finite number >= 0", lambda v: v >= 0)
+
+
+def count(text: str) -> int:
+    """argparse type: a whole number >= 1."""
+    value = _number(text, "a whole number >= 1", lambda v: v >= 1 and v == int(v))
+    return int(value)
+
+
+def output_folder(path) -> Path:
+    """The --out folder, created; OSError with one clear line when it is a file or not writable."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise OSError(f"--out {out}: is a file, not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise OSError(f"--out {out}: the folder is not writable")
+    return out
+
+
+def say(message: str) -> None:
+    """One line for the user, on stderr."""
+    print(message, file=sys.stderr, flush=True)
 
 
 class ProgressBars:

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import traceback
 
 from . import montecarlo, reproduce, simulate, solve, tune
-from .common import BAD_INPUT, FAILED, INTERRUPTED, OUTPUT_ERROR, ProgressBars, configure_jax, say
+from .common import BAD_INPUT, FAILED, INTERRUPTED, OUTPUT_ERROR, ProgressBars, configure_jax, positive, say
 
 SUBCOMMANDS = (simulate, solve, reproduce, montecarlo, tune)
 
@@ -15,6 +16,8 @@ SUBCOMMANDS = (simulate, solve, reproduce, montecarlo, tune)
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="duhsls", description=__doc__.splitlines()[0])
     parser.add_argument("--debug", action="store_true", help="show the traceback of an unexpected error")
+    parser.add_argument("--memory-limit-gb", type=positive, default=None,
+                        help="most memory one solve, simulation or batch may ask for (default 8 GB)")
     sub = parser.add_subparsers(dest="command", required=True)
     for command in SUBCOMMANDS:
         command.add_parser(sub)
@@ -35,7 +38,12 @@ def _failure(error: BaseException):
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as stop:  # --help (0) or a refused flag (2: argparse has said why)
+        return int(stop.code or 0)
+    if args.memory_limit_gb:
+        os.environ["DUHSLS_MEMORY_LIMIT_GB"] = str(args.memory_limit_gb)
     configure_jax(getattr(args, "devices", None))
     progress = ProgressBars()
     try:

@@ -22,10 +22,13 @@ def add_parser(sub) -> None:
     from ..control import ilqr
     from ..studies.montecarlo import MODES, SweepConfig
 
-    parser = sub.add_parser("montecarlo", help="the payload sweep of Table 6 / Figure 12 (batched, resumable)")
+    parser = sub.add_parser("montecarlo",
+                            help="the payload sweep of Table 6 / Figure 12 (batched, resumable)")
     d = SweepConfig()
     parser.add_argument("--mode", choices=MODES, default=d.mode,
-                        help="robust: one nominal design flies every plant; redesign: re-solve per run")
+                        help="robust: one nominal design flies every plant; redesign: re-solve per run; "
+                             "per-mass: one design per payload mass (continuation in mass order; a mass "
+                             "above the hover limit flies the heaviest feasible design)")
     parser.add_argument("--runs-per-mass", type=int, default=d.runs_per_mass)
     parser.add_argument("--masses", default="200:540:10",
                         help="start:stop:step (stop included) or a comma list, kg")
@@ -39,7 +42,8 @@ def add_parser(sub) -> None:
     parser.add_argument("--angle-disturbance", type=float, default=d.angle_disturbance_deg,
                         help="half-width of the uniform eps, theta, eta offsets, deg")
     parser.add_argument("--design-init", choices=ilqr.INITIALISATIONS, default=d.design_init,
-                        help="initial guess of the robust mode's nominal design")
+                        help="initial guess of the robust mode's nominal design and of the per-mass "
+                             "mode's first (lightest) design")
     parser.add_argument("--redesign-init", choices=("hover", "lqr"), default=d.redesign_init,
                         help="initial guess of each run's design in redesign mode")
     parser.add_argument("--redesign-batch-size", type=int, default=d.redesign_batch_size,

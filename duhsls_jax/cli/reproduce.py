@@ -2,18 +2,18 @@
 
 from __future__ import annotations
 
-from .common import FAILED, OK, say
+from .common import FAILED, OK, count, positive, say
 
 
 def add_parser(sub) -> None:
     rep = sub.add_parser("reproduce", help="every scenario of the paper, with a report")
     rep.add_argument("--out", required=True)
     rep.add_argument("--quick", action="store_true", help="short horizons (4 s at Ts = 0.05 s): a smoke run")
-    rep.add_argument("--duration", type=float, default=None, help="override the horizon, s")
-    rep.add_argument("--ts", type=float, default=None, help="override the sampling time, s")
+    rep.add_argument("--duration", type=positive, default=None, help="override the horizon, s")
+    rep.add_argument("--ts", type=positive, default=None, help="override the sampling time, s")
     rep.add_argument("--skip-montecarlo", action="store_true", help="leave out the Monte Carlo sweep")
-    rep.add_argument("--montecarlo-runs-per-mass", type=int, default=20, help="Monte Carlo runs per payload")
-    rep.add_argument("--devices", type=int, default=2, help="CPU cores exposed as XLA devices (CPU only)")
+    rep.add_argument("--montecarlo-runs-per-mass", type=count, default=20, help="runs per payload")
+    rep.add_argument("--devices", type=count, default=2, help="CPU cores exposed as XLA devices")
     rep.set_defaults(func=run)
 
 

@@ -2,24 +2,24 @@
 
 from __future__ import annotations
 
-from pathlib import Path
+import io
 
-from .common import OK, say
+from .common import OK, output_folder, positive, say
 
 
 def add_parser(sub) -> None:
     sim = sub.add_parser("simulate", help="open-loop response from Table 4 under hover thrust")
     sim.add_argument(
         "--duration",
-        type=float,
+        type=positive,
         default=3.0,
         help="simulated time, s (default 3: the open-loop hover tumbles within about 4 s)",
     )
-    sim.add_argument("--ts", type=float, default=0.01, help="time step, s")
+    sim.add_argument("--ts", type=positive, default=0.01, help="time step, s")
     sim.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
-    sim.add_argument("--payload", type=float, default=300.0, help="load mass m3, kg")
+    sim.add_argument("--payload", type=positive, default=300.0, help="load mass m3, kg")
     sim.add_argument("--format", choices=("csv", "npz"), default="csv")
-    sim.add_argument("--chunk-s", type=float, default=1.0, help="simulated in chunks of this, s")
+    sim.add_argument("--chunk-s", type=positive, default=1.0, help="simulated in chunks of this, s")
     sim.add_argument("--out", required=True)
     sim.set_defaults(func=run)
 
@@ -33,16 +33,18 @@ def run(args, progress) -> int:
     from ..model.params import Params
     from ..model.simulation import simulate, zero_order_hold_policy
     from ..studies import plotting, scenarios
+    from ..studies.files import save_npz, write_text
     from ..studies.progress import notify
+    from ..validation import check_memory
 
     params = Params(m3=args.payload)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    if not args.ts > 0:
-        raise ValueError(f"--ts {args.ts} s must be > 0")
-    steps = int(round(args.duration / args.ts))
+    steps = round(args.duration / args.ts)
     if steps < 1:
         raise ValueError(f"--duration {args.duration} s is shorter than one step of --ts {args.ts} s")
+    # The whole run is kept for the file: (steps + 1) x 15 numbers, twice while it is written.
+    check_memory(f"--duration {args.duration} s at --ts {args.ts} s ({steps} steps)",
+                 2 * 8 * 15 * (steps + 1))
+    out = output_folder(args.out)
     u = hover_control(params)
     chunk = max(1, int(round(args.chunk_s / args.ts)))
     states, state, done = [scenarios.table4_state()[None]], scenarios.table4_state(), 0
@@ -59,11 +61,12 @@ def run(args, progress) -> int:
     states = np.asarray(jnp.concatenate(states))
     times = args.ts * np.arange(states.shape[0])
     if args.format == "npz":
-        np.savez(out / "simulation.npz", times=times, states=states, control=np.asarray(u))
+        save_npz(out / "simulation.npz", times=times, states=states, control=np.asarray(u))
     else:
+        buffer = io.StringIO()
         header = "t," + ",".join(STATE_NAMES)
-        np.savetxt(out / "simulation.csv", np.column_stack([times, states]), delimiter=",", header=header,
-                   comments="")
+        np.savetxt(buffer, np.column_stack([times, states]), delimiter=",", header=header, comments="")
+        write_text(out / "simulation.csv", buffer.getvalue())
     plotting.open_loop_figure(times, states, out / "open_loop.png")
     finite = np.all(np.isfinite(states))
     max_angle = float(np.degrees(np.max(np.abs(states[:, 2:7])))) if finite else float("nan")

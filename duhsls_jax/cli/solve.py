@@ -3,16 +3,16 @@
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
-from .common import NOT_CONVERGED, OK, say, write_json
+from ..studies.files import save_npz, write_json
+from .common import NOT_CONVERGED, OK, count, output_folder, positive, say
 
 
 def add_parser(sub) -> None:
     solve = sub.add_parser("solve", help="solve one problem by iLQR")
     solve.add_argument("--scenario", choices=("hover", "tracking1", "tracking2"), default="hover")
-    solve.add_argument("--duration", type=float, default=50.0, help="horizon, s")
-    solve.add_argument("--ts", type=float, default=0.01, help="sampling time, s")
+    solve.add_argument("--duration", type=positive, default=50.0, help="horizon, s")
+    solve.add_argument("--ts", type=positive, default=0.01, help="sampling time, s")
     solve.add_argument("--init", choices=("lqr", "hover", "zero"), default="lqr")
     solve.add_argument("--variant", choices=("robust", "paper"), default="robust")
     solve.add_argument(
@@ -22,14 +22,16 @@ def add_parser(sub) -> None:
         help="u_ref of the cost: hover (deviation cost, default) or zero (paper-literal)",
     )
     solve.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
-    solve.add_argument("--payload", type=float, default=300.0, help="load mass m3, kg")
-    solve.add_argument("--max-iterations", type=int, default=100)
-    solve.add_argument("--tolerance", type=float, default=1e-6, help="relative cost decrease to stop")
+    solve.add_argument("--payload", type=positive, default=300.0, help="load mass m3, kg")
+    solve.add_argument("--max-iterations", type=count, default=100)
+    solve.add_argument("--tolerance", type=positive, default=1e-6, help="relative cost decrease to stop")
     solve.add_argument("--dtype", choices=("float64", "float32"), default="float64",
                        help="precision of the problem and the solve (float32: about 2x faster at N = 5000)")
     solve.add_argument("--gauss-newton", action="store_true",
                        help="the paper's Gauss-Newton iLQR and Step 5 stop: no control curvature, "
                             "no stationarity check (see ILQRConfig)")
+    solve.add_argument("--show-iterations", action="store_true",
+                       help="a progress bar of the iterations (the solver then leaves the compilation cache)")
     solve.add_argument("--out", required=True)
     solve.set_defaults(func=run)
 
@@ -42,6 +44,7 @@ def run(args, progress) -> int:
     from ..control import ilqr
     from ..model.params import Params, require_feasible_payload
     from ..studies import scenarios
+    from ..studies.progress import notify
 
     params = Params(m3=args.payload)
     require_feasible_payload(params)
@@ -57,13 +60,15 @@ def run(args, progress) -> int:
         tolerance=args.tolerance,
         control_curvature=not args.gauss_newton,
         stationarity_check=not args.gauss_newton,
+        on_iteration=(lambda attempt, cost, status: notify(
+            progress, "solve", int(attempt), args.max_iterations, "iteration", f"J = {float(cost):.6g}")
+        ) if args.show_iterations else None,
     )
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(args.out)
     say(f"solve: {args.scenario}, {problem.control_ref.shape[0]} steps, init {args.init}, "
         f"variant {args.variant}, control_ref {args.control_ref}")
     initial = jax.block_until_ready(ilqr.initial_guess(problem, args.init, config))
-    ilqr.validate_problem(problem, initial)
+    ilqr.validate_problem(problem, initial, config)
     start = time.perf_counter()
     compiled = ilqr.solve_unchecked.lower(problem, initial, config).compile()  # compile timed apart
     compile_s = time.perf_counter() - start
@@ -73,7 +78,7 @@ def run(args, progress) -> int:
     report = solution_report(problem, config, solution, compile_s, solve_s)
     report["init"] = args.init
     write_json(out / "solution.json", report)
-    np.savez(
+    save_npz(
         out / "solution.npz",
         states=np.asarray(solution.states),
         controls=np.asarray(solution.controls),

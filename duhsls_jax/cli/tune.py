@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .common import OK, say
+from .common import OK, count, positive, say
 
 
 def add_parser(sub) -> None:
@@ -10,12 +10,14 @@ def add_parser(sub) -> None:
 
     parser = sub.add_parser("tune", help="gradient-based tuning of Q, R, F through iLQR and the closed loop")
     parser.add_argument("--out", default="tuning", help="output directory")
-    parser.add_argument("--steps", type=int, default=None, help="optimiser steps (default 30, quick 3)")
-    parser.add_argument("--learning-rate", type=float, default=None, help="Adam step, log-weight units")
-    parser.add_argument("--duration", type=float, default=None, help="horizon of every scenario, s")
-    parser.add_argument("--ts", type=float, default=None, help="sampling time, s")
+    parser.add_argument("--steps", type=count, default=None, help="optimiser steps (default 30, quick 3)")
+    parser.add_argument("--learning-rate", type=positive, default=None, help="Adam step, log-weight units")
+    parser.add_argument("--duration", type=positive, default=None, help="horizon of every scenario, s")
+    parser.add_argument("--ts", type=positive, default=None, help="sampling time, s")
     parser.add_argument("--gradient", choices=GRADIENTS, default=None, help="gradient path")
     parser.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace a tuning of other settings in --out (default: refuse)")
     parser.set_defaults(func=run)
 
 
@@ -29,7 +31,7 @@ def run(args, progress) -> int:
     changes = {"steps": args.steps, "learning_rate": args.learning_rate, "duration": args.duration,
                "ts": args.ts, "gradient": args.gradient}
     config = dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
-    result = run_tuning(config, args.out, progress=progress)
+    result = run_tuning(config, args.out, progress=progress, overwrite=args.overwrite)
     total = result["heldout"]["total"]
     say(f"tune: held-out total objective: paper {total['paper']:.6g}, tuned {total['tuned']:.6g}; "
         f"wrote {args.out}/tuning.json, objective.png, summary.md")

@@ -33,7 +33,7 @@ class Params:
     `S1 = S2 = 2 m^2`, `S3 = 1 m^2`).
 
     Raises:
-        ValueError: a concrete field is NaN, a mass, inertia or length is not
+        ValueError: a concrete field is not a finite real number, a mass, inertia or length is not
             positive, `g`, a drag constant or `thrust_min` is negative, a limit
             pair is out of order, or a thrust-angle limit is not inside
             (-90 deg, 90 deg). The message names the field, its value and the rule.
@@ -86,12 +86,13 @@ class Params:
 
 
 def _concrete_values(value):
+    """The value as a float array, None when traced; raises TypeError for what is not a real number."""
     if not is_concrete(value):
         return None
-    try:
-        return np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        return None
+    array = np.asarray(value)
+    if isinstance(value, bool) or array.dtype.kind not in "iuf":
+        raise TypeError(value)
+    return array.astype(float)
 
 
 def _fail(name, value, rule):
@@ -99,10 +100,15 @@ def _fail(name, value, rule):
 
 
 def _validate(p: Params) -> None:
-    values = {f.name: _concrete_values(getattr(p, f.name)) for f in dataclasses.fields(p)}
+    values = {}
+    for f in dataclasses.fields(p):
+        try:
+            values[f.name] = _concrete_values(getattr(p, f.name))
+        except TypeError:
+            _fail(f.name, getattr(p, f.name), "it must be a real number")
     for name, v in values.items():
-        if v is not None and np.any(np.isnan(v)):
-            _fail(name, getattr(p, name), "it must not be NaN")
+        if v is not None and not np.all(np.isfinite(v)):
+            _fail(name, getattr(p, name), "it must be finite")
     for name in _POSITIVE:
         v = values[name]
         if v is not None and np.any(v <= 0):

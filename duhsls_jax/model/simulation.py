@@ -17,8 +17,17 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from ..validation import check_count, check_finite, check_shape
+from ..validation import (
+    check_count,
+    check_finite,
+    check_float_array,
+    check_memory,
+    check_real_number,
+    check_shape,
+    is_concrete,
+)
 from .discretisation import model_step
 from .geometry import NUM_STATES
 from .params import Params, control_limits
@@ -94,12 +103,27 @@ def simulate(
         then on (it never raises inside a batch); check `jnp.isfinite`.
 
     Raises:
-        ValueError: a wrong shape or a concrete non-finite initial state.
+        ValueError: a wrong shape, a concrete non-finite initial state, a bad
+            step count or Ts, a wind that is not finite on [0, steps * dt], a
+            replayed control sequence shorter than `steps`, or arrays above
+            the memory limit (`validation.check_memory`).
     """
     check_shape("initial_state", initial_state, (NUM_STATES,))
+    check_float_array("initial_state", initial_state)
     check_finite("initial_state", initial_state)
     check_count("steps", steps)
+    check_count("substeps", substeps)
+    dt = check_real_number("dt", dt, positive=True)
+    itemsize = np.dtype(jnp.asarray(initial_state).dtype).itemsize
+    check_memory(f"a simulation of {steps} steps", 2 * steps * (NUM_STATES + 6) * itemsize)
+    if isinstance(policy, jax.tree_util.Partial) and policy.func is _replay:
+        (controls,) = policy.args
+        if is_concrete(controls) and np.shape(controls)[0] < steps:
+            raise ValueError(f"the replayed controls hold {np.shape(controls)[0]} steps, fewer than "
+                             f"steps = {steps}")
+    if wind is not None:
+        check_finite(f"the wind speed on [0, {steps * dt:g}] s", wind(dt * jnp.arange(steps + 1)))
     return simulate_unchecked(
         policy, jnp.asarray(initial_state), params,
-        steps=int(steps), dt=float(dt), wind=wind, substeps=int(substeps), method=method,
+        steps=int(steps), dt=dt, wind=wind, substeps=int(substeps), method=method,
     )

@@ -17,6 +17,8 @@ from collections.abc import Callable
 
 import jax.numpy as jnp
 
+from ..validation import check_real_number, is_concrete
+
 WindProfile = Callable[[jnp.ndarray], jnp.ndarray]
 
 GUST_READINGS = ("literal", "smooth")
@@ -58,18 +60,28 @@ def _time(t):
     return t if jnp.issubdtype(t.dtype, jnp.floating) else t.astype(jnp.result_type(float))
 
 
+def _speed(name: str, value):
+    """A wind setting, checked finite when concrete (traced ones pass: profiles stay differentiable)."""
+    return check_real_number(name, value) if is_concrete(value) else value
+
+
 def constant_wind(speed: float) -> WindProfile:
     """V_air(t) = speed (the paper uses 5 and 10 m/s)."""
+    speed = _speed("constant_wind speed", speed)
     return lambda t: jnp.full_like(_time(t), speed)
 
 
 def sinusoidal_wind(mean: float = 5.0, amplitude: float = 3.0, frequency: float = 0.5) -> WindProfile:
     """V_air(t) = 5 + 3 sin(0.5 t) (Eq. 40a)."""
+    mean, amplitude, frequency = (_speed(f"sinusoidal_wind {n}", v) for n, v in
+                                  (("mean", mean), ("amplitude", amplitude), ("frequency", frequency)))
     return lambda t: mean + amplitude * jnp.sin(frequency * _time(t))
 
 
 def step_wind(before: float = 5.0, after: float = 10.0, step_time: float = 25.0) -> WindProfile:
     """V_air = 5 for t < 25 s, 10 from t = 25 s on (Eq. 40b)."""
+    before, after, step_time = (_speed(f"step_wind {n}", v) for n, v in
+                                (("before", before), ("after", after), ("step_time", step_time)))
     return lambda t: jnp.where(_time(t) < step_time, before, after) + 0.0 * _time(t)
 
 

@@ -34,7 +34,7 @@ from ...model.discretisation import linearize
 from ...model.dynamics import hover_control, hover_state
 from ...model.geometry import NUM_CONTROLS
 from ...model.simulation import simulate
-from ...validation import check_finite, check_shape
+from ...validation import check_finite, check_float_array, check_memory, check_shape, is_concrete
 from ..cost import validate_weights
 from ..lqr import BackwardPass, design_lqr, lqr_policy, riccati_backward
 from .line_search import Update, feedback_rollout, trajectory_cost, update
@@ -192,6 +192,14 @@ def solve_unchecked(problem: ILQRProblem, initial, config: ILQRConfig) -> ILQRSo
     """
     loop = initial_loop(problem, initial, config)
     iterate = functools.partial(iteration, config, problem)
+    if config.on_iteration is not None:
+        step = iterate
+
+        def iterate(state):
+            state = step(state)
+            jax.debug.callback(config.on_iteration, state.attempt, state.cost, state.status)
+            return state
+
     if config.differentiable:
         def body(state, _):
             return jax.lax.cond(state.done, lambda s: s, iterate, state), None
@@ -220,11 +228,18 @@ def solve_unchecked(problem: ILQRProblem, initial, config: ILQRConfig) -> ILQRSo
     )
 
 
-def validate_problem(problem: ILQRProblem, initial) -> None:
-    """Raise ValueError for wrong shapes, non-finite values or non-PSD weights (concrete values).
+def validate_problem(problem: ILQRProblem, initial, config: ILQRConfig | None = None) -> None:
+    """Raise ValueError for what cannot be solved right: the message names the argument, value and rule.
 
-    `initial`: an `InitialGuess` or a bare (N, 4) control sequence.
+    Checked (concrete values): shapes; float dtypes; finite states, references
+    and guesses; control bounds not NaN and lower < upper (+-inf: no bound);
+    PSD weights (R positive definite); with `config`, the problem's `ts`
+    equal to the config's step; the horizon's memory within the limit
+    (`validation.check_memory`). `initial`: an `InitialGuess` or a bare
+    (N, 4) control sequence.
     """
+    for name in ("initial_state", "reference", "control_ref", "control_lower", "control_upper"):
+        check_float_array(name, getattr(problem, name))
     n_states, = np.shape(problem.initial_state)
     if isinstance(initial, InitialGuess):
         n, n_controls = np.shape(initial.controls)
@@ -242,7 +257,34 @@ def validate_problem(problem: ILQRProblem, initial) -> None:
     check_finite("reference", problem.reference)
     check_finite("control_ref", problem.control_ref)
     check_finite("initial_controls", initial)
+    _check_bounds(problem)
     validate_weights(problem.weights, n_states, n_controls)
+    if config is not None:
+        dt = config.step.dt
+        if problem.ts is not None and is_concrete(problem.ts) and abs(float(problem.ts) - dt) > 1e-12 * dt:
+            raise ValueError(f"the problem was built for ts = {float(problem.ts)} s but the config steps "
+                             f"dt = {dt} s: its horizon would be {n * dt:g} s instead of "
+                             f"{n * float(problem.ts):g} s")
+        itemsize = np.dtype(problem.initial_state.dtype).itemsize
+        check_memory(f"an iLQR solve of {n} steps", _SOLVE_NUMBERS_PER_STEP * n * itemsize)
+
+
+# Numbers held per horizon step by a solve, an estimate from its arrays: A, B, K, k (about 310), the
+# trajectory and its line-search copy, and the RK4 stage Jacobians of the linearisation (about 1000).
+_SOLVE_NUMBERS_PER_STEP = 1500
+
+
+def _check_bounds(problem: ILQRProblem) -> None:
+    low, high = (np.asarray(b, dtype=float) for b in (problem.control_lower, problem.control_upper))
+    if not (is_concrete(problem.control_lower) and is_concrete(problem.control_upper)):
+        return
+    for name, bound in (("control_lower", low), ("control_upper", high)):
+        if np.any(np.isnan(bound)):
+            raise ValueError(f"{name} = {bound.tolist()} holds NaN: use -inf / +inf for no bound")
+    if np.any(low >= high):
+        i = int(np.argmax(low >= high))
+        raise ValueError(f"control_lower[{i}] = {low[i]} must be below control_upper[{i}] = {high[i]} "
+                         "(swapped bounds?)")
 
 
 def solve(problem: ILQRProblem, initial, config: ILQRConfig = ILQRConfig()) -> ILQRSolution:
@@ -262,7 +304,7 @@ def solve(problem: ILQRProblem, initial, config: ILQRConfig = ILQRConfig()) -> I
     Raises:
         ValueError: a wrong shape, a NaN input or a non-PSD weight (concrete inputs).
     """
-    validate_problem(problem, initial)
+    validate_problem(problem, initial, config)
     initial = initial if isinstance(initial, InitialGuess) else jnp.asarray(initial)
     return solve_unchecked(problem, initial, config)
 

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from ...model.discretisation import LINEARIZE_CHUNK, Discretisation, model_step
+from ...model.discretisation import INTEGRATORS, LINEARIZE_CHUNK, Discretisation, model_step
 from ...model.params import Params
-from ...validation import check_count
+from ...validation import check_count, check_real_number
 from ..cost import CostWeights
 
 VARIANTS = ("robust", "paper")
@@ -63,8 +64,9 @@ class ILQRProblem(NamedTuple):
     control_ref: jnp.ndarray  # u_ref_k, (N, 4): hover control (default) or 0 (paper-literal)
     weights: CostWeights  # Q, R, F
     params: Params  # the design model's parameters (any pytree for custom `dynamics`)
-    control_lower: jnp.ndarray  # (4,) control limits, N and rad (see `params.control_limits`)
-    control_upper: jnp.ndarray  # (4,)
+    control_lower: jnp.ndarray  # (4,) control limits, N and rad (see `params.control_limits`); -inf: none
+    control_upper: jnp.ndarray  # (4,); +inf: none
+    ts: float | None = None  # the sampling time the problem was built for, s; `solve` checks the config's
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,6 +120,10 @@ class ILQRConfig:
             "paper" variant) the Gauss-Newton solve of tracking condition 2
             (N = 5000) stops at 19 iterations 0.28 % above the cost it
             reaches later.
+        on_iteration: None, or a host function `f(attempt, cost, status)`
+            called after every iteration (`jax.debug.callback`): progress of a
+            long solve. It is part of the compiled code: a new function
+            recompiles.
         linearize_chunk: time steps linearised together (vmapped) in one
             chunk of the horizon (`discretisation.linearize`). Larger chunks
             launch fewer kernels, smaller ones stay in cache: on the 2-core
@@ -146,17 +152,30 @@ class ILQRConfig:
     curvature_after: float = 1e-2
     stationarity_check: bool = True
     linearize_chunk: int = LINEARIZE_CHUNK
+    on_iteration: Callable | None = None
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
             raise ValueError(f"variant {self.variant!r} is unknown: use one of {VARIANTS}")
-        if self.max_iterations < 1:
-            raise ValueError(f"max_iterations = {self.max_iterations} must be >= 1")
-        if not self.tolerance > 0:
-            raise ValueError(f"tolerance = {self.tolerance} must be > 0")
-        if not self.curvature_after > 0:
-            raise ValueError(f"curvature_after = {self.curvature_after} must be > 0")
-        check_count("linearize_chunk", self.linearize_chunk)
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"integrator {self.integrator!r} is unknown: use one of {INTEGRATORS}")
+        for name in ("max_iterations", "line_search_steps", "linearize_chunk"):
+            check_count(f"ILQRConfig.{name}", getattr(self, name))
+        for name in ("ts", "tolerance", "curvature_after", "armijo", "regularization_min",
+                     "regularization_max", "regularization_factor"):
+            check_real_number(f"ILQRConfig.{name}", getattr(self, name), positive=True)
+        check_real_number("ILQRConfig.regularization_init", self.regularization_init)
+        if not self.regularization_factor > 1:
+            raise ValueError(f"ILQRConfig.regularization_factor = {self.regularization_factor} must be > 1: "
+                             "mu is multiplied by it after a failed step and divided after a good one")
+        if not self.regularization_min <= self.regularization_max:
+            raise ValueError(f"ILQRConfig.regularization_min = {self.regularization_min} must be <= "
+                             f"regularization_max = {self.regularization_max}")
+        if not 0 <= self.regularization_init <= self.regularization_max:
+            raise ValueError(f"ILQRConfig.regularization_init = {self.regularization_init} must lie in "
+                             f"[0, regularization_max = {self.regularization_max}]")
+        if not self.armijo < 1:
+            raise ValueError(f"ILQRConfig.armijo = {self.armijo} must lie in (0, 1)")
 
     @property
     def step(self) -> Discretisation:

@@ -10,7 +10,6 @@ Figure 12) when requested. Settings the paper leaves open are in
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 import traceback
 from pathlib import Path
@@ -27,6 +26,7 @@ from ...model.params import Params
 from ...model.simulation import simulate
 from ...model.wind import paper_wind_profiles
 from .. import metrics, plotting, scenarios
+from ..files import write_json, write_text
 from ..progress import ProgressCallback, notify
 from .report import ANGLES, report_markdown
 
@@ -343,8 +343,8 @@ def run_reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, monte
     results = {"settings": _settings(config), "timing_s": {}, "failed_stages": []}
 
     def save():
-        (out / "results.json").write_text(json.dumps(results, indent=2, default=float) + "\n")
-        (out / "report.md").write_text(report_markdown(results))
+        write_json(out / "results.json", results)
+        write_text(out / "report.md", report_markdown(results))
 
     design = None
     stages = [

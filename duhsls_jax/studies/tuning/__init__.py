@@ -3,6 +3,7 @@
 from .objective import ClosedLoopTerms as ClosedLoopTerms
 from .objective import LogWeights as LogWeights
 from .objective import ObjectiveCoefficients as ObjectiveCoefficients
+from .objective import OptimiserState as OptimiserState
 from .objective import StepRecord as StepRecord
 from .objective import closed_loop_objective as closed_loop_objective
 from .objective import closed_loop_terms as closed_loop_terms
@@ -24,6 +25,7 @@ __all__ = [
     "ClosedLoopTerms",
     "LogWeights",
     "ObjectiveCoefficients",
+    "OptimiserState",
     "StepRecord",
     "TuningConfig",
     "closed_loop_objective",

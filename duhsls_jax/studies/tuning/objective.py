@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -215,20 +215,35 @@ class StepRecord(NamedTuple):
                 for k, v in self._asdict().items()}
 
 
+class OptimiserState(NamedTuple):
+    """Where `optimise` stands between steps: enough to go on exactly as if it had never stopped."""
+
+    step: int  # steps taken
+    weights: LogWeights  # where the next step evaluates
+    optimizer_state: Any  # the optax state
+    best: LogWeights  # the lowest-objective weights seen
+    best_value: float
+    since_best: int  # steps since the best
+    history: tuple  # StepRecord per step taken
+    stopped: bool  # patience ran out: no more steps
+
+
 def optimise(value_and_grad, initial: LogWeights, *, steps: int, learning_rate: float, patience: int,
-             optimizer=None, checkpoint=None, checkpoint_every: int = 5, progress=None):
+             optimizer=None, checkpoint=None, checkpoint_every: int = 5, progress=None,
+             resume: OptimiserState | None = None):
     """Gradient descent on the log-weights with optax (Adam by default).
 
     Args:
         value_and_grad: log_weights -> (objective, gradient LogWeights).
         initial: the starting log-weights.
-        steps: the most updates to try.
+        steps: the most updates to try, in all (a resumed run counts the steps it had).
         learning_rate: Adam's step size (in log-weight units) when `optimizer` is None.
         patience: stop after this many steps without a new best objective.
         optimizer: an optax GradientTransformation (default `optax.adam`).
-        checkpoint: called as checkpoint(step, best_log_weights, history)
-            every `checkpoint_every` steps and at the end.
+        checkpoint: called with the `OptimiserState` every `checkpoint_every`
+            steps and at the end.
         progress: called with a `ProgressEvent` per step.
+        resume: a state a checkpoint saved: the run goes on from it.
 
     Returns:
         (best log-weights, history: list of StepRecord). A non-finite
@@ -237,33 +252,40 @@ def optimise(value_and_grad, initial: LogWeights, *, steps: int, learning_rate: 
     import optax
 
     optimizer = optimizer or optax.adam(learning_rate)
-    weights, state = initial, optimizer.init(initial)
-    best, best_value, since_best, history = initial, math.inf, 0, []
-    for step in range(steps):
-        value, grad = value_and_grad(weights)
-        value = float(value)
-        grad_norm = float(jnp.sqrt(sum(jnp.sum(g**2) for g in jax.tree_util.tree_leaves(grad))))
-        finite = math.isfinite(value) and math.isfinite(grad_norm)
-        reason = ("" if finite else "non-finite objective" if not math.isfinite(value)
-                  else "non-finite gradient")
-        history.append(StepRecord(step, value, grad_norm, not finite, reason))
-        if finite and value < best_value:
-            best, best_value, since_best = weights, value, 0
-        else:
-            since_best += 1
-        mark = f"  SKIPPED ({reason})" if reason else ""
-        notify(progress, "tune", step + 1, steps, "step",
-               f"step {step:3d}  objective {value:.6g}  |grad| {grad_norm:.3g}  best {best_value:.6g}{mark}")
-        if finite:
-            # optax mixes weakly typed scalars with the weights; strict promotion refuses that.
-            with jax.numpy_dtype_promotion("standard"):
-                updates, state = optimizer.update(grad, state, weights)
-                weights = optax.apply_updates(weights, updates)
-        if checkpoint and (step + 1) % checkpoint_every == 0:
-            checkpoint(step, best, history)
-        if since_best >= patience:
+    state = resume or OptimiserState(0, initial, optimizer.init(initial), initial, math.inf, 0, (), False)
+    while state.step < steps and not state.stopped:
+        state = _optimiser_step(value_and_grad, optimizer, state, patience)
+        record = state.history[-1]
+        mark = f"  SKIPPED ({record.reason})" if record.reason else ""
+        notify(progress, "tune", state.step, steps, "step",
+               f"step {record.step:3d}  objective {record.objective:.6g}  |grad| {record.grad_norm:.3g}  "
+               f"best {state.best_value:.6g}{mark}")
+        if state.stopped:
             notify(progress, "tune", steps, steps, "step", f"no improvement for {patience} steps: stopping")
-            break
+        if checkpoint and state.step % checkpoint_every == 0 and state.step < steps and not state.stopped:
+            checkpoint(state)
     if checkpoint:
-        checkpoint(len(history) - 1, best, history)
-    return best, history
+        checkpoint(state)
+    return state.best, list(state.history)
+
+
+def _optimiser_step(value_and_grad, optimizer, state: OptimiserState, patience: int) -> OptimiserState:
+    import optax
+
+    value, grad = value_and_grad(state.weights)
+    value = float(value)
+    grad_norm = float(jnp.sqrt(sum(jnp.sum(g**2) for g in jax.tree_util.tree_leaves(grad))))
+    finite = math.isfinite(value) and math.isfinite(grad_norm)
+    reason = "" if finite else "non-finite objective" if not math.isfinite(value) else "non-finite gradient"
+    record = StepRecord(state.step, value, grad_norm, not finite, reason)
+    best, best_value, since_best = state.best, state.best_value, state.since_best + 1
+    if finite and value < best_value:
+        best, best_value, since_best = state.weights, value, 0
+    weights, optimizer_state = state.weights, state.optimizer_state
+    if finite:
+        # optax mixes weakly typed scalars with the weights; strict promotion refuses that.
+        with jax.numpy_dtype_promotion("standard"):
+            updates, optimizer_state = optimizer.update(grad, optimizer_state, weights)
+            weights = optax.apply_updates(weights, updates)
+    return OptimiserState(state.step + 1, weights, optimizer_state, best, best_value, since_best,
+                          state.history + (record,), since_best >= patience)

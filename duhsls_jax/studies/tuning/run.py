@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import math
 import time
@@ -28,10 +29,13 @@ from ...control.ilqr.gradient import GRADIENTS, design
 from ...model.params import DEG, Params
 from ...model.wind import paper_wind_profiles
 from .. import scenarios
+from ..files import load_json, save_npz, strict_json, write_json, write_text
 from ..progress import ProgressCallback, notify
 from .objective import (
     LogWeights,
     ObjectiveCoefficients,
+    OptimiserState,
+    StepRecord,
     closed_loop_objective,
     objective_and_grad,
     optimise,
@@ -221,12 +225,91 @@ def _summary(result: dict) -> str:
     return "\n".join(lines)
 
 
-def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | None = None) -> dict:
+def settings_dict(config: TuningConfig, dtype) -> dict:
+    """The settings that shape a tuning's result (tuning.json's `settings` without the device)."""
+    settings = {k: (v._asdict() if isinstance(v, ObjectiveCoefficients) else v)
+                for k, v in dataclasses.asdict(config).items()}
+    return settings | {"coefficients": config.coefficients._asdict(), "dtype": str(np.dtype(dtype))}
+
+
+def _settings_hash(settings: dict) -> str:
+    from ... import __version__
+
+    text = json.dumps({"settings": settings, "version": __version__}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _claim_folder(out: Path, settings: dict, digest: str, overwrite: bool) -> None:
+    """Refuse a folder holding another tuning's files unless `overwrite` (the message says what differs)."""
+    for name in ("checkpoint.json", "tuning.json"):
+        path = out / name
+        if not path.exists():
+            continue
+        held = load_json(path, f"the tuning file {name}")
+        if held.get("settings_hash") == digest or overwrite:
+            continue
+        theirs = held.get("settings", {})
+        ours = strict_json(settings)
+        changed = sorted(k for k in set(ours) | set(theirs) if theirs.get(k) != ours.get(k))
+        raise ValueError(f"{out} holds a tuning with other settings (differing: {', '.join(changed) or 'the '
+                         'version'}); choose another --out, or pass --overwrite to replace it")
+
+
+def _save_checkpoint(out: Path, digest: str, settings: dict, state: OptimiserState, controls, status) -> None:
+    """checkpoint.npz (the arrays: weights, best, optax state, warm-start controls), then checkpoint.json."""
+    leaves = jax.tree_util.tree_leaves(state.optimizer_state)
+    save_npz(out / "checkpoint.npz", step=state.step, controls=np.asarray(controls),
+             **{f"weights_{i}": np.asarray(v) for i, v in enumerate(state.weights)},
+             **{f"best_{i}": np.asarray(v) for i, v in enumerate(state.best)},
+             **{f"optimizer_{i}": np.asarray(v) for i, v in enumerate(leaves)})
+    write_json(out / "checkpoint.json", {
+        "settings_hash": digest, "settings": settings, "step": state.step, "best_value": state.best_value,
+        "since_best": state.since_best, "stopped": state.stopped, "solver_status": status,
+        "history": [r._asdict() for r in state.history], "best_weights": state.best.to_dict()})
+
+
+def _load_checkpoint(out: Path, digest: str, template: OptimiserState):
+    """(OptimiserState, controls, solver status) from out/checkpoint.*; None when it holds no such run."""
+    path = out / "checkpoint.json"
+    if not path.exists():
+        return None
+    data = load_json(path, "the tuning checkpoint")
+    if data.get("settings_hash") != digest:
+        return None
+    try:
+        with np.load(out / "checkpoint.npz") as arrays:
+            if int(arrays["step"]) != data["step"]:
+                raise ValueError("its two files are from different steps")
+            weights = LogWeights(*(jnp.asarray(arrays[f"weights_{i}"]) for i in range(3)))
+            best = LogWeights(*(jnp.asarray(arrays[f"best_{i}"]) for i in range(3)))
+            treedef = jax.tree_util.tree_structure(template.optimizer_state)
+            leaves = [jnp.asarray(arrays[f"optimizer_{i}"]) for i in range(treedef.num_leaves)]
+            controls = jnp.asarray(arrays["controls"])
+    except (OSError, KeyError, ValueError) as error:
+        raise ValueError(f"the tuning checkpoint in {out} is corrupt ({error}): delete checkpoint.json and "
+                         "checkpoint.npz to start again, or rerun with --overwrite") from None
+    history = tuple(StepRecord(**{k: (math.nan if v is None else v) for k, v in r.items()})
+                    for r in data["history"])
+    best_value = math.inf if data["best_value"] is None else data["best_value"]
+    state = OptimiserState(data["step"], weights, jax.tree_util.tree_unflatten(treedef, leaves), best,
+                           best_value, data["since_best"], history, data["stopped"])
+    return state, controls, data["solver_status"]
+
+
+def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | None = None,
+               overwrite: bool = False) -> dict:
     """Tune the weights, evaluate them held out, write DIR/tuning.json, objective.png, summary.md.
+
+    A checkpoint (checkpoint.json and .npz: the optimiser's whole state) is
+    written every `checkpoint_every` steps; a rerun with the same settings
+    into the same folder resumes from it and ends with the result of an
+    uninterrupted run. A folder that holds another tuning is refused unless
+    `overwrite`.
 
     Returns the dict written to tuning.json: `weights` (Q, R, F diagonals,
     the best found), `history`, `heldout.<case>.<paper|tuned>` and
-    `heldout.total.<paper|tuned>`, `settings`, `timing_s`, `solver_status`.
+    `heldout.total.<paper|tuned>`, `settings`, `settings_hash`, `timing_s`,
+    `solver_status`, `resumed_from_step`.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -239,7 +322,19 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
     controls = jnp.stack([ilqr.initial_guess(p, "lqr", guess_solver).controls for p in problems])
     problems = stack_trees(problems)
     payloads = jnp.asarray(config.plant_payloads)
-    state = {"controls": controls, "status": None, "step_s": []}
+    settings = settings_dict(config, controls.dtype)
+    digest = _settings_hash(settings)
+    _claim_folder(out, settings, digest, overwrite)
+    initial = paper_log_weights()
+    import optax
+
+    optimizer_state = optax.adam(config.learning_rate).init(initial)
+    template = OptimiserState(0, initial, optimizer_state, initial, math.inf, 0, (), False)
+    loaded = None if overwrite else _load_checkpoint(out, digest, template)
+    resume, state = None, {"controls": controls, "status": None, "step_s": []}
+    if loaded is not None:
+        resume, state["controls"], state["status"] = loaded
+        notify(progress, "tune", resume.step, config.steps, "step", f"resumed after step {resume.step}")
 
     def value_and_grad(log_weights):
         t0 = time.perf_counter()
@@ -255,14 +350,13 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
             state["controls"] = aux["controls"]
         return value, grads[0]
 
-    def checkpoint(step, best, history):
-        data = {"step": step, "weights": best.to_dict(), "history": [r.to_dict() for r in history]}
-        (out / "checkpoint.json").write_text(json.dumps(data, indent=2) + "\n")
+    def checkpoint(optimiser_state):
+        _save_checkpoint(out, digest, settings, optimiser_state, state["controls"], state["status"])
 
     initial = paper_log_weights()
     best, history = optimise(value_and_grad, initial, steps=config.steps, learning_rate=config.learning_rate,
                              patience=config.patience, checkpoint=checkpoint,
-                             checkpoint_every=config.checkpoint_every, progress=progress)
+                             checkpoint_every=config.checkpoint_every, progress=progress, resume=resume)
     tuning_s = time.perf_counter() - start
     notify(progress, "tune", config.steps, config.steps, "step", "held-out evaluation")
     t0 = time.perf_counter()
@@ -270,18 +364,15 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
     heldout = {k: {"paper": paper[k], "tuned": tuned[k]} for k in paper}
     heldout["total"] = {"paper": sum(paper.values()), "tuned": sum(tuned.values())}
     heldout_s = time.perf_counter() - t0
-    settings = {k: (v._asdict() if isinstance(v, ObjectiveCoefficients) else v)
-                for k, v in dataclasses.asdict(config).items()}
-    settings["coefficients"] = config.coefficients._asdict()
-    settings["dtype"] = str(controls.dtype)
-    settings["device"] = jax.devices()[0].device_kind
     result = {
         "weights": best.to_dict(),
         "paper_weights": initial.to_dict(),
         "history": [r.to_dict() for r in history],
         "heldout": heldout,
         "solver_status": state["status"],
-        "settings": settings,
+        "settings": settings | {"device": jax.devices()[0].device_kind},
+        "settings_hash": digest,
+        "resumed_from_step": None if resume is None else resume.step,
         "timing_s": {
             "first_step_with_compile": state["step_s"][0] if state["step_s"] else None,
             "per_step_after_first": float(np.mean(state["step_s"][1:])) if len(state["step_s"]) > 1 else None,
@@ -290,7 +381,7 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
             "total": time.perf_counter() - start,
         },
     }
-    (out / "tuning.json").write_text(json.dumps(result, indent=2) + "\n")
+    write_json(out / "tuning.json", result)
     _plot_objective(history, out / "objective.png")
-    (out / "summary.md").write_text(_summary(result))
+    write_text(out / "summary.md", _summary(result))
     return result

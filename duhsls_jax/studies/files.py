@@ -1,0 +1,63 @@
+"""Result files written whole and strict: a temporary file renamed over the target, JSON without NaN tokens.
+
+An interrupted write leaves the previous file (or none), never half a file
+that could pass for a result. JSON is standard: a non-finite number is
+written as null (the surrounding record says why, e.g. a solver status).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+def strict_json(value):
+    """`value` as plain JSON data: NumPy scalars and arrays converted, non-finite floats as None."""
+    if isinstance(value, dict):
+        return {str(k): strict_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [strict_json(v) for v in value]
+    if isinstance(value, np.generic) or hasattr(value, "__array__"):  # NumPy and JAX arrays and scalars
+        value = np.asarray(value)
+        return strict_json(value.tolist()) if value.ndim else strict_json(value.item())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _replace_with(path: Path, data: bytes) -> None:
+    path = Path(path)
+    partial = path.with_name(path.name + ".partial")
+    partial.write_bytes(data)
+    os.replace(partial, path)
+
+
+def write_text(path, text: str) -> None:
+    """Write `text` whole (temporary file, then rename)."""
+    _replace_with(Path(path), text.encode())
+
+
+def write_json(path, data) -> None:
+    """Strict JSON (`strict_json`), indented, written whole."""
+    write_text(path, json.dumps(strict_json(data), indent=2, allow_nan=False) + "\n")
+
+
+def save_npz(path, **arrays) -> None:
+    """`numpy.savez` written whole."""
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    _replace_with(Path(path), buffer.getvalue())
+
+
+def load_json(path, what: str) -> dict:
+    """Read a JSON result file; a truncated or corrupt one raises ValueError naming it and what it held."""
+    try:
+        return json.loads(Path(path).read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{what} {path} is corrupt ({error}): delete it, or rerun with --overwrite") \
+            from None
