@@ -106,4 +106,4 @@ def scenario_problem(
     if initial_state is not None:
         x0 = jnp.asarray(initial_state, dtype)
     u_ref = control_reference(steps, params, control_ref, dtype)
-    return ILQRProblem(x0, reference, u_ref, weights, params, *control_limits(params, dtype))
+    return ILQRProblem(x0, reference, u_ref, weights, params, *control_limits(params, dtype), ts=ts)
