@@ -116,3 +116,16 @@ def test_quick_reproduce_keeps_every_results_key(tmp_path):
 
     written = paths(json.loads((tmp_path / "results.json").read_text()))
     assert set(json.loads((DATA / "reproduce_quick_keys.json").read_text())) <= written
+
+
+def test_library_modules_print_nothing_and_parse_no_arguments():
+    offences = []
+    for path, parts, _ in _modules():
+        if parts and parts[0] == "cli":
+            continue
+        tree = ast.parse(path.read_text())
+        offences += [f"{'.'.join(parts)}: print" for n in ast.walk(tree)
+                     if isinstance(n, ast.Call) and isinstance(n.func, ast.Name) and n.func.id == "print"]
+        offences += [f"{'.'.join(parts)}: {a.name}" for n in ast.walk(tree) if isinstance(n, ast.Import)
+                     for a in n.names if a.name in ("argparse", "tqdm")]
+    assert offences == []
