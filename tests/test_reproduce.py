@@ -35,9 +35,12 @@ def test_quick_reproduce_writes_every_key(tmp_path):
         for condition in ("condition1", "condition2"):
             assert {"e_ss_m", "var_ss_m2"} <= set(on_disk["tracking"][condition][c])
     for mass in ("240", "380"):
-        assert "terminal_position_error_m" in on_disk["payload"][mass]["ilqr"]
+        for design in ("ilqr", "ilqr_aware"):
+            assert "terminal_position_error_m" in on_disk["payload"][mass][design]
+        assert on_disk["payload"][mass]["ilqr_aware"]["design"]["status_code"] in (0, 1)
     for wind in ("constant5", "constant10", "sine", "step", "gust"):
-        assert {"x_ss_error_m", "theta1_ss_error_deg"} <= set(on_disk["wind"][wind]["ilqr"])
+        for design in ("ilqr", "ilqr_wind_aware"):
+            assert {"x_ss_error_m", "theta1_ss_error_deg"} <= set(on_disk["wind"][wind][design])
     assert {"hover", "payload", "wind", "tracking", "total"} <= set(on_disk["timing_s"])
     assert all(math.isfinite(v) for v in _finite_numbers(on_disk["hover"]))
     report = (tmp_path / "report.md").read_text()
@@ -48,4 +51,5 @@ def test_quick_reproduce_writes_every_key(tmp_path):
     assert "Paper: LMC variance 2.02 (condition 1) and 0.64 (condition 2)" in report
     figures = {p.name for p in (tmp_path / "figures").glob("*.png")}
     assert {"fig08_hover_position_swing.png", "fig10_hover_controls.png", "fig11_payload.png",
-            "fig19_tracking_error.png"} <= figures
+            "fig11_payload_aware.png", "fig13_wind_aware.png", "fig19_tracking_error.png"} <= figures
+    assert "the paper's figure resembles" in report and "wind-aware design" in report

@@ -129,3 +129,19 @@ def test_paper_profiles_and_dtypes():
         assert out.dtype == jnp.float32, name  # follows the time's dtype
         np.testing.assert_allclose(out, profile(jnp.asarray(t32, jnp.float64)), rtol=1e-5, err_msg=name)
         assert profile(jnp.arange(3)).dtype == jnp.float64, name  # integer times get the default float
+
+
+def test_tabulated_wind_equals_the_profile_at_every_rk4_stage(moving_state, generic_control, params):
+    from duhsls_jax.model.discretisation import ModelVectorField, TabulatedWindField, wind_table
+
+    profile, dt, steps = dj.gust_wind(), 0.5, 60  # 0..30 s: the gust's jump at 20 s included
+    table = wind_table(params, profile, steps, dt)
+    for t in (0.0, 0.25, 19.75, 20.0, 20.25, 24.5, 29.75, 30.0):
+        tabulated = TabulatedWindField()(jnp.asarray(moving_state), jnp.asarray(generic_control), t, table)
+        exact = ModelVectorField(wind=profile)(jnp.asarray(moving_state), jnp.asarray(generic_control), t,
+                                               params)
+        np.testing.assert_allclose(tabulated, exact, rtol=1e-13, atol=1e-13)
+    # Between the stage times the table interpolates linearly; a different wind changes the result.
+    calm = wind_table(params, dj.constant_wind(0.0), steps, dt)
+    x, u = jnp.asarray(moving_state), jnp.asarray(generic_control)
+    assert not np.allclose(TabulatedWindField()(x, u, 20.0, calm), TabulatedWindField()(x, u, 20.0, table))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -51,8 +52,12 @@ class ModelVectorField:
         if self.form not in FORMS:
             raise ValueError(f"model form {self.form!r} is unknown: use one of {FORMS}")
 
+    def wind_and_params(self, t, params):
+        """(V_air at t or None, the model's `Params`) from the call's `params`."""
+        return (None if self.wind is None else self.wind(t)), params
+
     def __call__(self, state, control, t, params: Params):
-        wind_speed = None if self.wind is None else self.wind(t)
+        wind_speed, params = self.wind_and_params(t, params)
         if self.form == "closed":
             return closed_form_state_derivative(state, control, params, wind_speed)
         return autodiff_state_derivative(state, control, params, wind_speed)
@@ -60,7 +65,7 @@ class ModelVectorField:
     def jacobians(self, state, control, t, params: Params):
         """(f, df/dstate (14, 14), df/dcontrol (14, 4)) at one point."""
         if self.form == "closed":
-            wind_speed = None if self.wind is None else self.wind(t)
+            wind_speed, params = self.wind_and_params(t, params)
             return closed_form_jacobians(state, control, params, wind_speed)
         return _jacfwd_jacobians(self, state, control, t, params)
 
@@ -76,6 +81,32 @@ class ModelVectorField:
         if control_jacobian is None:
             control_jacobian = self.jacobians(state, control, t, params)[2]
         return thrust_angle_curvature(control, control_jacobian, costate)
+
+
+class WindTable(NamedTuple):
+    """A design model's parameters with its wind as data: V_air(t) interpolated linearly in a table."""
+
+    params: Params  # the model's parameters
+    times: jnp.ndarray  # (M,) increasing sample times, s
+    speeds: jnp.ndarray  # (M,) V_air at those times, m/s
+
+
+def wind_table(params: Params, wind: WindProfile, steps: int, dt: float, dtype=None) -> WindTable:
+    """`wind` sampled at every RK4 stage time of a horizon (steps of dt, halves included): exact there."""
+    times = 0.5 * dt * jnp.arange(2 * steps + 1, dtype=dtype or jnp.result_type(float))
+    return WindTable(params, times, jnp.asarray(wind(times), times.dtype))
+
+
+@dataclasses.dataclass(frozen=True)
+class TabulatedWindField(ModelVectorField):
+    """The DUH-SLS vector field in a wind given as data: its `params` is a `WindTable`.
+
+    The wind is traced, not part of the compiled code: one compiled solve serves
+    every wind profile (a design model that knows the wind it will fly in).
+    """
+
+    def wind_and_params(self, t, table: WindTable):
+        return jnp.interp(t, table.times, table.speeds), table.params
 
 
 def _jacfwd_jacobians(vector_field, state, control, t, params):

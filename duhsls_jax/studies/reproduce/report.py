@@ -58,6 +58,23 @@ def _fmt(value, digits=2):
     return f"{value:.{digits}f}"
 
 
+def _within(errors: dict, percent: float) -> bool:
+    value = errors.get("x_ss_error_percent")
+    return value is not None and math.isfinite(value) and abs(value) <= percent
+
+
+def _resembles(rows: dict, field: str, aware_key: str, aware: str, unaware: str) -> str:
+    """Which design's errors spread less across the plants (the paper's curves are "nearly identical")."""
+    def spread(key):
+        values = [row[key][field] for row in rows.values() if key in row and row[key][field] is not None]
+        return max(values) - min(values) if values else math.inf
+
+    aware_spread, unaware_spread = spread(aware_key), spread("ilqr")
+    closer = aware if aware_spread < unaware_spread else unaware
+    return (f"the spread across plants is {_fmt(unaware_spread, 3)} m for {unaware} and "
+            f"{_fmt(aware_spread, 3)} m for {aware}: the paper's figure resembles {closer}")
+
+
 def report_markdown(results: dict) -> str:
     """report.md: every table and figure, ours beside the paper's, with the settings stated."""
     s = results["settings"]
@@ -106,33 +123,49 @@ def report_markdown(results: dict) -> str:
         ]
     if "payload" in results:
         lines += [
-            "## Payload robustness (Figure 11): iLQR designed for 300 kg",
+            "## Payload robustness (Figure 11)",
             "",
-            "| plant payload (kg) | terminal position error (m) |",
-            "|---|---|",
+            "Terminal position error (m) on plants of each payload: the iLQR designed for 300 kg (the "
+            "paper's robustness reading), and a design that knows the plant's payload (solved again, "
+            "warm-started).",
+            "",
+            "| plant payload (kg) | 300 kg design | payload-aware design | aware design status, iterations |",
+            "|---|---|---|---|",
         ]
-        lines += [
-            f"| {m} | {_fmt(v['ilqr']['terminal_position_error_m'], 4)} |"
-            for m, v in results["payload"].items()
-        ]
-        lines += ["", "The paper shows the 240 / 380 kg curves nearly identical to nominal (no numbers).", ""]
+        for m, v in results["payload"].items():
+            aware = v.get("ilqr_aware", {})
+            design = aware.get("design", {})
+            lines.append(f"| {m} | {_fmt(v['ilqr']['terminal_position_error_m'], 4)} | "
+                         f"{_fmt(aware.get('terminal_position_error_m'), 4)} | "
+                         f"{design.get('status', '-')}, {design.get('iterations', '-')} |")
+        lines += ["", "The paper shows the 240 / 380 kg curves nearly identical to nominal (no numbers); "
+                  + _resembles(results["payload"], "terminal_position_error_m", "ilqr_aware",
+                               "the payload-aware design", "the 300 kg design") + ".", ""]
     if "wind" in results:
         lines += [
             "## Wind (Figures 13-14): steady-state errors of the iLQR controller",
             "",
             f"Means over the last {s['wind_window_s']} s; % of the initial deviation. "
-            "The paper says all stay within 5 %.",
+            "The paper says all stay within 5 %. \"no-wind design\": the paper's Eq. (10) model, flown in "
+            "Appendix A's drag; \"wind-aware\": the design model includes that drag under the same profile.",
             "",
-            "| wind | x_ss error (m) | (%) | theta1_ss error (deg) | (%) |",
-            "|---|---|---|---|---|",
+            "| wind | design | x_ss error (m) | (%) | theta1_ss error (deg) | (%) |",
+            "|---|---|---|---|---|---|",
         ]
         for name, v in results["wind"].items():
-            w = v["ilqr"]
-            lines.append(
-                f"| {name} | {_fmt(w['x_ss_error_m'], 3)} | {_fmt(w['x_ss_error_percent'], 1)} | "
-                f"{_fmt(w['theta1_ss_error_deg'], 3)} | {_fmt(w['theta1_ss_error_percent'], 1)} |"
-            )
-        lines.append("")
+            for key, label in (("ilqr", "no-wind design"), ("ilqr_wind_aware", "wind-aware")):
+                w = v.get(key)
+                if w is None:
+                    continue
+                lines.append(
+                    f"| {name} | {label} | {_fmt(w['x_ss_error_m'], 3)} | {_fmt(w['x_ss_error_percent'], 1)} "
+                    f"| {_fmt(w['theta1_ss_error_deg'], 3)} | {_fmt(w['theta1_ss_error_percent'], 1)} |"
+                )
+        counts = []
+        for key, label in (("ilqr", "no-wind design"), ("ilqr_wind_aware", "wind-aware design")):
+            cases = [v[key] for v in results["wind"].values() if key in v]
+            counts.append(f"{label} {sum(_within(c, 5.0) for c in cases)} of {len(cases)}")
+        lines += ["", "Within the paper's 5 % (x_ss): " + ", ".join(counts) + ".", ""]
     if "tracking" in results:
         lines += [
             "## Trajectory tracking (Section 4.2, Eq. 44, Figures 15-19)",

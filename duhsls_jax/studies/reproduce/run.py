@@ -21,6 +21,7 @@ from ...control import ilqr
 from ...control.cost import paper_weights
 from ...control.lqr import design_lqr, lqr_policy
 from ...control.lyapunov import LMCGains, lmc_policy
+from ...model.discretisation import Discretisation, TabulatedWindField, wind_table
 from ...model.dynamics import hover_control, hover_state
 from ...model.params import Params
 from ...model.simulation import simulate
@@ -186,51 +187,94 @@ def stage_hover(config, out, params):
     return result, (problem, solution)
 
 
+def _warm_solve(problem, solution, ilqr_config):
+    """`problem` solved from `solution` (continuation: its controls, states and gains as the guess)."""
+    guess = ilqr.InitialGuess(solution.controls, solution.states, solution.gains)
+    return jax.block_until_ready(ilqr.solve(problem, guess, ilqr_config))
+
+
+def _design_summary(solution) -> dict:
+    return solution.solver_status.to_dict() | {"iterations": int(solution.iterations),
+                                               "cost": float(solution.cost)}
+
+
 def stage_payload(config, out, design):
+    """Figure 11: the 300 kg design on 240 / 300 / 380 kg plants, and beside it a design that knows the plant.
+
+    "ilqr" is the paper's robustness reading (one design, unaware of the
+    payload); "ilqr_aware" solves the problem again with the plant's mass in
+    the design model, warm-started from the 300 kg design.
+    """
     problem, solution = design
-    policy = ilqr.ilqr_policy(solution)
-    runs, result = {}, {}
+    ilqr_config = config.ilqr_config()
+    runs, aware_runs, result = {}, {}, {}
     for mass in (240, 300, 380):
-        run = _run(policy, problem.initial_state, problem.params.replace(m3=float(mass)), config)
+        plant = problem.params.replace(m3=float(mass))
+        run = _run(ilqr.ilqr_policy(solution), problem.initial_state, plant, config)
+        aware = (solution if mass == 300
+                 else _warm_solve(problem._replace(params=plant), solution, ilqr_config))
+        aware_run = _run(ilqr.ilqr_policy(aware), problem.initial_state, plant, config)
         runs[f"{mass} kg"] = (run["times"], run["states"])
+        aware_runs[f"{mass} kg"] = (aware_run["times"], aware_run["states"])
         result[str(mass)] = {
-            "ilqr": {
-                "terminal_position_error_m": _terminal_error(run, scenarios.HOVER_COMMAND),
-                "finite": bool(np.all(np.isfinite(run["states"]))),
+            name: {
+                "terminal_position_error_m": _terminal_error(r, scenarios.HOVER_COMMAND),
+                "finite": bool(np.all(np.isfinite(r["states"]))),
             }
+            for name, r in (("ilqr", run), ("ilqr_aware", aware_run))
         }
+        result[str(mass)]["ilqr_aware"]["design"] = _design_summary(aware)
     plotting.compare_states_figure(
         runs,
         ("x_s", "y_s", "theta1", "theta2"),
         out / "fig11_payload.png",
         "iLQR designed for 300 kg, plants of 240 / 300 / 380 kg (Figure 11)",
     )
+    plotting.compare_states_figure(
+        aware_runs,
+        ("x_s", "y_s", "theta1", "theta2"),
+        out / "fig11_payload_aware.png",
+        "iLQR designed for each plant's payload: 240 / 300 / 380 kg (Figure 11, payload known)",
+    )
     return result
 
 
+def _wind_errors(config, run) -> dict:
+    x = metrics.steady_state_error(run["times"], run["states"][:, 0], scenarios.HOVER_COMMAND[0],
+                                   config.wind_window_s)
+    th = metrics.steady_state_error(run["times"], np.degrees(run["states"][:, 3]), 0.0, config.wind_window_s)
+    return {
+        "x_ss_error_m": x.mean,
+        "x_ss_error_percent": x.relative_percent,
+        "theta1_ss_error_deg": th.mean,
+        "theta1_ss_error_percent": th.relative_percent,
+        "terminal_position_error_m": _terminal_error(run, scenarios.HOVER_COMMAND),
+        "finite": bool(np.all(np.isfinite(run["states"]))),
+    }
+
+
 def stage_wind(config, out, design):
+    """Figures 13-14: the no-wind design flown in each wind, and beside it a design whose model has the drag.
+
+    "ilqr" is the design without aerodynamic force (the paper's Eq. 10 model)
+    flown in Appendix A's drag; "ilqr_wind_aware" solves again with that drag
+    under the same wind profile in the design model (`TabulatedWindField`:
+    one compiled solve for every profile), warm-started from the no-wind one.
+    """
     problem, solution = design
-    policy = ilqr.ilqr_policy(solution)
-    runs, result = {}, {}
+    base = config.ilqr_config()
+    windy_model = Discretisation(TabulatedWindField(), base.ts, base.integrator)
+    aware_config = dataclasses.replace(base, dynamics=windy_model)
+    runs, aware_runs, result = {}, {}, {}
     for name, profile in paper_wind_profiles(config.gust_reading).items():
-        run = _run(policy, problem.initial_state, problem.params, config, wind=profile)
+        run = _run(ilqr.ilqr_policy(solution), problem.initial_state, problem.params, config, wind=profile)
+        table = wind_table(problem.params, profile, config.steps, config.ts, problem.initial_state.dtype)
+        aware = _warm_solve(problem._replace(params=table), solution, aware_config)
+        aware_run = _run(ilqr.ilqr_policy(aware), problem.initial_state, problem.params, config, wind=profile)
         runs[name] = (run["times"], run["states"])
-        x = metrics.steady_state_error(
-            run["times"], run["states"][:, 0], scenarios.HOVER_COMMAND[0], config.wind_window_s
-        )
-        th = metrics.steady_state_error(
-            run["times"], np.degrees(run["states"][:, 3]), 0.0, config.wind_window_s
-        )
-        result[name] = {
-            "ilqr": {
-                "x_ss_error_m": x.mean,
-                "x_ss_error_percent": x.relative_percent,
-                "theta1_ss_error_deg": th.mean,
-                "theta1_ss_error_percent": th.relative_percent,
-                "terminal_position_error_m": _terminal_error(run, scenarios.HOVER_COMMAND),
-                "finite": bool(np.all(np.isfinite(run["states"]))),
-            }
-        }
+        aware_runs[name] = (aware_run["times"], aware_run["states"])
+        aware_errors = _wind_errors(config, aware_run) | {"design": _design_summary(aware)}
+        result[name] = {"ilqr": _wind_errors(config, run), "ilqr_wind_aware": aware_errors}
     reference = np.asarray(problem.reference)
     plotting.trajectory_figure(
         runs, reference, out / "fig13a_wind_trajectory.png", "Load path in wind (Figure 13a)"
@@ -240,6 +284,10 @@ def stage_wind(config, out, design):
     )
     plotting.compare_states_figure(
         runs, ("theta1", "theta2"), out / "fig14_wind_swing.png", "iLQR in wind: swing angles (Figure 14)"
+    )
+    plotting.compare_states_figure(
+        aware_runs, ("x_s", "y_s", "theta1", "theta2"), out / "fig13_wind_aware.png",
+        "iLQR designed with the drag of each wind: position and swing (Figures 13-14, wind known)"
     )
     return result
 
