@@ -135,7 +135,8 @@ def test_statistics_on_hand_made_runs():
                 max_angle_deg=np.array([10.0, 95.0, 10.0, np.nan]),
                 saturation_fraction=np.array([0.0, 0.0, 0.5, 0.0]), saturated=np.array([0, 0, 1, 0]),
                 diverged=np.array([False, False, False, True]), converged=np.ones(4, bool))
-    np.testing.assert_array_equal(sweep_report.classify_runs(config, runs), [0, 2, 1, 2])
+    np.testing.assert_array_equal(sweep_report.classify_runs(config, runs), [sweep_report.STABLE,
+                                  sweep_report.UNSTABLE, sweep_report.MARGINAL, sweep_report.UNSTABLE])
     swung = runs | dict(max_angle_deg=np.array([70.0, 10.0, 10.0, 10.0]))  # past 60 deg, not 90: marginal
     assert sweep_report.classify_runs(config, swung)[0] == sweep_report.MARGINAL
     row = mc.summarise(config, runs)["300"]
@@ -148,7 +149,7 @@ def test_statistics_on_hand_made_runs():
     assert (row["position_error_m"]["count"], row["position_error_m"]["excluded"]) == (3, 1)
     assert row["theta1_error_deg"]["mean"] == pytest.approx(2e-4, abs=1e-18)
     assert row["max_thrust_N"] == {"P1": 6500.0, "P2": 5100.0}
-    assert row["counts"] == {"stable": 1, "marginal": 1, "unstable": 2, "diverged": 1}
+    assert row["counts"] == {"stable": 1, "offset": 0, "marginal": 1, "unstable": 2, "diverged": 1}
     assert row["status"] == "unstable" and row["runs"] == 4 and row["saturated"] == 1
     empty = mc.summarise(config, runs | dict(position_error_m=np.full(4, np.nan)))["300"]
     assert empty["position_error_m"]["mean"] is None and empty["position_error_m"]["excluded"] == 4
@@ -168,7 +169,8 @@ def test_report_files(config, sweep):
         assert report["masses"][mass]["position_error_m"]["mean"] == stats.mean
         assert report["masses"][mass]["theta1_error_deg"]["std"] == pytest.approx(
             np.std(runs["theta1_error_deg"][3 * i:3 * i + 3]), rel=1e-12)
-        assert sum(report["masses"][mass]["counts"][k] for k in ("stable", "marginal", "unstable")) == 3
+        counts = report["masses"][mass]["counts"]
+        assert sum(counts[k] for k in ("stable", "offset", "marginal", "unstable")) == 3
     lines = (out / "montecarlo_runs.csv").read_text().splitlines()
     assert len(lines) == 1 + config.num_runs and lines[0].startswith("run_index,payload_mass_kg,run,")
     assert (out / "figure12.png").stat().st_size > 10_000

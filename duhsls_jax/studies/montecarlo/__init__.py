@@ -1,9 +1,10 @@
-"""The Monte Carlo payload-mass sweep of Section 4.1 (Table 6, Figure 12): settings, batch, report, run.
+"""The Monte Carlo payload-mass sweep of Section 4.1 (Table 6, Figure 12): settings, designs, runs, report.
 
-`config` holds a sweep's settings and draws, `batch` evaluates runs batched
-and sharded over devices, `report` turns per-run metrics into verdicts,
-statistics, Table 6 and Figure 12, and `run` runs or resumes a whole sweep
-chunk by chunk (docs/montecarlo.md).
+`config` holds a sweep's settings and draws, `permass` the per-mass mode's
+designs (one per payload mass, by continuation), `batch` evaluates runs
+batched and sharded over devices, `report` turns per-run metrics into
+verdicts, statistics, Table 6 and Figure 12, and `run` runs or resumes a
+whole sweep chunk by chunk (docs/montecarlo.md).
 """
 
 from .batch import RunMetrics as RunMetrics
@@ -16,24 +17,48 @@ from .config import design_nominal as design_nominal
 from .config import disturbance_half_widths as disturbance_half_widths
 from .config import initial_states as initial_states
 from .config import run_masses as run_masses
+from .permass import MassDesigns as MassDesigns
+from .permass import continuation_guess as continuation_guess
+from .permass import design_index as design_index
+from .permass import design_summary as design_summary
+from .permass import infeasibility as infeasibility
+from .permass import select_design as select_design
+from .permass import solve_designs as solve_designs
+from .report import RULES as RULES
+from .report import VERDICTS as VERDICTS
+from .report import classify_runs as classify_runs
+from .report import rule_descriptions as rule_descriptions
 from .report import summarise as summarise
 from .report import table6_markdown as table6_markdown
+from .report import verdict_rules as verdict_rules
 from .run import run_sweep as run_sweep
 from .run import settings_hash as settings_hash
 
 __all__ = [
     "MODES",
     "PAPER_MASSES",
+    "RULES",
+    "VERDICTS",
+    "MassDesigns",
     "RunMetrics",
     "SweepConfig",
+    "classify_runs",
+    "continuation_guess",
+    "design_index",
     "design_nominal",
+    "design_summary",
     "disturbance_half_widths",
     "evaluate_runs",
+    "infeasibility",
     "initial_states",
+    "rule_descriptions",
     "run_masses",
     "run_sweep",
+    "select_design",
     "settings_hash",
+    "solve_designs",
     "summarise",
     "table6_markdown",
+    "verdict_rules",
     "window_steps",
 ]

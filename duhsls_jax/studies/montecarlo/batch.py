@@ -7,8 +7,8 @@ padding repeats the batch's last run and is dropped), the runs dealt
 round-robin (`device_order`). Each device runs its share with
 `jax.shard_map`, its iLQR loops included, and keeps its results: the program
 has no collective; the host gathers them (`_to_host`). Runs are vmapped
-(robust mode) or mapped one after another
-(redesign mode), hence independent: a run that diverges yields NaN in its own
+(robust and per-mass modes) or mapped one after another (redesign mode),
+hence independent: a run that diverges yields NaN in its own
 metrics only; it is counted (`diverged`), never dropped.
 """
 
@@ -26,6 +26,7 @@ from ...control import ilqr
 from ...model.simulation import simulate_unchecked
 from .. import metrics
 from .config import SweepConfig, design_nominal, run_problem, solver_config
+from .permass import select_design, solve_designs
 
 _ANGLES = slice(2, 7)  # eps, theta1, theta2, eta1, eta2 in the state
 _THETA1 = 3
@@ -75,10 +76,13 @@ def run_batch(config: SweepConfig, solver: ilqr.ILQRConfig, design, initial_stat
            window):
     """Metrics of a batch of runs: mapped over initial_state (B, 14) and payload_mass (B,).
 
-    `solver`: the redesign solves' settings (`sweep_config.solver_config`).
+    `solver`: the redesign solves' settings (`config.solver_config`).
+    `design`: the robust mode's `ILQRSolution`, the per-mass mode's
+    `permass.MassDesigns` (each run flies the design of its mass,
+    `permass.select_design`), unused in redesign mode.
 
-    Robust mode vmaps the runs; redesign mode maps them in batches of
-    `config.redesign_batch_size` (`SweepConfig`).
+    Robust and per-mass modes vmap the runs; redesign mode maps them in
+    batches of `config.redesign_batch_size` (`SweepConfig`).
 
     `window` (traced, so a new threshold does not recompile) is `window_steps(config)`.
     """
@@ -87,13 +91,16 @@ def run_batch(config: SweepConfig, solver: ilqr.ILQRConfig, design, initial_stat
         problem = run_problem(config, p, x0, x0.dtype)
         if config.mode == "robust":
             solution = design
+        elif config.mode == "per-mass":
+            solution = select_design(design, m3)
         else:
-            solution = ilqr.solve_unchecked(problem, ilqr.initial_guess(problem, config.redesign_init, solver), solver)
-        run = simulate_unchecked(ilqr.ilqr_policy(solution), x0, p, steps=config.steps, dt=config.ts, wind=None,
-                        substeps=1, method=config.integrator)
+            guess = ilqr.initial_guess(problem, config.redesign_init, solver)
+            solution = ilqr.solve_unchecked(problem, guess, solver)
+        run = simulate_unchecked(ilqr.ilqr_policy(solution), x0, p, steps=config.steps, dt=config.ts,
+                                 wind=None, substeps=1, method=config.integrator)
         return _run_metrics(run, p, problem.reference[-1, :2], window, solution)
 
-    if config.mode == "robust":
+    if config.mode != "redesign":
         return jax.vmap(one)(initial_state, payload_mass)
     return jax.lax.map(lambda run: one(*run), (initial_state, payload_mass),
                        batch_size=config.redesign_batch_size)
@@ -189,7 +196,8 @@ def evaluate_runs(config: SweepConfig, initial_state, payload_mass, *, design=No
         config: the sweep settings (mode, horizon, solver, stability window).
         initial_state: (B, 14) initial states.
         payload_mass: (B,) plant payload masses, kg.
-        design: the robust mode's `ILQRSolution`; default `design_nominal(config)`.
+        design: the robust mode's `ILQRSolution` (default `design_nominal(config)`) or the per-mass
+            mode's `permass.MassDesigns` (default `permass.solve_designs(config)`'s).
         devices: devices of the mesh; default every device.
     """
     initial_state = np.asarray(initial_state)
@@ -201,6 +209,8 @@ def evaluate_runs(config: SweepConfig, initial_state, payload_mass, *, design=No
                          f"got {payload_mass.shape}")
     if config.mode == "robust" and design is None:
         design = design_nominal(config, initial_state.dtype)
+    if config.mode == "per-mass" and design is None:
+        design = solve_designs(config, initial_state.dtype)[0]
     devices = list(jax.devices() if devices is None else devices)
     padded = -(-payload_mass.shape[0] // len(devices)) * len(devices)
     mesh = Mesh(np.array(devices), ("batch",))

@@ -12,8 +12,11 @@ Modes:
   feedback law u = u* + K (x - x*).
 - "redesign": every run re-solves the iLQR for its own mass and initial state,
   then flies its own law.
+- "per-mass": one iLQR design per payload mass from the nominal initial state,
+  solved in mass order by continuation (`permass`); the runs of a mass fly
+  that mass's design as the robust mode flies its one design.
 
-`sweep_batch` evaluates the runs, `monte_carlo.run_sweep` runs a whole sweep.
+`batch` evaluates the runs, `run.run_sweep` runs a whole sweep.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from ...model.params import DEG, Params
 from ...validation import check_count
 from .. import scenarios
 
-MODES = ("robust", "redesign")
+MODES = ("robust", "redesign", "per-mass")
 PAPER_MASSES = tuple(float(m) for m in range(200, 541, 10))  # 35 conditions, kg
 
 
@@ -42,8 +45,8 @@ class SweepConfig:
     +-`velocity_disturbance_m_s` on the load velocity and
     +-`angular_rate_disturbance_deg_s` on the five angle rates.
 
-    Stability rule, per run (thresholds are fields; the verdict is about
-    stability, the error statistics report accuracy):
+    Verdict rule, per run (thresholds are fields; they stay out of the
+    settings hash, so a new threshold re-classifies stored runs):
     - unstable: a non-finite state (`diverged`), or |eps|, |theta_i| or
       |eta_i| above `unstable_angle_deg` (90: tumbled) at any time, or a
       terminal position error above `unstable_position_error_m` (20 m: the
@@ -52,14 +55,17 @@ class SweepConfig:
       `marginal_saturation_fraction` (5 %) of the samples of the last
       `marginal_window_s` (10 s), or an angle above `marginal_angle_deg`
       (60) at some time, or a terminal position error above
-      `marginal_position_error_m` (default inf: off; set e.g. 1 m to count a
-      steady offset as marginal);
-    - stable otherwise.
-    A mass's verdict is its worst run's.
+      `marginal_position_error_m` (default inf: off);
+    - offset: none of the above, but the run ends farther than
+      `settled_position_error_m` (0.5 m) from its command or with |theta1|
+      above `settled_angle_error_deg` (2 deg);
+    - stable: settled within both.
+    A mass's verdict is its worst run's (`report.RULES` names each rule).
 
-    Attributes (others): `mode` "robust" or "redesign"; `nominal_mass` the
-    robust design's payload; `design_init` the robust design's initial guess
-    ("lqr", "hover", "zero"); `redesign_init` the per-run guess ("lqr", the
+    Attributes (others): `mode` one of `MODES`; `nominal_mass` the robust
+    design's payload; `design_init` the initial guess of the robust design
+    and of the per-mass mode's first design ("lqr", "hover", "zero");
+    `redesign_init` the per-run guess ("lqr", the
     paper's strategy, or "hover": cheaper, but from Table 4 the constant
     hover thrust tumbles within 4 s and some solves then stall);
     `max_iterations`, `tolerance` the iLQR's; `chunk_size` runs per chunk
@@ -97,6 +103,8 @@ class SweepConfig:
     marginal_position_error_m: float = math.inf
     marginal_window_s: float = 10.0
     marginal_saturation_fraction: float = 0.05
+    settled_position_error_m: float = 0.5
+    settled_angle_error_deg: float = 2.0
     params: Params = Params()
 
     def __post_init__(self):
@@ -114,7 +122,8 @@ class SweepConfig:
         if not self.ts > 0 or self.steps < 1:
             raise ValueError(f"duration = {self.duration} s and ts = {self.ts} s give no whole step")
         for name in ("unstable_position_error_m", "unstable_angle_deg", "marginal_angle_deg",
-                     "marginal_position_error_m", "marginal_window_s", "nominal_mass"):
+                     "marginal_position_error_m", "marginal_window_s", "nominal_mass",
+                     "settled_position_error_m", "settled_angle_error_deg"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} = {getattr(self, name)!r} must be > 0")
         for name in ("position_disturbance_m", "angle_disturbance_deg", "velocity_disturbance_m_s",

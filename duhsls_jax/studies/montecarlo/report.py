@@ -19,8 +19,8 @@ from ...control import ilqr
 from .. import metrics
 from .config import SweepConfig, run_masses
 
-VERDICTS = ("stable", "marginally stable", "unstable")
-STABLE, MARGINAL, UNSTABLE = 0, 1, 2
+VERDICTS = ("stable", "offset", "marginally stable", "unstable")  # in order of severity
+STABLE, OFFSET, MARGINAL, UNSTABLE = range(4)
 TABLE6_MASSES = (200.0, 300.0, 400.0, 500.0, 510.0)
 # Paper Table 6: position error mu, sigma, CI (m); theta1 error mu, sigma, CI (deg); status.
 PAPER_TABLE6 = {
@@ -30,19 +30,52 @@ PAPER_TABLE6 = {
     500.0: (0.064, 0.012, (0.059, 0.069), 8.60e-4, 1.80e-4, (7.81e-4, 9.39e-4), "stable"),
     510.0: (0.068, 0.018, (0.060, 0.076), 1.00e-3, 0.25e-3, (8.90e-4, 11.1e-4), "marginally stable"),
 }
+# The verdict rules in the order they are tried: (name, verdict); a run gets the first that applies.
+RULES = (("diverged", UNSTABLE), ("tumbled", UNSTABLE), ("lost", UNSTABLE), ("saturated", MARGINAL),
+         ("swung", MARGINAL), ("far", MARGINAL), ("position_offset", OFFSET), ("angle_offset", OFFSET),
+         ("settled", STABLE))
+_RULE_VERDICT = np.array([verdict for _, verdict in RULES])
+
+
+def rule_descriptions(config: SweepConfig) -> dict:
+    """{rule name: what it means with this sweep's thresholds}, in the order the rules are tried."""
+    c = config
+    texts = (
+        "unstable: a non-finite state",
+        f"unstable: an angle (eps, theta_i, eta_i) above {c.unstable_angle_deg:g} deg at some time",
+        f"unstable: terminal position error above {c.unstable_position_error_m:g} m",
+        f"marginally stable: a thrust at P_max for more than {100 * c.marginal_saturation_fraction:g} % "
+        f"of the last {c.marginal_window_s:g} s",
+        f"marginally stable: an angle above {c.marginal_angle_deg:g} deg at some time",
+        f"marginally stable: terminal position error above {c.marginal_position_error_m:g} m",
+        f"offset: terminal position error above {c.settled_position_error_m:g} m",
+        f"offset: terminal |theta1| above {c.settled_angle_error_deg:g} deg",
+        f"stable: settled within {c.settled_position_error_m:g} m and {c.settled_angle_error_deg:g} deg",
+    )
+    return {name: text for (name, _), text in zip(RULES, texts)}
+
+
+def verdict_rules(config: SweepConfig, runs: dict) -> np.ndarray:
+    """Per-run index into `RULES` of the rule that gives the run's verdict (the first that applies)."""
+    error = np.asarray(runs["position_error_m"])
+    angle, theta1 = np.asarray(runs["max_angle_deg"]), np.asarray(runs["theta1_error_deg"])
+    with np.errstate(invalid="ignore"):
+        applies = [
+            np.asarray(runs["diverged"]) | ~np.isfinite(error),
+            ~(angle <= config.unstable_angle_deg),
+            error > config.unstable_position_error_m,
+            np.asarray(runs["saturation_fraction"]) > config.marginal_saturation_fraction,
+            angle > config.marginal_angle_deg,
+            error > config.marginal_position_error_m,
+            error > config.settled_position_error_m,
+            ~(theta1 <= config.settled_angle_error_deg),
+        ]
+    return np.select(applies, np.arange(len(applies)), default=len(RULES) - 1)
 
 
 def classify_runs(config: SweepConfig, runs: dict) -> np.ndarray:
-    """Per-run verdict codes STABLE / MARGINAL / UNSTABLE (the rule of `SweepConfig`)."""
-    error = np.asarray(runs["position_error_m"])
-    finite = ~np.asarray(runs["diverged"]) & np.isfinite(error)
-    with np.errstate(invalid="ignore"):
-        unstable = ~finite | (error > config.unstable_position_error_m) | ~(
-            np.asarray(runs["max_angle_deg"]) <= config.unstable_angle_deg)
-        marginal = ((np.asarray(runs["saturation_fraction"]) > config.marginal_saturation_fraction)
-                    | (error > config.marginal_position_error_m)
-                    | (np.asarray(runs["max_angle_deg"]) > config.marginal_angle_deg))
-    return np.where(unstable, UNSTABLE, np.where(marginal, MARGINAL, STABLE))
+    """Per-run verdict codes STABLE / OFFSET / MARGINAL / UNSTABLE (the rules of `SweepConfig`, `RULES`)."""
+    return _RULE_VERDICT[verdict_rules(config, runs)]
 
 
 def _stats(samples) -> dict:
@@ -61,22 +94,32 @@ def summarise(config: SweepConfig, runs: dict) -> dict:
     Returns {"<kg>": {...}} as in montecarlo.json's "masses": non-finite
     errors (diverged runs) are left out of the statistics and counted in
     "excluded" and in counts.diverged (a diverged run is also unstable).
+    "status" is the worst run's verdict, "verdict_rule" the rule (`RULES`)
+    that gave it (the most frequent among the runs with that verdict),
+    "rules" how many runs each rule decided.
     """
     runs = {k: np.asarray(v) for k, v in runs.items()}
-    verdicts = classify_runs(config, runs)
+    rules = verdict_rules(config, runs)
+    verdicts = _RULE_VERDICT[rules]
     masses = run_masses(config)
     per_mass = {}
     for mass in config.masses:
         sel = masses == mass
-        counts = np.bincount(verdicts[sel], minlength=3)
+        counts = np.bincount(verdicts[sel], minlength=len(VERDICTS))
+        worst = int(verdicts[sel].max())
+        by_rule = np.bincount(rules[sel], minlength=len(RULES))
+        deciding = int(np.argmax(np.where(_RULE_VERDICT == worst, by_rule, -1)))  # most frequent, then first
         per_mass[f"{mass:g}"] = {
             "position_error_m": _stats(runs["position_error_m"][sel]),
             "theta1_error_deg": _stats(runs["theta1_error_deg"][sel]),
             "max_thrust_N": {"P1": _finite_max(runs["max_thrust_N"][sel, 0]),
                              "P2": _finite_max(runs["max_thrust_N"][sel, 1])},
-            "status": VERDICTS[int(verdicts[sel].max())],
-            "counts": {"stable": int(counts[STABLE]), "marginal": int(counts[MARGINAL]),
-                       "unstable": int(counts[UNSTABLE]), "diverged": int(np.sum(runs["diverged"][sel]))},
+            "status": VERDICTS[worst],
+            "verdict_rule": RULES[deciding][0],
+            "rules": {RULES[r][0]: int(by_rule[r]) for r in np.flatnonzero(by_rule)},
+            "counts": {"stable": int(counts[STABLE]), "offset": int(counts[OFFSET]),
+                       "marginal": int(counts[MARGINAL]), "unstable": int(counts[UNSTABLE]),
+                       "diverged": int(np.sum(runs["diverged"][sel]))},
             "runs": int(sel.sum()),
             "converged": int(np.sum(runs["converged"][sel])),
             "saturated": int(np.sum(runs["saturated"][sel])),
@@ -97,14 +140,15 @@ def json_safe(value):
 
 _CSV_COLUMNS = ("run_index", "payload_mass_kg", "run", "position_error_m", "theta1_error_deg", "max_P1_N",
                 "max_P2_N", "max_angle_deg", "saturation_fraction", "saturated", "diverged", "converged",
-                "solver_status", "solver_iterations", "verdict")
+                "solver_status", "solver_iterations", "design_mass_kg", "verdict", "verdict_rule")
 
 
 def write_outputs(out: Path, config, runs, states0, masses, report) -> None:
-    """montecarlo.json (`report`), montecarlo_runs.csv (a row per run: metrics, verdict, initial state
-    `states0` (num_runs, 14), mass `masses` (num_runs,)), figure12.png and table6.md, in `out`."""
+    """montecarlo.json (`report`), montecarlo_runs.csv (a row per run: metrics, the mass its law was
+    designed for, verdict and rule, initial state `states0` (num_runs, 14), mass `masses` (num_runs,)),
+    figure12.png and table6.md, in `out`."""
     (out / "montecarlo.json").write_text(json.dumps(report, indent=2) + "\n")
-    verdicts = classify_runs(config, runs)
+    rules = verdict_rules(config, runs)
     header = ",".join(_CSV_COLUMNS) + "," + ",".join(f"initial_{i}" for i in range(states0.shape[1]))
     lines = [header]
     for i in range(config.num_runs):
@@ -114,7 +158,8 @@ def write_outputs(out: Path, config, runs, states0, masses, report) -> None:
                repr(float(runs["saturation_fraction"][i])), int(runs["saturated"][i]),
                int(runs["diverged"][i]), int(runs["converged"][i]),
                ilqr.status_name(runs["solver_status"][i]), int(runs["solver_iterations"][i]),
-               VERDICTS[verdicts[i]]]
+               f"{report['masses'][f'{masses[i]:g}']['design_mass_kg']:g}", VERDICTS[_RULE_VERDICT[rules[i]]],
+               RULES[rules[i]][0]]
         lines.append(",".join(str(v) for v in row) + "," + ",".join(repr(float(x)) for x in states0[i]))
     (out / "montecarlo_runs.csv").write_text("\n".join(lines) + "\n")
     figure12(report, out / "figure12.png")
@@ -162,14 +207,14 @@ def figure12(report: dict, path) -> Path:
     codes = [VERDICTS.index(report["masses"][f"{m:g}"]["status"]) for m in x]
     axes[1, 1].step(x, codes, where="mid")
     axes[1, 1].scatter(x, codes, s=12)
-    axes[1, 1].set_yticks(range(3), ["stable", "marginal", "unstable"])
-    axes[1, 1].set_ylim(-0.3, 2.3)
+    axes[1, 1].set_yticks(range(len(VERDICTS)), ["stable", "offset", "marginal", "unstable"])
+    axes[1, 1].set_ylim(-0.3, len(VERDICTS) - 0.7)
     params = report["settings"]["params"]
     limit_mass = 2.0 * (params["thrust_max"] / params["g"] - max(params["m1"], params["m2"]))
     for ax in axes.ravel():
         ax.axvline(limit_mass, color="0.5", ls=":", lw=1)
         ax.grid(alpha=0.3)
-    axes[1, 1].text(limit_mass, 1.0, f" max payload {limit_mass:.1f} kg", fontsize=8, color="0.4")
+    axes[1, 1].text(limit_mass, 1.5, f" max payload {limit_mass:.1f} kg", fontsize=8, color="0.4")
     for ax in axes[1]:
         ax.set_xlabel("payload mass m3 (kg)")
     s = report["settings"]
@@ -199,7 +244,11 @@ def table6_markdown(report: dict, masses=TABLE6_MASSES) -> str:
     """Table 6's rows (the masses present in the report) as markdown, ours beside the paper's.
 
     Ours to 3 significant digits, the paper's as printed; theta1 errors in
-    units of 1e-4 deg, like the paper's. A last line states our settings.
+    units of 1e-4 deg, like the paper's. Our status is the verdict (`VERDICTS`:
+    the paper's words, and "offset" for a run that is neither unstable nor
+    marginal but does not settle). Last lines: the masses not designed for
+    (per-mass mode: infeasible) and what flew them, the verdict thresholds,
+    our settings.
     """
     lines = ["| m3 (kg) | e_p ours (m) | 95 % CI ours | e_p paper | CI paper "
              "| theta1 ours (1e-4 deg) | CI ours | theta1 paper | CI paper | status ours | status paper |",
@@ -217,6 +266,14 @@ def table6_markdown(report: dict, masses=TABLE6_MASSES) -> str:
         lines.append(f"| {mass:g} | {ours[0]} | {ours[1]} | {paper[0]} | {paper[1]} | {ours[2]} | {ours[3]} "
                      f"| {paper[2]} | {paper[3]} | {row['status']} | {paper[4]} |")
     s = report["settings"]
+    for mass, row in report["masses"].items():
+        design = row.get("design") or {}
+        if design.get("reason"):
+            lines.append(f"\n{mass} kg: {design['status']} ({design['reason']}); its runs fly the "
+                         f"{row['design_mass_kg']:g} kg design.")
+    lines.append(f"\nStatus: stable = settled within {s['settled_position_error_m']:g} m and "
+                 f"{s['settled_angle_error_deg']:g} deg of theta1; offset = neither unstable nor marginal, "
+                 "but not settled (montecarlo.json: each mass's verdict_rule).")
     lines.append(f"\nOurs: {s['mode']} mode, {s['runs_per_mass']} runs per mass, {s['duration']:g} s at "
                  f"Ts = {s['ts']:g} s ({s['integrator']}), uniform initial offsets "
                  f"+-{s['position_disturbance_m']:g} m on x_s, y_s and +-{s['angle_disturbance_deg']:g} deg "

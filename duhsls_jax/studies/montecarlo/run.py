@@ -1,11 +1,12 @@
 """The Monte Carlo payload-mass sweep of Section 4.1 (Table 6, Figure 12), batched and sharded.
 
-A sweep is data (`sweep_config.SweepConfig`: payload masses, runs per mass,
-the distribution of the initial disturbances, the horizon, the mode and the
-stability rule); its runs are evaluated chunk by chunk, batched and sharded
-over every device (`sweep_batch`), each chunk saved as it finishes; the
-report (verdicts, statistics, Table 6, Figure 12) is `sweep_report`'s. The
-sweep's public names from those modules are importable from here too.
+A sweep is data (`config.SweepConfig`: payload masses, runs per mass, the
+distribution of the initial disturbances, the horizon, the mode and the
+verdict rule); its designs (robust: one; per-mass: one per mass, `permass`)
+are solved first and saved, then its runs are evaluated chunk by chunk,
+batched and sharded over every device (`batch`), each chunk saved as it
+finishes; the report (verdicts, statistics, Table 6, Figure 12) is
+`report`'s.
 
 Running on a cluster. Start one process per host, each seeing its local
 accelerators, call `jax.distributed.initialize()` (coordinator address,
@@ -24,9 +25,10 @@ several GPUs nothing changes; on CPU, expose cores as devices with
 
 Outputs in the output directory: `chunks/chunk_NNNN.npz` (per-run metrics,
 written as each chunk finishes, with a settings hash; a rerun skips the
-chunks that match and recomputes the rest), `design.npz` (robust mode),
-`montecarlo.json` (see `run_sweep`), `montecarlo_runs.csv`, `figure12.png`
-and `table6.md` (`sweep_report`: verdicts, statistics, Table 6, Figure 12).
+chunks that match and recomputes the rest), `design.npz` (robust mode) or
+`designs.npz` (per-mass mode), with the settings hash, `montecarlo.json` (see
+`run_sweep`), `montecarlo_runs.csv`, `figure12.png` and `table6.md`
+(`report`: verdicts, statistics, Table 6, Figure 12).
 """
 from __future__ import annotations
 
@@ -36,6 +38,7 @@ import json
 import os
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -46,10 +49,12 @@ from ...control import ilqr
 from ..progress import ProgressCallback, notify
 from .batch import RunMetrics, evaluate_chunk
 from .config import SweepConfig, design_nominal, disturbance_half_widths, initial_states, run_masses
-from .report import json_safe, summarise, write_outputs
+from .permass import MassDesigns, design_summary, solve_designs
+from .report import json_safe, rule_descriptions, summarise, write_outputs
 
 _VERDICT_ONLY = ("unstable_position_error_m", "unstable_angle_deg", "marginal_angle_deg",
-                 "marginal_position_error_m", "marginal_saturation_fraction")
+                 "marginal_position_error_m", "marginal_saturation_fraction", "settled_position_error_m",
+                 "settled_angle_error_deg")
 
 
 def settings_hash(config: SweepConfig, dtype) -> str:
@@ -67,14 +72,26 @@ def settings_hash(config: SweepConfig, dtype) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def _load_chunk(path: Path, digest: str, indices: np.ndarray):
+def _load_npz(path: Path, digest: str, names) -> dict | None:
+    """The arrays `names` of an npz file written with these settings, else None.
+
+    None also for a missing or unreadable file and for one saved by an older
+    version that lacks a field: those are computed again.
+    """
     try:
         with np.load(path) as data:
-            if str(data["settings_hash"]) != digest or not np.array_equal(data["run_index"], indices):
+            if str(data["settings_hash"]) != digest or not set(names) <= set(data.files):
                 return None
-            return {name: data[name] for name in RunMetrics._fields}
+            return {name: data[name] for name in names}
     except (OSError, KeyError, ValueError):
         return None
+
+
+def _load_chunk(path: Path, digest: str, indices: np.ndarray):
+    loaded = _load_npz(path, digest, RunMetrics._fields + ("run_index",))
+    if loaded is None or not np.array_equal(loaded.pop("run_index"), indices):
+        return None
+    return loaded
 
 
 def _save_npz(path: Path, **arrays) -> None:
@@ -86,23 +103,61 @@ def _save_npz(path: Path, **arrays) -> None:
     os.replace(partial, path)
 
 
-def _design(config, out: Path, digest, dtype, writer, progress):
+class _Designs(NamedTuple):
+    """What a sweep flies and what its report says about it."""
+
+    design: object  # robust: an ILQRSolution; per-mass: a MassDesigns; redesign: None
+    summary: dict | None  # montecarlo.json's "design"
+    records: dict  # per-mass: {"<kg>": that mass's design record}
+    solve_s: float  # solving in this call (robust: compile included), s
+    compile_s: float  # compiling the per-mass designs in this call, s
+
+
+def _solution(arrays: dict, prefix: str = "") -> ilqr.ILQRSolution:
+    fields = ilqr.ILQRSolution._fields
+    return ilqr.ILQRSolution(**{name: jnp.asarray(arrays[prefix + name]) for name in fields})
+
+
+def _robust_design(config, out: Path, digest, dtype, writer, progress) -> _Designs:
     """The robust design, loaded from out/design.npz when it matches, else solved (and saved)."""
     path = out / "design.npz"
-    if path.exists():
-        with np.load(path) as data:
-            # A design saved by an older version may lack a field: solve again.
-            if str(data["settings_hash"]) == digest and set(ilqr.ILQRSolution._fields) <= set(data.files):
-                fields = {name: jnp.asarray(data[name]) for name in ilqr.ILQRSolution._fields}
-                return ilqr.ILQRSolution(**fields), 0.0
-    notify(progress, "montecarlo", 0, 1, "design",
-           f"designing the iLQR for {config.nominal_mass:g} kg ({config.steps} steps)")
-    start = time.perf_counter()
-    solution = jax.block_until_ready(design_nominal(config, dtype))
-    elapsed = time.perf_counter() - start
-    if writer:
-        _save_npz(path, settings_hash=digest, **{k: np.asarray(v) for k, v in solution._asdict().items()})
-    return solution, elapsed
+    stored = _load_npz(path, digest, ilqr.ILQRSolution._fields)
+    elapsed = 0.0
+    if stored is not None:
+        solution = _solution(stored)
+    else:
+        notify(progress, "montecarlo", 0, 1, "design",
+               f"designing the iLQR for {config.nominal_mass:g} kg ({config.steps} steps)")
+        start = time.perf_counter()
+        solution = jax.block_until_ready(design_nominal(config, dtype))
+        elapsed = time.perf_counter() - start
+        if writer:
+            _save_npz(path, settings_hash=digest, **{k: np.asarray(v) for k, v in solution._asdict().items()})
+    summary = {"status": ilqr.status_name(solution.status), "iterations": int(solution.iterations),
+               "cost": float(solution.cost), "payload_mass_kg": config.nominal_mass}
+    return _Designs(solution, summary, {}, elapsed, 0.0)
+
+
+_SOLUTION_KEYS = tuple("solution_" + name for name in ilqr.ILQRSolution._fields)
+
+
+def _mass_designs(config, out: Path, digest, dtype, writer, progress) -> _Designs:
+    """The per-mass designs, loaded from out/designs.npz when it matches, else solved (and saved)."""
+    path = out / "designs.npz"
+    stored = _load_npz(path, digest, ("masses", "records") + _SOLUTION_KEYS)
+    if stored is not None:
+        designs = MassDesigns(jnp.asarray(stored["masses"]), _solution(stored, "solution_"))
+        records, compile_s = json.loads(str(stored["records"])), 0.0
+        solve_s = 0.0
+    else:
+        designs, records, compile_s = solve_designs(config, dtype, progress)
+        solve_s = sum(r["solve_s"] for r in records)
+        if writer:
+            _save_npz(path, settings_hash=digest, masses=np.asarray(designs.masses),
+                      records=json.dumps(records),
+                      **{key: np.asarray(v) for key, v in zip(_SOLUTION_KEYS, designs.solutions)})
+    by_mass = {f"{r['payload_mass_kg']:g}": r for r in records}
+    return _Designs(designs, design_summary(records), by_mass, solve_s, compile_s)
 
 
 def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None = None, devices=None,
@@ -119,11 +174,18 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
             chunk file is written (tests use it to interrupt a sweep).
 
     Returns:
-        {"settings", "design", "masses": {"<kg>": {"position_error_m" and
-        "theta1_error_deg": {mean, std, ci95_low, ci95_high, count, excluded},
-        "max_thrust_N": {P1, P2}, "status", "counts": {stable, marginal,
-        unstable, diverged}, "runs", "converged", "saturated"}}, "timing_s":
-        {design, compile, simulate, total}}. NaN is written as null.
+        {"settings", "verdict_rules" ({rule: meaning}), "design" (robust:
+        the design's status, iterations, cost, payload; per-mass:
+        `permass.design_summary`; redesign: null), "masses": {"<kg>":
+        {"position_error_m" and "theta1_error_deg": {mean, std, ci95_low,
+        ci95_high, count, excluded}, "max_thrust_N": {P1, P2}, "status",
+        "verdict_rule", "rules", "counts": {stable, offset, marginal,
+        unstable, diverged}, "runs", "converged", "saturated",
+        "design_mass_kg" (the mass the flown law was designed for) and, in
+        per-mass mode, "design" (the mass's `permass.solve_designs` record:
+        status, reason, iterations, cost, solve_s, warm_started)}},
+        "timing_s": {design, compile, simulate, total (s); per-mass mode
+        also design_compile, included in compile}}. NaN is written as null.
     """
     total_start = time.perf_counter()
     dtype = np.dtype(dtype or jnp.result_type(float))
@@ -137,21 +199,26 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
     chunk = min(config.chunk_size, config.num_runs)
     padded = -(-chunk // len(devices)) * len(devices)
     n_chunks = -(-config.num_runs // chunk)
-    timing = {"design": 0.0, "compile": 0.0, "simulate": 0.0}
-    design, results = None, []
+    designs = _Designs(None, None, {}, 0.0, 0.0)
+    if config.mode == "robust":
+        designs = _robust_design(config, out, digest, dtype, writer, progress)
+    elif config.mode == "per-mass":
+        designs = _mass_designs(config, out, digest, dtype, writer, progress)
+    timing = {"design": designs.solve_s, "compile": designs.compile_s, "simulate": 0.0}
+    if config.mode == "per-mass":
+        timing["design_compile"] = designs.compile_s
+    results = []
     for c in range(n_chunks):
         indices = np.arange(c * chunk, min((c + 1) * chunk, config.num_runs))
         path = out / "chunks" / f"chunk_{c:04d}.npz"
-        loaded = _load_chunk(path, digest, indices) if path.exists() else None
+        loaded = _load_chunk(path, digest, indices)
         if loaded is not None:
             results.append(loaded)
             notify(progress, "montecarlo", c + 1, n_chunks, "chunk",
                    f"runs {indices[0]}-{indices[-1]}: already done")
             continue
-        if config.mode == "robust" and design is None:
-            design, timing["design"] = _design(config, out, digest, dtype, writer, progress)
-        values, compile_s, elapsed = evaluate_chunk(config, states0[indices], masses[indices], design, mesh,
-                                               padded)
+        values, compile_s, elapsed = evaluate_chunk(config, states0[indices], masses[indices], designs.design,
+                                                    mesh, padded)
         timing["compile"] += compile_s
         timing["simulate"] += elapsed
         if writer:
@@ -163,17 +230,21 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
         if after_chunk is not None:
             after_chunk(c)
     runs = {k: np.concatenate([r[k] for r in results]) for k in RunMetrics._fields}
-    if config.mode == "robust" and design is None:
-        design, _ = _design(config, out, digest, dtype, writer, progress)
     timing["total"] = time.perf_counter() - total_start
-    report = _report(config, runs, design, digest, dtype, devices, timing)
+    report = _report(config, runs, designs, digest, dtype, devices, timing)
     if writer:
         write_outputs(out, config, runs, states0, masses, report)
     return report
 
 
-def _report(config, runs, design, digest, dtype, devices, timing) -> dict:
+def _report(config, runs, designs: _Designs, digest, dtype, devices, timing) -> dict:
     per_mass = summarise(config, runs)
+    for key, row in per_mass.items():
+        if config.mode == "per-mass":
+            row["design"] = designs.records[key]
+            row["design_mass_kg"] = designs.records[key]["design_mass_kg"]
+        else:
+            row["design_mass_kg"] = config.nominal_mass if config.mode == "robust" else float(key)
     settings = config.to_dict() | {
         "settings_hash": digest, "dtype": str(dtype), "devices": len(devices),
         "device_kind": devices[0].device_kind, "platform": devices[0].platform,
@@ -181,8 +252,5 @@ def _report(config, runs, design, digest, dtype, devices, timing) -> dict:
         "disturbance": "independent uniform offsets on the initial state, half-widths (SI) "
                        + str(disturbance_half_widths(config).round(6).tolist()),
     }
-    design_info = None
-    if design is not None:
-        design_info = {"status": ilqr.status_name(design.status), "iterations": int(design.iterations),
-                       "cost": float(design.cost), "payload_mass_kg": config.nominal_mass}
-    return json_safe({"settings": settings, "design": design_info, "masses": per_mass, "timing_s": timing})
+    return json_safe({"settings": settings, "verdict_rules": rule_descriptions(config),
+                      "design": designs.summary, "masses": per_mass, "timing_s": timing})
