@@ -26,12 +26,14 @@ def run(args, progress) -> int:
     overrides = {k: v for k, v in (("duration", args.duration), ("ts", args.ts)) if v is not None}
     config = dataclasses.replace(config, montecarlo=not args.skip_montecarlo, **overrides)
     # Checked before any stage runs: a bad sweep setting fails in the first second.
-    sweep = montecarlo.SweepConfig(duration=config.duration, ts=config.ts,
-                                   runs_per_mass=args.montecarlo_runs_per_mass)
+    sweeps = {mode: montecarlo.SweepConfig(mode=mode, duration=config.duration, ts=config.ts,
+                                           runs_per_mass=args.montecarlo_runs_per_mass)
+              for mode in ("per-mass", "robust")}
 
     def run_montecarlo(out_dir):
-        report = montecarlo.run_sweep(sweep, out_dir, progress=progress)
-        return report | {"table6_markdown": montecarlo.table6_markdown(report)}
+        return reproduce.montecarlo_results({
+            mode: montecarlo.run_sweep(sweep, out_dir / mode.replace("-", "_"), progress=progress)
+            for mode, sweep in sweeps.items()})
 
     try:
         results = reproduce.run_reproduce(args.out, config, montecarlo_runner=run_montecarlo,

@@ -186,10 +186,17 @@ def report_markdown(results: dict) -> str:
         paper_var = PAPER_TRACKING_VAR_LMC
         lines += ["", f"Paper: LMC variance {paper_var['condition1']} (condition 1) and "
                   f"{paper_var['condition2']} (condition 2); iLQR near zero.", ""]
-    if "montecarlo" in results and isinstance(results["montecarlo"], dict):
-        table = results["montecarlo"].get("table6_markdown")
-        if table:
-            lines += ["## Monte Carlo (Table 6, Figure 12)", "", table, ""]
+    if isinstance(results.get("montecarlo"), dict):
+        sweeps = results["montecarlo"]
+        titles = (("per_mass", "a design per payload (Table 6 as the paper computes it)",
+                   "montecarlo/per_mass/figure12.png"),
+                  ("robust", "one 300 kg design flown on every payload (the robustness study)",
+                   "montecarlo/robust/figure12.png"))
+        for key, title, figure in titles:
+            table = (sweeps.get(key) or {}).get("table6_markdown")
+            if table:
+                lines += [f"## Monte Carlo (Table 6, Figure 12): {title}", "", table, "",
+                          f"Figure 12: {figure}", ""]
     if results.get("failed_stages"):
         lines += ["## Failed stages", ""] + [
             f"- {name}: {results.get('errors', {}).get(name, 'skipped')}" for name in results["failed_stages"]

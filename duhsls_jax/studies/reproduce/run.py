@@ -371,6 +371,21 @@ def _settings(config: ReproduceConfig) -> dict:
     }
 
 
+def montecarlo_results(reports: dict) -> dict:
+    """results.json's "montecarlo": {"per_mass", "robust"} sweep reports, each with its Table 6 markdown.
+
+    Table 6 as the paper computes it comes from the per-mass sweep (a design
+    that knows its payload); the robust sweep (one 300 kg design flown on
+    every payload) is the robustness study beside it. The robust report's
+    keys also stay at the top level, where they were before the per-mass
+    sweep existed (CHANGELOG: to be removed in the next version).
+    """
+    from ..montecarlo import table6_markdown
+
+    tables = {mode: report | {"table6_markdown": table6_markdown(report)} for mode, report in reports.items()}
+    return tables.get("robust", {}) | {"per_mass": tables.get("per-mass"), "robust": tables.get("robust")}
+
+
 def run_reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, montecarlo_runner=None,
                   progress: ProgressCallback | None = None) -> dict:
     """Run every stage, writing results.json after each; returns the results.
@@ -378,7 +393,8 @@ def run_reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, monte
     Args:
         out_dir: output folder (created); figures go to out_dir/figures.
         config: settings.
-        montecarlo_runner: `f(out_dir) -> dict` for the sweep stage, or None.
+        montecarlo_runner: `f(out_dir) -> dict` for the sweep stage (`montecarlo_results` of
+            the sweeps), or None.
         progress: called with a `ProgressEvent` as each stage starts and ends.
 
     Raises:
