@@ -28,6 +28,7 @@ from ...model.simulation import simulate
 from ...model.wind import paper_wind_profiles
 from .. import metrics, plotting, scenarios
 from ..files import write_json, write_text
+from ..montecarlo.permass import continuation_guess
 from ..progress import ProgressCallback, notify
 from .report import ANGLES, report_markdown
 
@@ -93,16 +94,16 @@ QUICK = ReproduceConfig(
 )
 
 
+def _problem(name, config: ReproduceConfig, params: Params):
+    """The scenario's problem with `params` as the design model (its hover control as u_ref)."""
+    return scenarios.scenario_problem(name, duration=config.duration, ts=config.ts, params=params,
+                                      control_ref=config.control_ref,
+                                      weights=paper_weights(config.terminal_scale))
+
+
 def _design(name, config: ReproduceConfig, params: Params):
     """The iLQR solution, the LQR controller and the problem for one scenario."""
-    problem = scenarios.scenario_problem(
-        name,
-        duration=config.duration,
-        ts=config.ts,
-        params=params,
-        control_ref=config.control_ref,
-        weights=paper_weights(config.terminal_scale),
-    )
+    problem = _problem(name, config, params)
     ilqr_config = config.ilqr_config()
     initial = ilqr.initial_guess(problem, "lqr", ilqr_config)
     start = time.perf_counter()
@@ -187,9 +188,17 @@ def stage_hover(config, out, params):
     return result, (problem, solution)
 
 
-def _warm_solve(problem, solution, ilqr_config):
-    """`problem` solved from `solution` (continuation: its controls, states and gains as the guess)."""
-    guess = ilqr.InitialGuess(solution.controls, solution.states, solution.gains)
+def _warm_solve(problem, solution, ilqr_config, solution_params=None):
+    """`problem` solved from `solution` by continuation: its law as the guess.
+
+    With `solution_params` (the design model `solution` was solved for), the
+    guess's thrusts are raised by the change of hover thrust
+    (`montecarlo.permass.continuation_guess`), as the per-mass sweep does.
+    """
+    if solution_params is None:
+        guess = ilqr.InitialGuess(solution.controls, solution.states, solution.gains)
+    else:
+        guess = continuation_guess(solution, solution_params, problem.params)
     return jax.block_until_ready(ilqr.solve(problem, guess, ilqr_config))
 
 
@@ -212,7 +221,7 @@ def stage_payload(config, out, design):
         plant = problem.params.replace(m3=float(mass))
         run = _run(ilqr.ilqr_policy(solution), problem.initial_state, plant, config)
         aware = (solution if mass == 300
-                 else _warm_solve(problem._replace(params=plant), solution, ilqr_config))
+                 else _warm_solve(_problem("hover", config, plant), solution, ilqr_config, problem.params))
         aware_run = _run(ilqr.ilqr_policy(aware), problem.initial_state, plant, config)
         runs[f"{mass} kg"] = (run["times"], run["states"])
         aware_runs[f"{mass} kg"] = (aware_run["times"], aware_run["states"])
