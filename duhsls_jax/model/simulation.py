@@ -122,7 +122,8 @@ def simulate(
             raise ValueError(f"the replayed controls hold {np.shape(controls)[0]} steps, fewer than "
                              f"steps = {steps}")
     if wind is not None:
-        check_finite(f"the wind speed on [0, {steps * dt:g}] s", wind(dt * jnp.arange(steps + 1)))
+        times = dt * jnp.arange(steps + 1, dtype=jnp.asarray(initial_state).dtype)
+        check_finite(f"the wind speed on [0, {steps * dt:g}] s", wind(times))
     return simulate_unchecked(
         policy, jnp.asarray(initial_state), params,
         steps=int(steps), dt=dt, wind=wind, substeps=int(substeps), method=method,
