@@ -22,10 +22,13 @@ def main(argv=None):
     parser.add_argument("--duration", type=float, default=10.0, help="horizon of every scenario, s")
     parser.add_argument("--ts", type=float, default=0.05, help="sampling time, s")
     parser.add_argument("--scenarios", default="hover,tracking1,tracking2")
+    parser.add_argument("--quick", action="store_true",
+                        help="the small held-out set of `tuning.QUICK` (no wind cases): a smoke run")
     parser.add_argument("--out", default="tune_example")
     args = parser.parse_args(argv)
 
-    config = dataclasses.replace(tuning.TuningConfig(), steps=args.steps, duration=args.duration, ts=args.ts,
+    base = tuning.QUICK if args.quick else tuning.TuningConfig()
+    config = dataclasses.replace(base, steps=args.steps, duration=args.duration, ts=args.ts,
                                  scenarios=tuple(args.scenarios.split(",")))
     result = tuning.run_tuning(config, args.out, progress=lambda event: print(f"  {event.message}"))
     total = result["heldout"]["total"]
