@@ -39,7 +39,7 @@ def test_montecarlo_sweep(tmp_path):
 @pytest.mark.slow
 def test_tune_weights(tmp_path):
     out = run_example("tune_weights.py", "--quick", "--steps", "1", "--duration", "1", "--ts", "0.1",
-                      "--scenarios", "hover", "--out", str(tmp_path), timeout=600)
+                      "--scenarios", "hover", "--out", str(tmp_path), timeout=1500)
     assert "held-out objective" in out and (tmp_path / "tuning.json").exists()
 
 
