@@ -275,9 +275,9 @@ _SOLVE_NUMBERS_PER_STEP = 1500
 
 
 def _check_bounds(problem: ILQRProblem) -> None:
-    low, high = (np.asarray(b, dtype=float) for b in (problem.control_lower, problem.control_upper))
     if not (is_concrete(problem.control_lower) and is_concrete(problem.control_upper)):
         return
+    low, high = (np.asarray(b, dtype=float) for b in (problem.control_lower, problem.control_upper))
     for name, bound in (("control_lower", low), ("control_upper", high)):
         if np.any(np.isnan(bound)):
             raise ValueError(f"{name} = {bound.tolist()} holds NaN: use -inf / +inf for no bound")
