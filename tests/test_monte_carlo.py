@@ -26,9 +26,10 @@ from duhsls_jax.studies.montecarlo import batch as sweep_batch
 from duhsls_jax.studies.montecarlo import config as sweep_config
 from duhsls_jax.studies.montecarlo import report as sweep_report
 
-# 2 s at Ts = 0.05 s (40 steps), 3 masses x 3 runs in chunks of 4: the last chunk is padded.
+# 2 s at Ts = 0.05 s (40 steps), 3 masses x 3 runs in chunks of 4: the last chunk is padded. The
+# solver settings are tests/test_permass.py's (tolerance 1e-9), so the two files compile one solve.
 SMALL = dict(masses=(200.0, 300.0, 520.0), runs_per_mass=3, duration=2.0, ts=0.05, design_init="hover",
-             chunk_size=4, marginal_window_s=0.5)
+             chunk_size=4, marginal_window_s=0.5, tolerance=1e-9)
 FIELDS = mc.RunMetrics._fields
 
 
@@ -276,7 +277,7 @@ def test_runs_are_dealt_round_robin_over_devices():
 
 def test_cli_entry_point(tmp_path, capsys):
     argv = ["montecarlo", "--masses", "300", "--runs-per-mass", "4", "--duration", "2", "--ts", "0.05",
-            "--design-init", "hover", "--chunk-size", "4", "--out", str(tmp_path)]
+            "--design-init", "hover", "--chunk-size", "4", "--tolerance", "1e-9", "--out", str(tmp_path)]
     args = cli.build_parser().parse_args(argv)
     assert args.devices == 2 and args.mode == "robust"
     assert cli.main(argv) == 0
@@ -285,38 +286,8 @@ def test_cli_entry_point(tmp_path, capsys):
     assert "| 300 |" in capsys.readouterr().out
 
 
-@pytest.mark.slow
-def test_redesign_mode_equals_python_loop(tmp_path):
-    config = mc.SweepConfig(**SMALL | dict(masses=(250.0, 400.0), runs_per_mass=2, mode="redesign",
-                                           redesign_init="lqr"))
-    report = mc.run_sweep(config, tmp_path)
-    assert report["design"] is None and not (tmp_path / "design.npz").exists()
-    solver = ilqr.ILQRConfig(ts=config.ts, max_iterations=config.max_iterations)
-
-    def policy_for(x0, params):
-        problem = scenarios.scenario_problem("hover", duration=config.duration, ts=config.ts,
-                                                params=params, initial_state=x0)
-        solution = ilqr.solve(problem, ilqr.initial_guess(problem, "lqr", solver), solver)
-        return solution, ilqr.ilqr_policy(solution)
-
-    expected = _loop_metrics(config, policy_for, mc.initial_states(config), mc.run_masses(config))
-    _assert_runs_close(_chunks(tmp_path), expected)
-    assert report["masses"]["250"]["converged"] == 2
-
-
-@pytest.mark.slow
-def test_redesign_batch_size_changes_speed_only():
-    """Redesign solves mapped one by one and vmapped three at a time (with a remainder of one) agree."""
-    config = mc.SweepConfig(**SMALL | dict(masses=(250.0, 400.0), runs_per_mass=2, mode="redesign",
-                                           max_iterations=15))
-    states, masses = mc.initial_states(config), mc.run_masses(config)
-    one_by_one = mc.evaluate_runs(config, states, masses)
-    vmapped = mc.evaluate_runs(dataclasses.replace(config, redesign_batch_size=3), states, masses)
-    for name in FIELDS:
-        np.testing.assert_allclose(np.asarray(vmapped[name], float), np.asarray(one_by_one[name], float),
-                                   rtol=1e-9, atol=1e-9, err_msg=name)
-    with pytest.raises(ValueError, match="redesign_batch_size = 0"):
-        dataclasses.replace(config, redesign_batch_size=0)
+# The redesign mode (warm-started from the per-mass designs, against cold starts and a Python loop,
+# vmapped batches, infeasible payloads, resume) is tested in tests/test_permass.py, on that file's designs.
 
 
 def test_redesign_solves_on_one_core_each_linearise_in_short_chunks():
@@ -330,3 +301,8 @@ def test_redesign_solves_on_one_core_each_linearise_in_short_chunks():
     assert sweep_config.solver_config(config, [cpu]).linearize_chunk == default
     assert sweep_config.solver_config(config, [cpu, cpu]).linearize_chunk == 256
     assert sweep_config.solver_config(config, [gpu, gpu]).linearize_chunk == default
+    assert sweep_config.solver_config(config).tolerance == config.tolerance
+    assert sweep_config.solver_config(config, tolerance=1e-5).tolerance == 1e-5
+    for bad in (dict(redesign_batch_size=0), dict(redesign_init="cold"), dict(redesign_tolerance=0.0)):
+        with pytest.raises(ValueError):
+            dataclasses.replace(config, **bad)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from .common import OK, say
+from .common import OK, positive, say
 
 
 def parse_masses(text: str) -> tuple[float, ...]:
@@ -20,15 +20,16 @@ def parse_masses(text: str) -> tuple[float, ...]:
 
 def add_parser(sub) -> None:
     from ..control import ilqr
-    from ..studies.montecarlo import MODES, SweepConfig
+    from ..studies.montecarlo import MODES, REDESIGN_INITS, SweepConfig
 
     parser = sub.add_parser("montecarlo",
                             help="the payload sweep of Table 6 / Figure 12 (batched, resumable)")
     d = SweepConfig()
     parser.add_argument("--mode", choices=MODES, default=d.mode,
-                        help="robust: one nominal design flies every plant; redesign: re-solve per run; "
-                             "per-mass: one design per payload mass (continuation in mass order; a mass "
-                             "above the hover limit flies the heaviest feasible design)")
+                        help="robust: one nominal design flies every plant; redesign: re-solve per run "
+                             "(from its mass's per-mass design); per-mass: one design per payload mass "
+                             "(continuation in mass order; a mass above the hover limit flies the heaviest "
+                             "feasible design, and in redesign mode is not solved)")
     parser.add_argument("--runs-per-mass", type=int, default=d.runs_per_mass)
     parser.add_argument("--masses", default="200:540:10",
                         help="start:stop:step (stop included) or a comma list, kg")
@@ -42,22 +43,49 @@ def add_parser(sub) -> None:
     parser.add_argument("--angle-disturbance", type=float, default=d.angle_disturbance_deg,
                         help="half-width of the uniform eps, theta, eta offsets, deg")
     parser.add_argument("--design-init", choices=ilqr.INITIALISATIONS, default=d.design_init,
-                        help="initial guess of the robust mode's nominal design and of the per-mass "
-                             "mode's first (lightest) design")
-    parser.add_argument("--redesign-init", choices=("hover", "lqr"), default=d.redesign_init,
-                        help="initial guess of each run's design in redesign mode")
+                        help="initial guess of the robust mode's nominal design and of the seed of the "
+                             "per-mass designs")
+    parser.add_argument("--design-chains", type=int, choices=(1, 2), default=d.design_chains,
+                        help="per-mass designs (per-mass and redesign modes) as 1 continuation chain from "
+                             "the lightest mass, or 2 from the middle mass, down and up, one per device")
+    parser.add_argument("--redesign-init", choices=REDESIGN_INITS, default=d.redesign_init,
+                        help="initial guess of each run's solve in redesign mode: design (its mass's "
+                             "per-mass design's law, rolled out from the run's start), lqr or hover (cold)")
+    parser.add_argument("--tolerance", type=positive, default=d.tolerance,
+                        help="stopping tolerance of the designs (robust, per-mass, redesign warm starts)")
+    parser.add_argument("--redesign-tolerance", type=positive, default=d.redesign_tolerance,
+                        help="stopping tolerance of the redesign mode's per-run solves "
+                             "(docs/montecarlo.md, 'Stopping tolerance')")
     parser.add_argument("--redesign-batch-size", type=int, default=d.redesign_batch_size,
                         help="redesign solves vmapped together per device (1: one by one, best on CPU)")
     parser.add_argument("--max-iterations", type=int, default=d.max_iterations)
     parser.add_argument("--gauss-newton", action="store_true",
                         help="designs by the paper's Gauss-Newton iLQR and Step 5 stop (see ILQRConfig)")
+    parser.add_argument("--integrator", choices=("rk4", "euler"), default=d.integrator,
+                        help="discretisation of the designs, the solves and the flights")
+    cluster = parser.add_argument_group(
+        "cluster", "one process per host (jax.distributed), all three flags together; every process runs "
+                   "the same command with the same --out on a shared file system, and process 0 writes")
+    cluster.add_argument("--coordinator", metavar="HOST:PORT",
+                         help="address of process 0's coordination service")
+    cluster.add_argument("--num-processes", type=int, help="processes in the job")
+    cluster.add_argument("--process-id", type=int, help="this process's index, 0 to --num-processes - 1")
     parser.add_argument("--out", required=True)
     parser.set_defaults(func=run)
 
 
 def run(args, progress) -> int:
-    """Run or resume the sweep, print Table 6."""
+    """Run or resume the sweep, print Table 6 (process 0 only, under jax.distributed)."""
+    import jax
+
     from ..studies.montecarlo import SweepConfig, run_sweep, table6_markdown
+
+    cluster = (args.coordinator, args.num_processes, args.process_id)
+    if any(v is not None for v in cluster):
+        if any(v is None for v in cluster):
+            raise ValueError("--coordinator, --num-processes and --process-id go together")
+        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
 
     config = SweepConfig(
         masses=parse_masses(args.masses), runs_per_mass=args.runs_per_mass, seed=args.seed,
@@ -65,12 +93,20 @@ def run(args, progress) -> int:
         position_disturbance_m=args.position_disturbance, angle_disturbance_deg=args.angle_disturbance,
         design_init=args.design_init, redesign_init=args.redesign_init,
         redesign_batch_size=args.redesign_batch_size, max_iterations=args.max_iterations,
-        gauss_newton=args.gauss_newton,
+        gauss_newton=args.gauss_newton, tolerance=args.tolerance, redesign_tolerance=args.redesign_tolerance,
+        design_chains=args.design_chains, integrator=args.integrator,
     )
     report = run_sweep(config, args.out, progress=progress)
+    if jax.process_index() != 0:
+        return OK
     t = report["timing_s"]
     say(f"montecarlo: {config.num_runs} runs in {t['total']:.1f} s (design {t['design']:.1f}, compile "
          f"{t['compile']:.1f}, simulate {t['simulate']:.1f}) -> {args.out}/montecarlo.json")
+    if report.get("solves"):
+        s = report["solves"]
+        say(f"montecarlo: {s['solved']} solves ({s['not_solved']} infeasible runs not solved), iterations "
+            f"mean {s['iterations']['mean'] or 0:.1f}, max {s['iterations']['max'] or 0}, "
+            f"{s['iterations']['at_cap']} at the cap")
     print(table6_markdown(report))
     return OK
 

@@ -9,15 +9,19 @@ whole sweep chunk by chunk (docs/montecarlo.md).
 
 from .batch import RunMetrics as RunMetrics
 from .batch import evaluate_runs as evaluate_runs
+from .batch import redesign as redesign
 from .batch import window_steps as window_steps
 from .config import MODES as MODES
 from .config import PAPER_MASSES as PAPER_MASSES
+from .config import REDESIGN_INITS as REDESIGN_INITS
 from .config import SweepConfig as SweepConfig
 from .config import design_nominal as design_nominal
 from .config import disturbance_half_widths as disturbance_half_widths
 from .config import initial_states as initial_states
 from .config import run_masses as run_masses
+from .permass import ChainPlan as ChainPlan
 from .permass import MassDesigns as MassDesigns
+from .permass import chain_plan as chain_plan
 from .permass import continuation_guess as continuation_guess
 from .permass import design_index as design_index
 from .permass import design_summary as design_summary
@@ -33,15 +37,19 @@ from .report import table6_markdown as table6_markdown
 from .report import verdict_rules as verdict_rules
 from .run import run_sweep as run_sweep
 from .run import settings_hash as settings_hash
+from .run import solve_summary as solve_summary
 
 __all__ = [
     "MODES",
     "PAPER_MASSES",
+    "REDESIGN_INITS",
     "RULES",
     "VERDICTS",
+    "ChainPlan",
     "MassDesigns",
     "RunMetrics",
     "SweepConfig",
+    "chain_plan",
     "classify_runs",
     "continuation_guess",
     "design_index",
@@ -51,12 +59,14 @@ __all__ = [
     "evaluate_runs",
     "infeasibility",
     "initial_states",
+    "redesign",
     "rule_descriptions",
     "run_masses",
     "run_sweep",
     "select_design",
     "settings_hash",
     "solve_designs",
+    "solve_summary",
     "summarise",
     "table6_markdown",
     "verdict_rules",

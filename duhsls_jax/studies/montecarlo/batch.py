@@ -10,6 +10,11 @@ has no collective; the host gathers them (`_to_host`). Runs are vmapped
 (robust and per-mass modes) or mapped one after another (redesign mode),
 hence independent: a run that diverges yields NaN in its own
 metrics only; it is counted (`diverged`), never dropped.
+
+In redesign mode each run solves its own problem (`redesign`), by default
+from its mass's per-mass design; a run whose payload is above the hover
+limit is not solved: it flies the nearest feasible design and records
+INFEASIBLE with 0 iterations.
 """
 
 from __future__ import annotations
@@ -23,10 +28,11 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ...control import ilqr
+from ...model.params import max_payload
 from ...model.simulation import simulate_unchecked
 from .. import metrics
 from .config import SweepConfig, design_nominal, run_problem, solver_config
-from .permass import select_design, solve_designs
+from .permass import MassDesigns, continuation_guess, design_index, select_design, solve_designs
 
 _ANGLES = slice(2, 7)  # eps, theta1, theta2, eta1, eta2 in the state
 _THETA1 = 3
@@ -72,17 +78,61 @@ def window_steps(config: SweepConfig) -> int:
     return max(1, min(config.steps, int(round(config.marginal_window_s / config.ts))))
 
 
+def redesign(config: SweepConfig, solver: ilqr.ILQRConfig, problem: ilqr.ILQRProblem,
+             designs: MassDesigns) -> ilqr.ILQRSolution:
+    """A redesign run's law: its own problem solved, or the nearest design where the payload cannot hover.
+
+    The solve starts from `config.redesign_init`: "design", the law of the
+    design nearest the run's payload (its own mass's in a sweep: that
+    design's controls, states and gains, `ilqr.InitialGuess`, with the
+    thrusts shifted by the hover change when the masses differ,
+    `permass.continuation_guess`), rolled out from the run's own initial
+    state; "lqr" or "hover", a cold start (`ilqr.initial_guess`).
+
+    A payload above the hover limit (`max_payload`) is not solved (a
+    `lax.cond`): the run flies the nearest feasible design, with status
+    INFEASIBLE and 0 iterations. Where runs are vmapped together
+    (`redesign_batch_size` > 1) the cond computes both branches; the solve of
+    such a run then starts from a NaN state, so its loop ends before its
+    first iteration and its result is discarded.
+    """
+    index = design_index(designs.masses, problem.params.m3)
+    flown = jax.tree.map(lambda field: field[index], designs.solutions)
+    feasible = problem.params.m3 <= max_payload(problem.params)
+
+    def solve(_):
+        start = jnp.where(feasible, problem.initial_state, jnp.nan)
+        own = problem._replace(initial_state=start)
+        if config.redesign_init == "design":
+            designed = problem.params.replace(m3=designs.masses[index])
+            guess = continuation_guess(flown, designed, problem.params)
+        else:
+            guess = ilqr.initial_guess(own, config.redesign_init, solver)
+        solution = ilqr.solve_unchecked(own, guess, solver)
+        return jax.tree.map(lambda a, b: a.astype(b.dtype), solution, flown)
+
+    def not_solved(_):
+        return flown._replace(status=jnp.full_like(flown.status, ilqr.SolverStatus.INFEASIBLE),
+                              iterations=jnp.zeros_like(flown.iterations),
+                              rollouts=jnp.zeros_like(flown.rollouts))
+
+    return jax.lax.cond(feasible, solve, not_solved, None)
+
+
 def run_batch(config: SweepConfig, solver: ilqr.ILQRConfig, design, initial_state, payload_mass, base_params,
            window):
     """Metrics of a batch of runs: mapped over initial_state (B, 14) and payload_mass (B,).
 
-    `solver`: the redesign solves' settings (`config.solver_config`).
-    `design`: the robust mode's `ILQRSolution`, the per-mass mode's
-    `permass.MassDesigns` (each run flies the design of its mass,
-    `permass.select_design`), unused in redesign mode.
+    `solver`: the redesign solves' settings (`config.solver_config` with
+    `config.redesign_tolerance`).
+    `design`: the robust mode's `ILQRSolution`, the per-mass and redesign
+    modes' `permass.MassDesigns` (per-mass: each run flies the design of its
+    mass, `permass.select_design`; redesign: its warm start, and the law of
+    a run that cannot hover, `redesign`).
 
-    Robust and per-mass modes vmap the runs; redesign mode maps them in
-    batches of `config.redesign_batch_size` (`SweepConfig`).
+    Robust and per-mass modes vmap the runs; redesign mode maps them one
+    after another, or vmapped `config.redesign_batch_size` at a time
+    (`SweepConfig`).
 
     `window` (traced, so a new threshold does not recompile) is `window_steps(config)`.
     """
@@ -94,16 +144,17 @@ def run_batch(config: SweepConfig, solver: ilqr.ILQRConfig, design, initial_stat
         elif config.mode == "per-mass":
             solution = select_design(design, m3)
         else:
-            guess = ilqr.initial_guess(problem, config.redesign_init, solver)
-            solution = ilqr.solve_unchecked(problem, guess, solver)
+            solution = redesign(config, solver, problem, design)
         run = simulate_unchecked(ilqr.ilqr_policy(solution), x0, p, steps=config.steps, dt=config.ts,
                                  wind=None, substeps=1, method=config.integrator)
         return _run_metrics(run, p, problem.reference[-1, :2], window, solution)
 
     if config.mode != "redesign":
         return jax.vmap(one)(initial_state, payload_mass)
+    # Batch size 1: a plain scan, so `redesign`'s cond really skips the infeasible runs' solves.
+    size = config.redesign_batch_size
     return jax.lax.map(lambda run: one(*run), (initial_state, payload_mass),
-                       batch_size=config.redesign_batch_size)
+                       batch_size=size if size > 1 else None)
 
 
 COMPILED_BATCHES: dict = {}
@@ -121,7 +172,7 @@ def _compiled_batch(config, mesh, args):
     shapes = jax.tree.map(lambda x: (x.shape, str(x.dtype)), args)
     # The fields `run_batch` reads; the others leave the compiled code alone.
     traced = ("mode", "scenario", "duration", "ts", "integrator", "redesign_init", "redesign_batch_size",
-              "max_iterations", "tolerance")
+              "max_iterations", "tolerance", "redesign_tolerance", "gauss_newton")
     key = (tuple(getattr(config, name) for name in traced), devices, str(shapes))
     if key in COMPILED_BATCHES:
         return COMPILED_BATCHES[key], 0.0
@@ -132,7 +183,7 @@ def _compiled_batch(config, mesh, args):
     # all-gather in the program made the devices that finish first wait for
     # the others inside XLA, and XLA's CPU runtime aborts the process after
     # 40 s of such waiting (`_to_host`).
-    solver = solver_config(config, list(mesh.devices.flat))
+    solver = solver_config(config, list(mesh.devices.flat), tolerance=config.redesign_tolerance)
     per_device = jax.shard_map(lambda *a: run_batch(config, solver, *a), mesh=mesh, check_vma=False,
                                in_specs=(PartitionSpec(), PartitionSpec("batch"), PartitionSpec("batch"),
                                          PartitionSpec(), PartitionSpec()),
@@ -197,7 +248,7 @@ def evaluate_runs(config: SweepConfig, initial_state, payload_mass, *, design=No
         initial_state: (B, 14) initial states.
         payload_mass: (B,) plant payload masses, kg.
         design: the robust mode's `ILQRSolution` (default `design_nominal(config)`) or the per-mass
-            mode's `permass.MassDesigns` (default `permass.solve_designs(config)`'s).
+            and redesign modes' `permass.MassDesigns` (default `permass.solve_designs(config)`'s).
         devices: devices of the mesh; default every device.
     """
     initial_state = np.asarray(initial_state)
@@ -209,7 +260,7 @@ def evaluate_runs(config: SweepConfig, initial_state, payload_mass, *, design=No
                          f"got {payload_mass.shape}")
     if config.mode == "robust" and design is None:
         design = design_nominal(config, initial_state.dtype)
-    if config.mode == "per-mass" and design is None:
+    if config.mode in ("per-mass", "redesign") and design is None:
         design = solve_designs(config, initial_state.dtype)[0]
     devices = list(jax.devices() if devices is None else devices)
     padded = -(-payload_mass.shape[0] // len(devices)) * len(devices)

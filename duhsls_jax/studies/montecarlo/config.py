@@ -11,7 +11,9 @@ Modes:
   plant with its own payload mass and initial disturbance with that design's
   feedback law u = u* + K (x - x*).
 - "redesign": every run re-solves the iLQR for its own mass and initial state,
-  then flies its own law.
+  then flies its own law; by default each solve starts from its mass's
+  per-mass design (`redesign_init` "design"), and a mass above the hover
+  limit is not solved: its runs fly the nearest feasible design.
 - "per-mass": one iLQR design per payload mass from the nominal initial state,
   solved in mass order by continuation (`permass`); the runs of a mass fly
   that mass's design as the robust mode flies its one design.
@@ -32,6 +34,7 @@ from ...validation import check_count
 from .. import scenarios
 
 MODES = ("robust", "redesign", "per-mass")
+REDESIGN_INITS = ("design", "lqr", "hover")
 PAPER_MASSES = tuple(float(m) for m in range(200, 541, 10))  # 35 conditions, kg
 
 
@@ -65,10 +68,20 @@ class SweepConfig:
     Attributes (others): `mode` one of `MODES`; `nominal_mass` the robust
     design's payload; `design_init` the initial guess of the robust design
     and of the per-mass mode's first design ("lqr", "hover", "zero");
-    `redesign_init` the per-run guess ("lqr", the
-    paper's strategy, or "hover": cheaper, but from Table 4 the constant
-    hover thrust tumbles within 4 s and some solves then stall);
-    `max_iterations`, `tolerance` the iLQR's; `chunk_size` runs per chunk
+    `redesign_init` the per-run guess: "design" (default) the law of the
+    run's mass's per-mass design (`permass.solve_designs`, solved first):
+    its controls, states and gains, rolled out from the run's own start;
+    "lqr" (the paper's strategy, a cold start) or "hover" (cheaper, but from
+    Table 4 the constant hover thrust tumbles within 4 s and some solves
+    then stall); `max_iterations` the iLQR's cap, `tolerance` the stopping
+    tolerance of the designs (robust, per-mass, and the redesign mode's
+    warm starts), `redesign_tolerance` that of the redesign mode's per-run
+    solves (docs/montecarlo.md, "Stopping tolerance", has the measurements
+    behind its default); `design_chains` 1 or 2: the per-mass designs as
+    one continuation chain from the lightest mass up, or (2, default) as
+    two chains from one seed, the middle feasible mass solved from
+    `design_init`, one chain down and one up, each on its own device when
+    there are two (`permass.chain_plan`); `chunk_size` runs per chunk
     (one compiled batch, one file); `redesign_batch_size` the redesign
     solves vmapped together on each device (`lax.map` with that batch size:
     1, the default, solves one after another, fastest on CPU, where a
@@ -87,10 +100,12 @@ class SweepConfig:
     mode: str = "robust"
     nominal_mass: float = 300.0
     design_init: str = "lqr"
-    redesign_init: str = "lqr"
+    redesign_init: str = "design"
     redesign_batch_size: int = 1
     max_iterations: int = 100
     tolerance: float = 1e-6
+    redesign_tolerance: float = 1e-8
+    design_chains: int = 2
     gauss_newton: bool = False  # designs by the paper's Gauss-Newton iLQR and Step 5 stop (see ILQRConfig)
     chunk_size: int = 100
     position_disturbance_m: float = 0.5
@@ -113,8 +128,10 @@ class SweepConfig:
             raise ValueError(f"mode {self.mode!r} is unknown: use one of {MODES}")
         if self.scenario not in scenarios.SCENARIOS:
             raise ValueError(f"scenario {self.scenario!r} is unknown: use one of {scenarios.SCENARIOS}")
-        if self.redesign_init not in ("hover", "lqr"):
-            raise ValueError(f"redesign_init {self.redesign_init!r} is unknown: use 'hover' or 'lqr'")
+        if self.redesign_init not in REDESIGN_INITS:
+            raise ValueError(f"redesign_init {self.redesign_init!r} is unknown: use one of {REDESIGN_INITS}")
+        if self.design_chains not in (1, 2):
+            raise ValueError(f"design_chains = {self.design_chains!r} must be 1 or 2")
         if not self.masses or any(not m > 0 for m in self.masses):
             raise ValueError(f"masses = {self.masses!r} must be a non-empty list of positive kg")
         for name in ("runs_per_mass", "chunk_size", "max_iterations", "redesign_batch_size"):
@@ -123,7 +140,8 @@ class SweepConfig:
             raise ValueError(f"duration = {self.duration} s and ts = {self.ts} s give no whole step")
         for name in ("unstable_position_error_m", "unstable_angle_deg", "marginal_angle_deg",
                      "marginal_position_error_m", "marginal_window_s", "nominal_mass",
-                     "settled_position_error_m", "settled_angle_error_deg"):
+                     "settled_position_error_m", "settled_angle_error_deg", "tolerance",
+                     "redesign_tolerance"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} = {getattr(self, name)!r} must be > 0")
         for name in ("position_disturbance_m", "angle_disturbance_deg", "velocity_disturbance_m_s",
@@ -175,8 +193,11 @@ def run_problem(config: SweepConfig, params: Params, initial_state=None, dtype=N
                                       initial_state=initial_state, dtype=dtype)
 
 
-def solver_config(config: SweepConfig, devices=()) -> ilqr.ILQRConfig:
+def solver_config(config: SweepConfig, devices=(), tolerance=None) -> ilqr.ILQRConfig:
     """The iLQR settings of the sweep's designs; `devices`: the mesh a redesign solve runs on, one per device.
+
+    `tolerance` defaults to `config.tolerance` (the designs'); the redesign
+    mode's per-run solves pass `config.redesign_tolerance`.
 
     On several CPU devices each solve has one core, where 256-step chunks
     linearise fastest (`ILQRConfig.linearize_chunk`; measured:
@@ -185,7 +206,8 @@ def solver_config(config: SweepConfig, devices=()) -> ilqr.ILQRConfig:
     """
     one_core_each = len(devices) > 1 and all(d.platform == "cpu" for d in devices)
     return ilqr.ILQRConfig(ts=config.ts, integrator=config.integrator, max_iterations=config.max_iterations,
-                           tolerance=config.tolerance, control_curvature=not config.gauss_newton,
+                           tolerance=config.tolerance if tolerance is None else tolerance,
+                           control_curvature=not config.gauss_newton,
                            stationarity_check=not config.gauss_newton,
                            linearize_chunk=256 if one_core_each else ilqr.ILQRConfig.linearize_chunk)
 

@@ -1,10 +1,15 @@
 """The per-mass designs of a sweep: one iLQR design per payload mass, solved in mass order by continuation.
 
 Each design solves the sweep's problem from the scenario's nominal start
-(Table 4 for "hover") with its payload mass in the design model. The masses
-are taken in increasing order; the lightest is solved from the sweep's
-`design_init` guess (default the LQR guess), each next one from the previous
-(converged) design's law (`continuation_guess`). A mass above the hover
+(Table 4 for "hover") with its payload mass in the design model. One mass,
+the seed, is solved from the sweep's `design_init` guess (default the LQR
+guess), every other one from its converged neighbour's law
+(`continuation_guess`), along continuation chains (`chain_plan`): with
+`design_chains` 1 the seed is the lightest mass and one chain climbs from
+it; with 2 (the default) the seed is the middle feasible mass and two chains
+leave it, one down and one up, solved at the same time on two devices (one
+thread each) when the process has two, one after the other otherwise. The
+designs do not depend on the device count. A mass above the hover
 limit of the thrust limit (`params.max_payload`, 526.5 kg for Table 3) is not
 solved: its record says INFEASIBLE at once, with the reason, and its runs fly
 the nearest feasible design (`design_index`: the heaviest feasible one).
@@ -15,7 +20,9 @@ which the sharded batch indexes per run (`select_design`).
 
 from __future__ import annotations
 
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import jax
@@ -82,12 +89,39 @@ def continuation_guess(previous: ilqr.ILQRSolution, previous_params: Params,
     return ilqr.InitialGuess(previous.controls + shift[None], previous.states, previous.gains)
 
 
+class ChainPlan(NamedTuple):
+    """The order of the per-mass solves: a seed, then chains that each leave the seed one mass at a time."""
+
+    seed: float  # kg, solved from `design_init`
+    chains: tuple[tuple[float, ...], ...]  # masses in solve order; each chain's first is the seed's neighbour
+
+
+def chain_plan(feasible, chains: int = 2) -> ChainPlan:
+    """The continuation chains over the feasible masses (ascending, kg).
+
+    chains = 1: seed the lightest, one chain up through the others (the
+    order of a plain continuation). chains = 2: seed the middle mass
+    (index len // 2), one chain down to the lightest and one up to the
+    heaviest; each design is still warm-started from its converged
+    neighbour, and the two chains can run at the same time.
+    """
+    feasible = tuple(float(m) for m in feasible)
+    if chains == 1 or len(feasible) < 3:
+        return ChainPlan(feasible[0], (feasible[1:],) if len(feasible) > 1 else ())
+    mid = len(feasible) // 2
+    return ChainPlan(feasible[mid], (feasible[:mid][::-1], feasible[mid + 1:]))
+
+
 _COMPILED: dict = {}
 
 
-def _compiled(problem, solver, method):
-    """The jitted first guess and solve for these shapes, compiled once per process (seconds spent)."""
-    key = (solver, method, str(jax.tree.map(lambda x: (np.shape(x), str(jnp.result_type(x))), problem)))
+def _compiled(problem, solver, method, device):
+    """The jitted first guess and solve for these shapes on `device`, compiled once per process (seconds).
+
+    Called inside `jax.default_device(device)`: the executables run there.
+    """
+    key = (solver, method, device.id,
+           str(jax.tree.map(lambda x: (np.shape(x), str(jnp.result_type(x))), problem)))
     if key in _COMPILED:
         return _COMPILED[key], 0.0
     start = time.perf_counter()
@@ -102,15 +136,56 @@ def _record(mass, design_mass, status, iterations=0, cost=None, solve_s=0.0, war
             "iterations": iterations, "cost": cost, "solve_s": solve_s, "warm_started": warm}
 
 
-def solve_designs(config: SweepConfig, dtype=None,
-                  progress: ProgressCallback | None = None) -> tuple[MassDesigns, list[dict], float]:
-    """Solve the sweep's per-mass designs in mass order by continuation.
+class _Chain:
+    """Solves masses one after another on one device, each from the previous converged design."""
+
+    def __init__(self, config, solver, dtype, device, report):
+        self.config, self.solver, self.dtype, self.device, self.report = config, solver, dtype, device, report
+
+    def prepare(self, mass) -> float:
+        """Compile (or fetch) this device's first guess and solve (the same for every mass): seconds."""
+        with jax.default_device(self.device):
+            return _compiled(run_problem(self.config, self.config.params.replace(m3=mass), dtype=self.dtype),
+                      self.solver, self.config.design_init, self.device)[1]
+
+    def run(self, masses, previous=None) -> list:
+        """[(mass, record, solution on the host)] in solve order; `previous`: (params, solution) or None."""
+        done = []
+        with jax.default_device(self.device):
+            for mass in masses:
+                params = self.config.params.replace(m3=mass)
+                problem = run_problem(self.config, params, dtype=self.dtype)
+                method = self.config.design_init
+                (first_guess, solve), _ = _compiled(problem, self.solver, method, self.device)
+                start = time.perf_counter()
+                warm = previous is not None and int(previous[1].status) == ilqr.SolverStatus.CONVERGED
+                guess = continuation_guess(previous[1], previous[0], params) if warm else first_guess(problem)
+                ilqr.validate_problem(problem, guess)
+                solution = jax.tree.map(np.asarray, jax.block_until_ready(solve(problem, guess)))
+                solve_s = time.perf_counter() - start
+                status = ilqr.SolverStatus(int(solution.status))
+                record = _record(mass, mass, status, int(solution.iterations), float(solution.cost), solve_s,
+                                 warm)
+                done.append((mass, record, solution))
+                previous = params, solution
+                self.report(f"{mass:g} kg: {status.label} after {int(solution.iterations)} iterations in "
+                            f"{solve_s:.2f} s" + (" (warm start)" if warm else ""))
+        return done
+
+
+def solve_designs(config: SweepConfig, dtype=None, progress: ProgressCallback | None = None,
+                  devices=None) -> tuple[MassDesigns, list[dict], float]:
+    """Solve the sweep's per-mass designs by continuation along `chain_plan(feasible, config.design_chains)`.
 
     Args:
         config: the sweep (its masses, scenario, horizon, solver settings,
-            `design_init` for the first design).
+            `design_init` for the seed, `design_chains`).
         dtype: float dtype of the problems; default JAX's default float.
-        progress: called with a `ProgressEvent` per design.
+        progress: called with a `ProgressEvent` per design (from the
+            chains' threads when they run at the same time).
+        devices: the devices the chains run on, one chain per device
+            (default this process's `jax.local_devices()`); with one, the
+            chains run one after the other. The designs are the same.
 
     Returns:
         (designs, records, compile_s): the feasible designs stacked
@@ -118,7 +193,8 @@ def solve_designs(config: SweepConfig, dtype=None,
         ({payload_mass_kg, design_mass_kg (the design its runs fly), status,
         status_code, status_message, reason (None unless infeasible),
         iterations, cost (None when not solved), solve_s (s, compile apart),
-        warm_started}) and the seconds spent compiling.
+        warm_started}) and the seconds spent compiling (each device its
+        own executables).
 
     Only a converged design seeds the next one: after a design that did not
     converge, the next starts from `design_init` again, so one bad solve
@@ -134,34 +210,43 @@ def solve_designs(config: SweepConfig, dtype=None,
     if not feasible:
         raise ValueError(f"every payload mass {masses} kg is above the hover limit of "
                          f"{float(max_payload(config.params)):.1f} kg: there is no design to fly")
-    solutions, records, previous, compile_s = [], [], None, 0.0
-    for i, mass in enumerate(masses):
-        params = config.params.replace(m3=mass)
-        reason = infeasibility(params)
+    devices = list(jax.local_devices() if devices is None else devices)
+    count, lock = [0], threading.Lock()
+
+    def report(message):
+        with lock:
+            count[0] += 1
+            notify(progress, "montecarlo", count[0], len(masses), "design", message)
+
+    records = {}
+    for mass in masses:
+        reason = infeasibility(config.params.replace(m3=mass))
         if reason is not None:
-            records.append(_record(mass, feasible[-1], ilqr.SolverStatus.INFEASIBLE, reason=reason))
-            notify(progress, "montecarlo", i + 1, len(masses), "design",
-                   f"{mass:g} kg: infeasible, not solved")
-            continue
-        problem = run_problem(config, params, dtype=dtype)
-        (first_guess, solve), seconds = _compiled(problem, solver, config.design_init)
-        compile_s += seconds
-        start = time.perf_counter()
-        warm = previous is not None and previous[1].solver_status == ilqr.SolverStatus.CONVERGED
-        guess = continuation_guess(previous[1], previous[0], params) if warm else first_guess(problem)
-        ilqr.validate_problem(problem, guess)
-        solution = jax.block_until_ready(solve(problem, guess))
-        solve_s = time.perf_counter() - start
-        status = solution.solver_status
-        records.append(_record(mass, mass, status, int(solution.iterations), float(solution.cost), solve_s,
-                               warm))
-        solutions.append(solution)
-        previous = params, solution
-        notify(progress, "montecarlo", i + 1, len(masses), "design",
-               f"{mass:g} kg: {status.label} after {int(solution.iterations)} iterations in {solve_s:.2f} s"
-               + (" (warm start)" if warm else ""))
-    stacked = jax.tree.map(lambda *fields: jnp.stack(fields), *solutions)
-    return MassDesigns(jnp.asarray(feasible, stacked.cost.dtype), stacked), records, compile_s
+            records[mass] = _record(mass, feasible[-1], ilqr.SolverStatus.INFEASIBLE, reason=reason)
+            report(f"{mass:g} kg: infeasible, not solved")
+    plan = chain_plan(feasible, config.design_chains)
+    workers = [_Chain(config, solver, dtype, device, report) for device in devices[:max(1, len(plan.chains))]]
+    start = time.perf_counter()
+    compiled = _each(lambda worker: worker.prepare(plan.seed), workers)  # each device its own, together
+    compile_s = time.perf_counter() - start if any(compiled) else 0.0
+    ((seed_mass, seed_record, seed),) = workers[0].run([plan.seed])
+    seeded = config.params.replace(m3=seed_mass), seed
+    chains = _each(lambda item: workers[item[0] % len(workers)].run(item[1], seeded),
+                   list(enumerate(plan.chains)), parallel=len(workers) > 1)
+    solved = {seed_mass: (seed_record, seed)}
+    solved.update({mass: (record, solution) for chain in chains for mass, record, solution in chain})
+    records.update({mass: record for mass, (record, _) in solved.items()})
+    stacked = jax.tree.map(lambda *fields: jnp.asarray(np.stack(fields)), *(solved[m][1] for m in feasible))
+    return MassDesigns(jnp.asarray(feasible, stacked.cost.dtype), stacked), [records[m] for m in masses], \
+        compile_s
+
+
+def _each(fn, items, parallel=None) -> list:
+    """[fn(item) for item in items], in one thread per item when `parallel` (default: more than one item)."""
+    if not (len(items) > 1 if parallel is None else parallel):
+        return [fn(item) for item in items]
+    with ThreadPoolExecutor(len(items)) as pool:
+        return list(pool.map(fn, items))
 
 
 def design_summary(records: list[dict]) -> dict:

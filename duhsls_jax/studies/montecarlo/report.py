@@ -9,7 +9,6 @@ finished sweep without rerunning it.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -17,6 +16,7 @@ import numpy as np
 
 from ...control import ilqr
 from .. import metrics
+from ..files import write_json, write_text
 from .config import SweepConfig, run_masses
 
 VERDICTS = ("stable", "offset", "marginally stable", "unstable")  # in order of severity
@@ -146,8 +146,8 @@ _CSV_COLUMNS = ("run_index", "payload_mass_kg", "run", "position_error_m", "thet
 def write_outputs(out: Path, config, runs, states0, masses, report) -> None:
     """montecarlo.json (`report`), montecarlo_runs.csv (a row per run: metrics, the mass its law was
     designed for, verdict and rule, initial state `states0` (num_runs, 14), mass `masses` (num_runs,)),
-    figure12.png and table6.md, in `out`."""
-    (out / "montecarlo.json").write_text(json.dumps(report, indent=2) + "\n")
+    figure12.png and table6.md, in `out`, each written whole (`studies.files`)."""
+    write_json(out / "montecarlo.json", report)
     rules = verdict_rules(config, runs)
     header = ",".join(_CSV_COLUMNS) + "," + ",".join(f"initial_{i}" for i in range(states0.shape[1]))
     lines = [header]
@@ -161,9 +161,9 @@ def write_outputs(out: Path, config, runs, states0, masses, report) -> None:
                f"{report['masses'][f'{masses[i]:g}']['design_mass_kg']:g}", VERDICTS[_RULE_VERDICT[rules[i]]],
                RULES[rules[i]][0]]
         lines.append(",".join(str(v) for v in row) + "," + ",".join(repr(float(x)) for x in states0[i]))
-    (out / "montecarlo_runs.csv").write_text("\n".join(lines) + "\n")
+    write_text(out / "montecarlo_runs.csv", "\n".join(lines) + "\n")
     figure12(report, out / "figure12.png")
-    (out / "table6.md").write_text(table6_markdown(report) + "\n")
+    write_text(out / "table6.md", table6_markdown(report) + "\n")
 
 
 def _per_mass_series(report, *path):
@@ -223,8 +223,10 @@ def figure12(report: dict, path) -> Path:
                  f"+-{s['angle_disturbance_deg']:g} deg", fontsize=10)
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path, dpi=110)
+    partial = path.with_name(path.name + ".partial")
+    fig.savefig(partial, dpi=110, format="png")
     plt.close(fig)
+    partial.replace(path)
     return path
 
 

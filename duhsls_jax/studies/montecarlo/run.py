@@ -2,40 +2,40 @@
 
 A sweep is data (`config.SweepConfig`: payload masses, runs per mass, the
 distribution of the initial disturbances, the horizon, the mode and the
-verdict rule); its designs (robust: one; per-mass: one per mass, `permass`)
+verdict rule); its designs (robust: one; per-mass and redesign: one per mass,
+`permass`, the redesign runs' warm starts)
 are solved first and saved, then its runs are evaluated chunk by chunk,
 batched and sharded over every device (`batch`), each chunk saved as it
 finishes; the report (verdicts, statistics, Table 6, Figure 12) is
 `report`'s.
 
-Running on a cluster. Start one process per host, each seeing its local
-accelerators, call `jax.distributed.initialize()` (coordinator address,
-process count and id from the environment or arguments) before anything else,
-then call `run_sweep` with the same config and output directory in every
-process: the mesh spans every host's devices, each process builds the same
-inputs (the draws are deterministic), each chunk is split across all
-devices (`jax.shard_map`: each device runs its share, its iLQR loops
-included, independently) and the per-run metrics are gathered to every
-process, and only process 0
-writes files. The output directory must be on a shared file system so that
-a restarted job resumes from the chunks already written. On one machine with
-several GPUs nothing changes; on CPU, expose cores as devices with
-`jax.config.update("jax_num_cpu_devices", N)` before JAX computes anything
-(`duhsls montecarlo --devices N` does this).
+Running on a cluster (docs/montecarlo.md, "Running on a cluster"). Start
+one process per host, each seeing its local devices, call
+`jax.distributed.initialize()` (coordinator address, process count and id)
+before anything else (`duhsls montecarlo --coordinator ... --num-processes
+... --process-id ...` does), then call `run_sweep` with the same config and
+output directory in every process: the mesh spans every process's devices,
+each process builds the same inputs (the draws are deterministic), solves or
+loads the per-mass designs and takes process 0's, each chunk is split across
+all devices (`jax.shard_map`: each device runs its share, its iLQR loops
+included, independently), the per-run metrics are gathered to every process,
+and only process 0 writes files. The output directory must be on a shared
+file system so that a restarted job resumes from the chunks already
+written. On one machine with several GPUs nothing changes; on CPU, expose
+cores as devices with `jax.config.update("jax_num_cpu_devices", N)` before
+JAX computes anything (`duhsls montecarlo --devices N` does this).
 
 Outputs in the output directory: `chunks/chunk_NNNN.npz` (per-run metrics,
 written as each chunk finishes, with a settings hash; a rerun skips the
 chunks that match and recomputes the rest), `design.npz` (robust mode) or
-`designs.npz` (per-mass mode), with the settings hash, `montecarlo.json` (see
+`designs.npz` (per-mass and redesign modes), with the settings hash, `montecarlo.json` (see
 `run_sweep`), `montecarlo_runs.csv`, `figure12.png` and `table6.md`
 (`report`: verdicts, statistics, Table 6, Figure 12).
 """
 from __future__ import annotations
 
 import hashlib
-import io
 import json
-import os
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -46,6 +46,7 @@ import numpy as np
 from jax.sharding import Mesh
 
 from ...control import ilqr
+from ..files import save_npz
 from ..progress import ProgressCallback, notify
 from .batch import RunMetrics, evaluate_chunk
 from .config import SweepConfig, design_nominal, disturbance_half_widths, initial_states, run_masses
@@ -94,22 +95,13 @@ def _load_chunk(path: Path, digest: str, indices: np.ndarray):
     return loaded
 
 
-def _save_npz(path: Path, **arrays) -> None:
-    """Write atomically: an interrupted write leaves no half file that could pass as done."""
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    partial = path.with_name(path.name + ".partial")
-    partial.write_bytes(buffer.getvalue())
-    os.replace(partial, path)
-
-
 class _Designs(NamedTuple):
     """What a sweep flies and what its report says about it."""
 
-    design: object  # robust: an ILQRSolution; per-mass: a MassDesigns; redesign: None
+    design: object  # robust: an ILQRSolution; per-mass and redesign: a MassDesigns
     summary: dict | None  # montecarlo.json's "design"
-    records: dict  # per-mass: {"<kg>": that mass's design record}
-    solve_s: float  # solving in this call (robust: compile included), s
+    records: dict  # per-mass and redesign: {"<kg>": that mass's design record}
+    solve_s: float  # solving in this call, wall clock (robust: compile included), s
     compile_s: float  # compiling the per-mass designs in this call, s
 
 
@@ -132,7 +124,7 @@ def _robust_design(config, out: Path, digest, dtype, writer, progress) -> _Desig
         solution = jax.block_until_ready(design_nominal(config, dtype))
         elapsed = time.perf_counter() - start
         if writer:
-            _save_npz(path, settings_hash=digest, **{k: np.asarray(v) for k, v in solution._asdict().items()})
+            save_npz(path, settings_hash=digest, **{k: np.asarray(v) for k, v in solution._asdict().items()})
     summary = {"status": ilqr.status_name(solution.status), "iterations": int(solution.iterations),
                "cost": float(solution.cost), "payload_mass_kg": config.nominal_mass}
     return _Designs(solution, summary, {}, elapsed, 0.0)
@@ -142,7 +134,12 @@ _SOLUTION_KEYS = tuple("solution_" + name for name in ilqr.ILQRSolution._fields)
 
 
 def _mass_designs(config, out: Path, digest, dtype, writer, progress) -> _Designs:
-    """The per-mass designs, loaded from out/designs.npz when it matches, else solved (and saved)."""
+    """The per-mass designs, loaded from out/designs.npz when it matches, else solved (and saved).
+
+    Under `jax.distributed` every process solves them (or loads them) on its
+    own devices and then takes process 0's, so every device flies the
+    designs that process 0 writes.
+    """
     path = out / "designs.npz"
     stored = _load_npz(path, digest, ("masses", "records") + _SOLUTION_KEYS)
     if stored is not None:
@@ -150,14 +147,39 @@ def _mass_designs(config, out: Path, digest, dtype, writer, progress) -> _Design
         records, compile_s = json.loads(str(stored["records"])), 0.0
         solve_s = 0.0
     else:
+        start = time.perf_counter()
         designs, records, compile_s = solve_designs(config, dtype, progress)
-        solve_s = sum(r["solve_s"] for r in records)
+        solve_s = time.perf_counter() - start - compile_s
         if writer:
-            _save_npz(path, settings_hash=digest, masses=np.asarray(designs.masses),
-                      records=json.dumps(records),
-                      **{key: np.asarray(v) for key, v in zip(_SOLUTION_KEYS, designs.solutions)})
+            save_npz(path, settings_hash=digest, masses=np.asarray(designs.masses),
+                     records=json.dumps(records),
+                     **{key: np.asarray(v) for key, v in zip(_SOLUTION_KEYS, designs.solutions)})
+    if jax.process_count() > 1:  # process 0's designs, bit for bit (an all-gather copies, a psum would not)
+        from jax.experimental import multihost_utils
+
+        gathered = multihost_utils.process_allgather(jax.tree.map(np.asarray, designs), tiled=False)
+        designs = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[0]), gathered)
     by_mass = {f"{r['payload_mass_kg']:g}": r for r in records}
     return _Designs(designs, design_summary(records), by_mass, solve_s, compile_s)
+
+
+def solve_summary(runs: dict) -> dict:
+    """The redesign mode's per-run solves at a glance (runs: the `RunMetrics` fields, NumPy).
+
+    {"runs", "solved" (runs whose own problem was solved), "not_solved"
+    (infeasible payloads: no solve), "statuses" {label: runs}, "iterations":
+    {mean, median, max, total, at_cap} over the solved runs}.
+    """
+    status = np.asarray(runs["solver_status"]).astype(int)
+    solved = status != ilqr.SolverStatus.INFEASIBLE
+    iterations = np.asarray(runs["solver_iterations"])[solved].astype(float)
+    statuses = {ilqr.status_name(code): int(np.sum(status == code)) for code in np.unique(status)}
+    stats = ({"mean": float(iterations.mean()), "median": float(np.median(iterations)),
+              "max": int(iterations.max()), "total": int(iterations.sum())} if iterations.size else
+             {"mean": None, "median": None, "max": None, "total": 0})
+    return {"runs": int(status.size), "solved": int(solved.sum()), "not_solved": int((~solved).sum()),
+            "statuses": statuses,
+            "iterations": stats | {"at_cap": int(np.sum(status == ilqr.SolverStatus.ITERATION_LIMIT))}}
 
 
 def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None = None, devices=None,
@@ -175,17 +197,23 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
 
     Returns:
         {"settings", "verdict_rules" ({rule: meaning}), "design" (robust:
-        the design's status, iterations, cost, payload; per-mass:
-        `permass.design_summary`; redesign: null), "masses": {"<kg>":
+        the design's status, iterations, cost, payload; per-mass and
+        redesign: `permass.design_summary` of the per-mass designs),
+        "solves" (redesign mode only: `solve_summary` of the runs' solves),
+        "masses": {"<kg>":
         {"position_error_m" and "theta1_error_deg": {mean, std, ci95_low,
         ci95_high, count, excluded}, "max_thrust_N": {P1, P2}, "status",
         "verdict_rule", "rules", "counts": {stable, offset, marginal,
         unstable, diverged}, "runs", "converged", "saturated",
-        "design_mass_kg" (the mass the flown law was designed for) and, in
-        per-mass mode, "design" (the mass's `permass.solve_designs` record:
-        status, reason, iterations, cost, solve_s, warm_started)}},
-        "timing_s": {design, compile, simulate, total (s); per-mass mode
-        also design_compile, included in compile}}. NaN is written as null.
+        "design_mass_kg" (the mass the flown law was designed for: in
+        redesign mode the run's own, or for an infeasible payload the
+        design it flies) and, in per-mass and redesign modes, "design" (the
+        mass's `permass.solve_designs` record: status, reason, iterations,
+        cost, solve_s, warm_started); redesign mode also "solves"
+        (`solve_summary` of the mass's runs)}}, "timing_s": {design (the
+        designs' wall clock, compile apart), compile, simulate, total (s);
+        per-mass and redesign modes also design_compile, included in
+        compile}}. NaN is written as null.
     """
     total_start = time.perf_counter()
     dtype = np.dtype(dtype or jnp.result_type(float))
@@ -202,10 +230,10 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
     designs = _Designs(None, None, {}, 0.0, 0.0)
     if config.mode == "robust":
         designs = _robust_design(config, out, digest, dtype, writer, progress)
-    elif config.mode == "per-mass":
+    else:
         designs = _mass_designs(config, out, digest, dtype, writer, progress)
     timing = {"design": designs.solve_s, "compile": designs.compile_s, "simulate": 0.0}
-    if config.mode == "per-mass":
+    if config.mode != "robust":
         timing["design_compile"] = designs.compile_s
     results = []
     for c in range(n_chunks):
@@ -222,7 +250,7 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
         timing["compile"] += compile_s
         timing["simulate"] += elapsed
         if writer:
-            _save_npz(path, settings_hash=digest, run_index=indices, devices=len(devices), **values)
+            save_npz(path, settings_hash=digest, run_index=indices, devices=len(devices), **values)
         results.append(values)
         notify(progress, "montecarlo", c + 1, n_chunks, "chunk",
                f"runs {indices[0]}-{indices[-1]} ({masses[indices[0]]:g}-{masses[indices[-1]]:g} kg) on "
@@ -239,12 +267,16 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
 
 def _report(config, runs, designs: _Designs, digest, dtype, devices, timing) -> dict:
     per_mass = summarise(config, runs)
+    masses = run_masses(config)
     for key, row in per_mass.items():
-        if config.mode == "per-mass":
-            row["design"] = designs.records[key]
-            row["design_mass_kg"] = designs.records[key]["design_mass_kg"]
-        else:
-            row["design_mass_kg"] = config.nominal_mass if config.mode == "robust" else float(key)
+        if config.mode == "robust":
+            row["design_mass_kg"] = config.nominal_mass
+            continue
+        row["design"] = designs.records[key]
+        row["design_mass_kg"] = designs.records[key]["design_mass_kg"]
+        if config.mode == "redesign":  # a feasible run's law is its own solve, for its own mass
+            row["solves"] = solve_summary({k: np.asarray(runs[k])[masses == float(key)]
+                                           for k in ("solver_status", "solver_iterations")})
     settings = config.to_dict() | {
         "settings_hash": digest, "dtype": str(dtype), "devices": len(devices),
         "device_kind": devices[0].device_kind, "platform": devices[0].platform,
@@ -252,5 +284,8 @@ def _report(config, runs, designs: _Designs, digest, dtype, devices, timing) -> 
         "disturbance": "independent uniform offsets on the initial state, half-widths (SI) "
                        + str(disturbance_half_widths(config).round(6).tolist()),
     }
-    return json_safe({"settings": settings, "verdict_rules": rule_descriptions(config),
-                      "design": designs.summary, "masses": per_mass, "timing_s": timing})
+    report = {"settings": settings, "verdict_rules": rule_descriptions(config), "design": designs.summary,
+              "masses": per_mass, "timing_s": timing}
+    if config.mode == "redesign":
+        report["solves"] = solve_summary(runs)
+    return json_safe(report)
