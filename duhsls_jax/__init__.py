@@ -19,6 +19,7 @@ from .control.ilqr import ILQRProblem as ILQRProblem
 from .control.ilqr import ILQRSolution as ILQRSolution
 from .control.ilqr import InitialGuess as InitialGuess
 from .control.ilqr import SolverStatus as SolverStatus
+from .control.ilqr import design as design
 from .model import paper_equations as paper_equations
 from .model import simulation as simulation
 from .model.discretisation import Discretisation as Discretisation
@@ -88,6 +89,7 @@ __all__ = [
     "body_positions",
     "constant_wind",
     "control_limits",
+    "design",
     "energy",
     "euler",
     "gust_wind",

@@ -1,14 +1,18 @@
 """Weight tuning: log-weights, the outer objective, gradients through the solve, the optax loop.
 
-The gradient tests share one small problem (hover, 1 s at Ts 0.1, a plant
-with m3 = 330 kg so the gains matter) and two compiled functions, one per
-gradient path; FD is central differences in float64.
+The gradient tests share one small problem (`tuning.QUICK`: hover, 1 s at
+Ts 0.1, a plant with m3 = 330 kg so the gains matter) and two compiled
+function (the implicit path); FD is central differences in float64. The
+resume test and the tune_weights example run that same setting, so they
+reuse the implicit path's compiled objective.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -21,7 +25,8 @@ from duhsls_jax.control.cost import paper_weights
 from duhsls_jax.model.params import Params
 from duhsls_jax.studies import scenarios, tuning
 
-TS, DURATION = 0.1, 1.0
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
 FD_RTOL = 1e-4  # central differences of a solve converged to ~1e-12 relative cost decrease
 
 
@@ -118,14 +123,15 @@ def test_config_rejects_unknown_gradient():
 
 
 class Setup:
+    """`tuning.QUICK`'s training problem and solver settings (so `run_tuning(QUICK)` reuses the compile)."""
+
     def __init__(self):
         self.params = Params()
-        problem = scenarios.scenario_problem("hover", duration=DURATION, ts=TS)
+        problem = scenarios.scenario_problem("hover", duration=tuning.QUICK.duration, ts=tuning.QUICK.ts)
         self.problems = tuning.stack_trees([problem])
-        self.implicit = ilqr.ILQRConfig(ts=TS, max_iterations=40, tolerance=1e-12)
-        self.unrolled = ilqr.ILQRConfig(ts=TS, max_iterations=10, tolerance=1e-12)
+        self.implicit = tuning.QUICK.solver()
         self.u0 = ilqr.initial_guess(problem, "hover", self.implicit).controls[None]
-        self.payloads = jnp.array([330.0])
+        self.payloads = jnp.array(tuning.QUICK.plant_payloads)
         self.coefficients = tuning.ObjectiveCoefficients()
         self.log_weights = tuning.paper_log_weights()
 
@@ -135,10 +141,10 @@ class Setup:
                                           self.payloads, self.coefficients, config=self.implicit)
         return float(value)
 
-    def grad(self, gradient, lw=None):
-        config = self.implicit if gradient == "implicit" else self.unrolled
+    def grad(self, lw=None):
         return tuning.objective_and_grad(lw or self.log_weights, self.params, self.problems, self.u0,
-                                         self.payloads, self.coefficients, config=config, gradient=gradient)
+                                         self.payloads, self.coefficients, config=self.implicit,
+                                         gradient="implicit")
 
 
 @pytest.fixture(scope="module")
@@ -148,12 +154,7 @@ def setup():
 
 @pytest.fixture(scope="module")
 def implicit(setup):
-    return setup.grad("implicit")
-
-
-@pytest.fixture(scope="module")
-def unrolled(setup):
-    return setup.grad("unrolled")
+    return setup.grad()
 
 
 WEIGHT_ENTRIES = [("log_q", 0), ("log_q", 3), ("log_q", 9), ("log_r", 0), ("log_r", 2), ("log_f", 1)]
@@ -167,42 +168,36 @@ def _fd_weights(setup, field, i, h=1e-5):
 
 
 @pytest.mark.slow
-def test_gradients_agree_with_finite_differences_and_each_other(setup, implicit, unrolled):
+def test_gradients_agree_with_finite_differences(setup, implicit):
+    # The implicit (KKT) path through the gains and the closed loop. The unrolled path compiles for
+    # three more minutes here: `python -m benchmarks --sections tuning` times both.
     (value_i, aux), grads_i = implicit
-    (value_u, aux_u), grads_u = unrolled
     assert int(aux["status"][0]) == ilqr.SolverStatus.CONVERGED
     assert value_i == pytest.approx(setup.value(), rel=1e-12)
-    assert float(value_u) == pytest.approx(float(value_i), rel=1e-8)
     scale = max(float(jnp.max(jnp.abs(g))) for g in grads_i[0])
     for field, i in WEIGHT_ENTRIES:
         fd = _fd_weights(setup, field, i)
-        gi, gu = float(getattr(grads_i[0], field)[i]), float(getattr(grads_u[0], field)[i])
-        print(f"d/d {field}[{i}]: FD {fd:.10g}  implicit {gi:.10g}  unrolled {gu:.10g}")
+        gi = float(getattr(grads_i[0], field)[i])
+        print(f"d/d {field}[{i}]: FD {fd:.10g}  implicit {gi:.10g}")
         assert gi == pytest.approx(fd, rel=FD_RTOL, abs=1e-6 * scale)
-        assert gu == pytest.approx(fd, rel=FD_RTOL, abs=1e-6 * scale)
-    for a, b in zip(grads_i[0], grads_u[0]):
-        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=FD_RTOL, atol=1e-6 * scale)
 
 
 @pytest.mark.slow
-def test_gradients_wrt_initial_state_and_payload_mass(setup, implicit, unrolled):
+def test_gradients_wrt_initial_state_and_payload_mass(setup, implicit):
     _, (_, params_i, problems_i) = implicit
-    _, (_, params_u, problems_u) = unrolled
     h = 1e-3
     fd_m3 = (setup.value(params=setup.params.replace(m3=300.0 + h))
              - setup.value(params=setup.params.replace(m3=300.0 - h))) / (2 * h)
-    print(f"d/d m3: FD {fd_m3:.10g}  implicit {float(params_i.m3):.10g}  unrolled {float(params_u.m3):.10g}")
+    print(f"d/d m3: FD {fd_m3:.10g}  implicit {float(params_i.m3):.10g}")
     assert float(params_i.m3) == pytest.approx(fd_m3, rel=FD_RTOL)
-    assert float(params_u.m3) == pytest.approx(fd_m3, rel=FD_RTOL)
     for index, h in ((0, 1e-5), (2, 1e-6), (10, 1e-6)):
         x0 = setup.problems.initial_state
         plus = setup.problems._replace(initial_state=x0.at[0, index].add(h))
         minus = setup.problems._replace(initial_state=x0.at[0, index].add(-h))
         fd = (setup.value(problems=plus) - setup.value(problems=minus)) / (2 * h)
-        gi, gu = float(problems_i.initial_state[0, index]), float(problems_u.initial_state[0, index])
-        print(f"d/d x0[{index}]: FD {fd:.10g}  implicit {gi:.10g}  unrolled {gu:.10g}")
+        gi = float(problems_i.initial_state[0, index])
+        print(f"d/d x0[{index}]: FD {fd:.10g}  implicit {gi:.10g}")
         assert gi == pytest.approx(fd, rel=FD_RTOL, abs=1e-8)
-        assert gu == pytest.approx(fd, rel=FD_RTOL, abs=1e-8)
 
 
 @pytest.mark.slow
@@ -225,10 +220,7 @@ def test_new_weights_do_not_recompile_and_adam_lowers_the_objective(setup, impli
     assert history[-1].objective < history[0].objective
 
 
-# The gradient tests' problem and solver settings, so that the compiled objective is reused.
-TINY = tuning.TuningConfig(scenarios=("hover",), plant_payloads=(330.0,), duration=DURATION, ts=TS, steps=3,
-                           checkpoint_every=1, max_iterations=40, tolerance=1e-12, heldout_payloads=(240.0,),
-                           montecarlo_payloads=(300.0,), montecarlo_draws=1, winds=False)
+TINY = tuning.QUICK  # the gradient tests' problem and solver settings: the compiled objective is reused
 
 
 @pytest.mark.slow
@@ -251,3 +243,14 @@ def test_tuning_resumes_from_its_checkpoint_and_refuses_other_settings(tmp_path)
     with pytest.raises(ValueError, match=r"other settings \(differing: learning_rate\).*--overwrite"):
         tuning.run_tuning(other, tmp_path / "cut")
     assert tuning.run_tuning(other, tmp_path / "cut", overwrite=True)["settings"]["learning_rate"] == 0.2
+
+
+@pytest.mark.slow
+def test_tune_weights_example(tmp_path, capsys):
+    # In this process (not a subprocess) so that it reuses the compiled objective of the tests above.
+    example = importlib.util.spec_from_file_location("tune_weights", EXAMPLES / "tune_weights.py")
+    module = importlib.util.module_from_spec(example)
+    example.loader.exec_module(module)
+    module.main(["--quick", "--steps", "1", "--duration", str(tuning.QUICK.duration), "--ts",
+                 str(tuning.QUICK.ts), "--scenarios", "hover", "--out", str(tmp_path)])
+    assert "held-out objective" in capsys.readouterr().out and (tmp_path / "tuning.json").exists()

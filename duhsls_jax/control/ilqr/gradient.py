@@ -1,21 +1,29 @@
-"""The iLQR design as a differentiable function of its problem: implicit and unrolled gradients.
+"""The iLQR design as a differentiable function of its problem: KKT, shooting and unrolled gradients.
 
-`design(problem, initial_controls, config, gradient)` solves the problem and
-returns what the online law needs (states, controls, gains), differentiable
-w.r.t. every field of `problem` (weights, initial state, reference, control
-reference, the design model's params such as the payload mass m3), two ways:
+`design(problem, config, gradient=..., initial=...)` solves the problem and
+returns what the online law needs (states, controls, gains) and the solver
+status, differentiable w.r.t. every array field of `problem` (weights,
+initial state, reference, control reference, control limits, the design
+model's params such as the payload mass m3), three ways:
 
+- "implicit" (default): `kkt.optimal_trajectory`, the normal solver forward,
+  and in reverse one time-varying LQR solve on the KKT system at the optimum
+  (states, controls and costates as variables, the dynamics as equality
+  constraints, the active limits fixed): exact at the optimum, and stable on
+  the paper's 50 s horizons because every backward recursion is a Riccati
+  one (`kkt` module doc);
+- "shooting": `optimal_controls`, the controls alone as variables, rolled
+  out open-loop; the implicit function theorem on grad_u J = 0 solved by
+  conjugate gradients. It needs the open-loop rollout, whose round-off grows
+  by e^(0.81 t): inaccurate beyond a few seconds (docs/tuning.md);
 - "unrolled": `ILQRConfig(differentiable=True, max_iterations=K)` and plain
-  reverse mode through K iterations;
-- "implicit": `optimal_controls`, a `jax.custom_vjp` whose forward pass is the
-  normal while-loop solver and whose backward pass applies the implicit
-  function theorem at the optimum (see its docstring).
+  reverse mode through K iterations.
 
-Either way the design's states are the rollout of its controls (single
-shooting: keep horizons short, the open-loop model is unstable; README,
-"Tuning the weights by gradient") and its gains are recomputed by one
-differentiable backward pass at the optimum (`_gains_at`), so the two paths
-differ only in how du*/dtheta is obtained. `tuning` optimises weights with it.
+The gains are recomputed by one differentiable backward pass at the optimum
+(`_gains_at`), so the paths differ only in how dX*/dtheta and du*/dtheta are
+obtained. A solve that did not converge gives NaN cotangents under
+"implicit" and "shooting" (the status is in the `Design`); the unrolled path
+differentiates its K iterations whatever they reached.
 """
 
 from __future__ import annotations
@@ -30,10 +38,11 @@ import jax.numpy as jnp
 from ...model.discretisation import linearize, rollout
 from ..cost import total_cost
 from ..lqr import riccati_backward
-from .solver import solve_unchecked
-from .types import ILQRConfig, ILQRProblem
+from .kkt import free_controls, optimal_trajectory
+from .solver import initial_guess, solve_unchecked
+from .types import ILQRConfig, ILQRProblem, SolverStatus
 
-GRADIENTS = ("implicit", "unrolled")
+GRADIENTS = ("implicit", "shooting", "unrolled")
 
 
 class Design(NamedTuple):
@@ -42,22 +51,17 @@ class Design(NamedTuple):
     states: jnp.ndarray  # X_opt (N + 1, 14)
     controls: jnp.ndarray  # u_opt (N, 4)
     gains: jnp.ndarray  # K (N, 4, 14) at the optimum
-    status: jnp.ndarray  # the solver's status code (as the controls' dtype under "implicit")
+    status: jnp.ndarray  # the solver's `SolverStatus` code (an integer array)
+    kkt_residual: jnp.ndarray  # relative stationarity residual at the design ("implicit"; NaN: not checked)
 
 
 def _stationarity(controls, problem: ILQRProblem, step):
-    """grad_u J(u; problem), J the cost of the rollout of u: zero at the optimum on the free set."""
+    """grad_u J(u; problem), J the cost of the open-loop rollout of u: zero at the optimum on the free set."""
     def cost(u):
         states = rollout(step, problem.initial_state, u, problem.params)
         return total_cost(states, u, problem.reference, problem.control_ref, problem.weights)
 
     return jax.grad(cost)(controls)
-
-
-def _free_set(problem, controls):
-    low, high = (b.astype(controls.dtype) for b in (problem.control_lower, problem.control_upper))
-    # The solver clips, so a clamped control equals its limit exactly.
-    return (controls > low[None]) & (controls < high[None])
 
 
 def _gauss_newton_solve(A, B, weights, rhs, free):
@@ -78,46 +82,40 @@ def _gauss_newton_solve(A, B, weights, rhs, free):
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def optimal_controls(problem: ILQRProblem, initial_controls, config: ILQRConfig):
-    """u* = argmin J(u; problem) by the normal iLQR solver, differentiable by the implicit function theorem.
+def optimal_controls(problem: ILQRProblem, initial, config: ILQRConfig):
+    """u* by the normal iLQR solver, differentiable by single shooting (`gradient="shooting"`).
 
     Returns (controls (N, 4), status as the controls' dtype).
 
     Backward pass. At the optimum the free (unclamped) controls satisfy
-    g(u*; theta) = grad_u J = 0, clamped ones have zero sensitivity. So
-    du*/dtheta = -H^{-1} dg/dtheta on the free set, H the Hessian of J w.r.t.
-    the free controls, and a cotangent u*-bar maps to
-    theta-bar = -(d/dtheta)(g(u*; theta) . v) with H v = u*-bar (free set).
-    H v = w is solved by conjugate gradients with exact Hessian-vector
-    products (`jax.jvp` of `jax.grad` through the rollout), preconditioned by
-    the Gauss-Newton Hessian, whose inverse is one LQR pass at the optimum
-    (`lqr.riccati_backward` with the clamped channels fixed at zero). Why:
-    a dense Hessian needs 4N Hessian-vector products (800 at 10 s, Ts 0.05),
-    plain CG is slow because thrust (N) and angle (rad) scales differ by
-    10^4, and Gauss-Newton is what iLQR itself uses, so it is close to H
-    near a small-residual optimum: CG then converges in a few iterations and
-    stays exact (the dynamics' second-order terms enter through the HVPs).
-    theta is the whole problem: weights, initial state, reference, control
-    reference and the design model's params; `initial_controls` gets a zero
-    cotangent (the optimum does not depend on where the solver started).
-    The accuracy is that of the forward solve: use a tight `config.tolerance`.
+    g(u*; theta) = grad_u J = 0, J the cost of the open-loop rollout of u;
+    clamped ones have zero sensitivity. So du*/dtheta = -H^{-1} dg/dtheta on
+    the free set, H the Hessian of J w.r.t. the free controls, and a
+    cotangent u*-bar maps to theta-bar = -(d/dtheta)(g(u*; theta) . v) with
+    H v = u*-bar (free set), solved by conjugate gradients with exact
+    Hessian-vector products (`jax.jvp` of `jax.grad` through the rollout),
+    preconditioned by the Gauss-Newton Hessian (one LQR pass). Every product
+    goes through the open-loop rollout and its adjoint, which amplify
+    round-off by e^(0.81 t) on this model: use "implicit" beyond a few
+    seconds (docs/tuning.md measures where this path fails). A solve that
+    did not converge gives NaN cotangents. `initial` gets a zero cotangent.
     """
-    solution = solve_unchecked(problem, initial_controls, dataclasses.replace(config, differentiable=False))
+    solution = solve_unchecked(problem, initial, dataclasses.replace(config, differentiable=False))
     return solution.controls, solution.status.astype(solution.controls.dtype)
 
 
-def _optimal_controls_fwd(problem, initial_controls, config):
-    controls, status = optimal_controls(problem, initial_controls, config)
-    return (controls, status), (problem, controls)
+def _optimal_controls_fwd(problem, initial, config):
+    controls, status = optimal_controls(problem, initial, config)
+    return (controls, status), (problem, initial, controls, status)
 
 
 def _optimal_controls_bwd(config, residuals, cotangents):
-    problem, controls = residuals
+    problem, initial, controls, status = residuals
     controls_bar, _ = cotangents
     step = config.step
-    free = _free_set(problem, controls)
+    free = free_controls(problem, controls)
     states = rollout(step, problem.initial_state, controls, problem.params)
-    A, B = linearize(step, states, controls, problem.params)
+    A, B = linearize(step, states, controls, problem.params, chunk=config.linearize_chunk)
     g = functools.partial(_stationarity, problem=problem, step=step)
 
     def hvp(v):
@@ -130,14 +128,21 @@ def _optimal_controls_bwd(config, residuals, cotangents):
     v, _ = jax.scipy.sparse.linalg.cg(hvp, w, M=precondition, tol=1e-12, maxiter=50)
     _, vjp = jax.vjp(lambda p: _stationarity(controls, p, step), problem)
     (problem_bar,) = vjp(-v)
-    return problem_bar, jnp.zeros_like(controls)
+    converged = jnp.round(status) == SolverStatus.CONVERGED
+    problem_bar = jax.tree.map(lambda x: jnp.where(converged, x, jnp.nan), problem_bar)
+    return problem_bar, jax.tree.map(jnp.zeros_like, initial)
 
 
 optimal_controls.defvjp(_optimal_controls_fwd, _optimal_controls_bwd)
 
 
 def _gains_at(problem: ILQRProblem, states, controls, step):
-    """K (N, 4, 14) of one differentiable backward pass at (states, controls), mu = 0, clamped rows 0."""
+    """K (N, 4, 14) of one differentiable Gauss-Newton backward pass at (states, controls), mu = 0.
+
+    The rows of clamped channels are zero (the box QP). Differentiated by
+    plain reverse mode: the Riccati recursion's adjoint runs through its
+    closed loop, which is stable.
+    """
     Q, R, F = problem.weights
     A, B = linearize(step, states, controls, problem.params)
     low, high = (b.astype(controls.dtype) for b in (problem.control_lower, problem.control_upper))
@@ -149,26 +154,63 @@ def _gains_at(problem: ILQRProblem, states, controls, step):
     return back.K
 
 
-def design(problem: ILQRProblem, initial_controls, config: ILQRConfig,
-           gradient: str = "implicit") -> Design:
-    """The iLQR design of `problem`, differentiable w.r.t. every field of `problem`.
+def _default_initial(problem: ILQRProblem, config: ILQRConfig):
+    """The LQR guess (closed loop, with its gains) for the DUH-SLS, else the control reference (open loop)."""
+    if config.dynamics is None:
+        return initial_guess(problem, "lqr", config)
+    return problem.control_ref
+
+
+def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit", *, initial=None) -> Design:
+    """The iLQR design of `problem`, differentiable w.r.t. every array field of `problem`.
+
+    Under `jax.jit`, make `config` and `gradient` static:
+    `jax.jit(design, static_argnames=("config", "gradient"))(problem, config, initial=guess)`.
 
     Args:
-        problem: weights, initial state, params, ... (all may be traced).
-        initial_controls: (N, 4) solver start (no gradient flows through it).
-        config: the solver settings; under "unrolled" `max_iterations` is the
-            number of unrolled iterations K.
-        gradient: "implicit" (`optimal_controls`) or "unrolled".
+        problem: weights, initial state, reference, params, ... (all may be traced).
+        config: the solver settings ("robust" variant for "implicit"); under
+            "unrolled" `max_iterations` is the number of unrolled iterations K.
+            The gradients are as accurate as the solve: use a tight
+            `tolerance` (1e-10 in the tests).
+        gradient: "implicit" (KKT, `kkt.optimal_trajectory`), "shooting"
+            (`optimal_controls`, short horizons only) or "unrolled".
+        initial: where the solver starts: an `InitialGuess` (warm start from
+            an earlier design: `InitialGuess(d.controls, d.states, d.gains)`)
+            or bare (N, 4) controls (replayed open-loop: short horizons only);
+            None: the LQR guess (`initial_guess(problem, "lqr", config)`), or
+            the control reference for a custom `config.dynamics`. No gradient
+            flows through it.
+
+    Returns:
+        Design(states, controls, gains, status, kkt_residual). Check
+        `status` (a `SolverStatus` code): under "implicit" and "shooting" a
+        solve that did not end CONVERGED gives NaN cotangents for every
+        field, and so does, under "implicit", a design whose `kkt_residual`
+        (`kkt.kkt_residual`) exceeds `kkt.KKT_TOLERANCE` (1e-6): a solver
+        that stopped far from the optimum, which the Newton polish could not
+        finish.
+
+    Raises:
+        ValueError: an unknown gradient, or a `config` that is not an `ILQRConfig`.
     """
-    step = config.step
-    initial_controls = jax.lax.stop_gradient(initial_controls)
-    if gradient == "implicit":
-        controls, status = optimal_controls(problem, initial_controls, config)
-        states = rollout(step, problem.initial_state, controls, problem.params)
-    elif gradient == "unrolled":
-        unrolled = dataclasses.replace(config, differentiable=True)
-        solution = solve_unchecked(problem, initial_controls, unrolled)
-        states, controls, status = solution.states, solution.controls, solution.status
-    else:
+    if not isinstance(config, ILQRConfig):
+        raise ValueError(f"config must be an ILQRConfig, not {type(config).__name__}: call "
+                         "design(problem, config, gradient=..., initial=...)")
+    if gradient not in GRADIENTS:
         raise ValueError(f"gradient {gradient!r} is unknown: use one of {GRADIENTS}")
-    return Design(states, controls, _gains_at(problem, states, controls, step), status)
+    step = config.step
+    initial = jax.lax.stop_gradient(_default_initial(problem, config) if initial is None else initial)
+    residual = jnp.full((), jnp.nan, problem.initial_state.dtype)
+    if gradient == "implicit":
+        states, controls, status, residual = optimal_trajectory(problem, initial, config)
+    elif gradient == "shooting":
+        controls, status = optimal_controls(problem, initial, config)
+        states = rollout(step, problem.initial_state, controls, problem.params)
+        status = jnp.round(status).astype(jnp.int32)
+    else:
+        unrolled = dataclasses.replace(config, differentiable=True)
+        solution = solve_unchecked(problem, initial, unrolled)
+        states, controls, status = solution.states, solution.controls, solution.status
+    return Design(states, controls, _gains_at(problem, states, controls, step), status,
+                  jax.lax.stop_gradient(residual))

@@ -9,7 +9,7 @@ log coordinates (`LogWeights`) by optax (`optimise`).
 Gradients of the score w.r.t. the weights (and the initial state and the
 design model's parameters, e.g. the payload mass m3) go through the solve
 by the implicit function theorem or by unrolled iterations
-(`design_gradient.design(..., gradient=...)`).
+(`ilqr.design(..., gradient=...)`).
 """
 
 from __future__ import annotations
@@ -165,7 +165,7 @@ def training_objective(log_weights: LogWeights, design_params: Params, problems:
 
     def one_scenario(problem, u0):
         problem = with_design_params(problem, weights, design_params)
-        design_ = design(problem, u0, config, gradient)
+        design_ = design(problem, config, gradient, initial=u0)
 
         def one_plant(m3):
             plant = dataclasses.replace(design_params, m3=m3)

@@ -99,8 +99,11 @@ class TuningConfig:
                                tolerance=self.tolerance)
 
 
-QUICK = TuningConfig(duration=1.0, ts=0.1, steps=3, max_iterations=30, unrolled_iterations=8,
-                     montecarlo_payloads=(260.0, 340.0), montecarlo_draws=2, winds=False)
+# A smoke run (`duhsls tune --quick`): the hover only, 1 s at Ts = 0.1 s, one plant, three steps, a small
+# held-out set without the wind cases. The tests use the same setting, so they compile its objective once.
+QUICK = TuningConfig(scenarios=("hover",), plant_payloads=(330.0,), duration=1.0, ts=0.1, steps=3,
+                     checkpoint_every=1, max_iterations=40, tolerance=1e-12, unrolled_iterations=10,
+                     heldout_payloads=(240.0,), montecarlo_payloads=(300.0,), montecarlo_draws=1, winds=False)
 
 
 def stack_trees(trees):
@@ -141,7 +144,7 @@ def heldout_evaluation(log_weights: LogWeights, config: TuningConfig, params: Pa
         problem = scenarios.scenario_problem(name, duration=config.duration, ts=config.ts, params=params,
                                              weights=weights)
         guess = ilqr.initial_guess(problem, "lqr", solver).controls
-        design_ = _design_jit(problem, guess, solver, "implicit")
+        design_ = _design_jit(problem, solver, "implicit", initial=guess)
         kwargs = {"ts": config.ts, "integrator": config.integrator}
         if name in config.scenarios:
             for m3 in config.heldout_payloads:

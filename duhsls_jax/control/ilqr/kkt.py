@@ -1,0 +1,437 @@
+"""Implicit gradients of the iLQR optimum in KKT form: one time-varying LQR solve per reverse pass.
+
+The optimal control problem (Eq. 15) with states, controls and costates as
+variables,
+
+    min J(x, u)  s.t.  x_0 = X_1 (the problem's initial state),
+                       x_{k+1} = F_d(x_k, u_k, t_k; params),
+                       u_kj = its limit where the solution is clamped,
+
+has the Lagrangian L = J + lambda_0' (X_1 - x_0) + sum_k lambda_{k+1}' (F_d(x_k, u_k) - x_{k+1})
+(+ the active limits' terms); its costates lambda_k are the value gradients
+V_x. At the optimum the KKT conditions G(z, theta) = 0 hold (z: states,
+controls, multipliers; theta: the problem data), and the implicit function
+theorem gives the vector-Jacobian product of z*(theta) for output cotangents
+(x-bar, u-bar):
+
+    [[H, C'], [C, 0]] [v; eta] = -[x-bar; u-bar; 0]     (the KKT matrix, symmetric)
+    theta-bar = d/dtheta [v' grad_z L(z*, lambda*; theta) + eta' c(z*; theta)]
+
+with H the Lagrangian's exact Hessian in (x, u) (Q, R, F plus
+sum_i lambda_{k+1,i} d^2 F_d,i / d(x_k, u_k)^2, `second_order_terms`) and C
+the constraints' Jacobian. That linear system is the KKT system of an
+equality-constrained QP in (v_x, v_u): min sum_k 1/2 [v_x; v_u]' H_k [v_x; v_u]
++ x-bar_k' v_xk + u-bar_k' v_uk (+ the terminal terms) subject to v_x0 = 0,
+v_x{k+1} = A_k v_xk + B_k v_uk and v_u = 0 on the clamped channels: a
+time-varying LQR problem, solved exactly by one Riccati backward pass and
+one forward pass (`solve_tvlqr`). Its multipliers are its value gradients,
+eta_k = P_k v_xk + p_k, read off the Riccati solution.
+
+No recursion runs backward through the dynamics except a Riccati one. The
+open-loop costate recursion eta_k = A_k' eta_{k+1} + q_k gives the same
+numbers in exact arithmetic, but A_k carries the open-loop hover's unstable
+eigenvalue (+0.81/s), so round-off grows along it by e^(0.81 t), about e^40
+over the paper's 50 s; the Riccati recursion runs through the closed loop
+A + B K instead. The problem's own costates lambda come the same way: the
+value gradient V_x = Q_x + K' Q_u of a backward pass (`optimal_costates`).
+
+The problem data's cotangents then follow by the chain rule (`kkt_cotangents`):
+
+- initial state: eta_0 (= p_0, since v_x0 = 0);
+- Q, R, F, reference, control reference: the gradient of the directional
+  derivative of J along (v_x, v_u);
+- params (e.g. the payload mass m3): sum_k v_k' d^2(lambda_{k+1}' F_d)/d(x, u) d params
+  + eta_{k+1}' dF_d/d params, from per-step second derivatives (vmapped);
+- control limits: the multipliers of the active limits (the QP's
+  stationarity residual in the clamped controls), summed over the steps
+  clamped at each limit.
+
+The implicit function theorem is exact at an exact optimum only, and the
+solver converges linearly (its Q_uu is Gauss-Newton plus a positive
+diagonal): on the 4 s hover at Ts = 0.04 s the controls still moved by
+0.01 N between tolerances 1e-10 and 1e-12. So the forward pass polishes the
+solver's solution by `NEWTON_STEPS` Newton steps on the same KKT system
+(`newton_polish`: the LQR with the exact Hessian and the cost gradient as
+linear terms, flown as a feedback rollout, as in DDP), which converge
+quadratically, and the second derivatives of the last one are the reverse
+pass's.
+
+trajax's `ilqr` VJP also solves one `tvlqr` on the Hamiltonian's Hessian
+with the incoming cotangents as linear terms; its costates come from the
+open-loop adjoint recursion, and it returns zero cotangents for the initial
+state and the dynamics' parameters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
+
+from ...linalg import cholesky_factor, cholesky_solve, factor_is_finite, matmul
+from ...model.discretisation import LINEARIZE_CHUNK, linearize
+from ..cost import total_cost
+from ..lqr import riccati_backward
+from .line_search import feedback_rollout
+from .solver import solve_unchecked
+from .types import ILQRConfig, ILQRProblem, SolverStatus
+
+NEWTON_STEPS = 2  # Newton steps after the solver (quadratic convergence: 1e-10 -> round-off in two)
+KKT_TOLERANCE = 1e-6  # the largest relative stationarity residual (`kkt_residual`) that gets a gradient
+
+
+class TimeVaryingLQRSolution(NamedTuple):
+    """The solution of `solve_tvlqr`."""
+
+    states: jnp.ndarray  # v_x (N + 1, n), v_x0 = 0
+    controls: jnp.ndarray  # v_u (N, m), zero on clamped channels
+    costates: jnp.ndarray  # eta_k = P_k v_xk + p_k (N + 1, n): multipliers of x_0 = X_1 and of the dynamics
+    gains: jnp.ndarray  # K (N, m, n) of v_u = k + K v_x
+    feedforward: jnp.ndarray  # k (N, m)
+    success: jnp.ndarray  # bool: every free block of Q_uu was positive definite (else the result is NaN)
+
+
+def _masked_gains(Quu, rhs, free):
+    """-Q_uu^-1 rhs on the free channels, zero rows on the others; whether the free block is PD."""
+    both = free[:, None] & free[None, :]
+    eye = jnp.eye(Quu.shape[-1], dtype=Quu.dtype)
+    factor = cholesky_factor(jnp.where(both, 0.5 * (Quu + Quu.T), eye))
+    gains = -cholesky_solve(factor, jnp.where(free[:, None], rhs, 0.0), materialise=False)
+    return jnp.where(free[:, None], gains, 0.0), factor_is_finite(factor)
+
+
+def solve_tvlqr(hessians, gradients, terminal_hessian, terminal_gradient, A, B,
+                free) -> TimeVaryingLQRSolution:
+    """The equality-constrained QP of the module doc, by one Riccati backward and one forward pass.
+
+    min sum_k 1/2 w_k' H_k w_k + g_k' w_k + 1/2 v_xN' H_N v_xN + g_N' v_xN,
+    w_k = [v_xk; v_uk], subject to v_x0 = 0, v_x{k+1} = A_k v_xk + B_k v_uk and
+    v_ukj = 0 where `free` is False.
+
+    Args:
+        hessians: H_k (N, n + m, n + m), symmetric (cross terms allowed).
+        gradients: g_k (N, n + m).
+        terminal_hessian: H_N (n, n); terminal_gradient: g_N (n,).
+        A: (N, n, n), B: (N, n, m).
+        free: (N, m) bool, the channels that may move.
+
+    Returns:
+        TimeVaryingLQRSolution. Q_uu's free block must be positive definite
+        at every step (it is at a strict local minimum: the recursion
+        factors the reduced Hessian); where it is not, the result is NaN and
+        `success` is False.
+    """
+    n_steps, n, m = B.shape
+    dtype = B.dtype
+
+    def backward(carry, inputs):
+        P, p, ok = carry
+        H_k, g_k, A_k, B_k, free_k = inputs
+        AB = jnp.concatenate([A_k, B_k], axis=1)  # (n, n + m)
+        hessian = H_k + matmul(AB.T, matmul(P, AB))
+        hessian = 0.5 * (hessian + hessian.T)
+        gradient = g_k + AB.T @ p
+        gains, ok_k = _masked_gains(hessian[n:, n:],
+                                    jnp.concatenate([gradient[n:, None], hessian[n:, :n]], axis=1), free_k)
+        k, K = gains[:, 0], gains[:, 1:]
+        G = jnp.concatenate([jnp.eye(n, dtype=dtype), K])  # (n + m, n): w = G v_x + [0; k]
+        P_new = matmul(G.T, matmul(hessian, G))
+        p_new = G.T @ (gradient + hessian[:, n:] @ k)
+        return (0.5 * (P_new + P_new.T), p_new, ok & ok_k), (K, k, P_new, p_new)
+
+    terminal_hessian = 0.5 * (terminal_hessian + terminal_hessian.T)
+    (_, _, ok), (K, k, P, p) = jax.lax.scan(
+        backward, (terminal_hessian, terminal_gradient, jnp.array(True)), (hessians, gradients, A, B, free),
+        reverse=True,
+    )
+
+    def forward(v_x, inputs):
+        A_k, B_k, K_k, k_k = inputs
+        v_u = k_k + K_k @ v_x
+        return A_k @ v_x + B_k @ v_u, (v_x, v_u)
+
+    last, (v_x, v_u) = jax.lax.scan(forward, jnp.zeros(n, dtype), (A, B, K, k))
+    v_x = jnp.concatenate([v_x, last[None]])
+    P = jnp.concatenate([P, terminal_hessian[None]])
+    p = jnp.concatenate([p, terminal_gradient[None]])
+    costates = jnp.einsum("kij,kj->ki", P, v_x) + p
+    return TimeVaryingLQRSolution(v_x, v_u, costates, K, k, ok)
+
+
+def _per_step(fn, args, chunk, zero_padded):
+    """fn (which takes a whole chunk of steps) over the leading time axis of `args`, in chunks.
+
+    Padded steps repeat the last step's values, or are zero for the
+    arguments flagged in `zero_padded`. Returns the per-step results
+    (N, ...) with the padding dropped.
+    """
+    n = args[0].shape[0]
+    if n <= chunk:
+        return fn(*args)
+    chunks = -(-n // chunk)
+    pad = chunks * chunk - n
+
+    def padded(a, zero):
+        tail = jnp.zeros_like(a[-1:]) if zero else a[-1:]
+        a = jnp.concatenate([a, jnp.broadcast_to(tail, (pad,) + a.shape[1:])])
+        return a.reshape((chunks, chunk) + a.shape[1:])
+
+    result = jax.lax.map(lambda a: fn(*a), tuple(padded(a, z) for a, z in zip(args, zero_padded)))
+    return jax.tree.map(lambda r: r.reshape((-1,) + r.shape[2:])[:n], result)
+
+
+def _times(step, n, dtype):
+    return step.dt * jnp.arange(n, dtype=dtype)
+
+
+class SecondOrderTerms(NamedTuple):
+    """What the KKT system needs at a trajectory (`second_order_terms`)."""
+
+    A: jnp.ndarray  # (N, n, n) dF_d/dx
+    B: jnp.ndarray  # (N, n, m) dF_d/du
+    costates: jnp.ndarray  # lambda_{k+1} (N, n), the value gradients at steps 1..N
+    hessians: jnp.ndarray  # (N, n + m, n + m): the Lagrangian's Hessian blocks, cost and dynamics
+    mixed: jnp.ndarray  # (N, P, n + m): d^2 (lambda_{k+1}' F_d) / d params d(x, u), params flattened
+    params_jacobian: jnp.ndarray  # (N, n, P): dF_d/d params (`jax.flatten_util.ravel_pytree` order)
+
+
+def optimal_costates(step, problem: ILQRProblem, states, controls, A, B):
+    """lambda_{k+1} = V_x at steps 1..N, (N, n), of one Gauss-Newton backward pass at (states, controls).
+
+    V_x_k = Q_x + K' Q_u runs through the closed loop A + B K (stable); at a
+    converged optimum Q_u vanishes on the free channels (clamped rows of K
+    are zero), and V_x is the KKT conditions' costate. The open-loop costate
+    recursion lambda_k = A_k' lambda_{k+1} + q_k is not used: it amplifies
+    round-off by e^(0.81 t) on this model.
+    """
+    low, high = (b.astype(controls.dtype) for b in (problem.control_lower, problem.control_upper))
+    back = riccati_backward(
+        A, B, (states[:-1] - problem.reference[:-1]) @ problem.weights.Q,
+        (controls - problem.control_ref) @ problem.weights.R, problem.weights,
+        problem.weights.F @ (states[-1] - problem.reference[-1]), jnp.zeros((), controls.dtype),
+        low[None] - controls, high[None] - controls, control_curvature=jnp.zeros_like(controls),
+    )
+    return back.value_gradient
+
+
+def second_order_terms(step, problem: ILQRProblem, states, controls, *,
+                       chunk: int = LINEARIZE_CHUNK) -> SecondOrderTerms:
+    """The Jacobians, costates and exact second derivatives of the Lagrangian along a trajectory.
+
+    Args:
+        step: the discrete dynamics F_d `(state, control, t, params) -> next`.
+        problem: supplies the weights, reference and params.
+        states: (N + 1, n), a rollout of controls (N, m).
+        chunk: steps vmapped together.
+
+    The dynamics' part of the Hessian, sum_i lambda_{k+1,i} d^2 F_d,i / d(x, u)^2,
+    and the mixed derivatives in the params are one `jax.jacfwd` over (x, u)
+    of `jax.grad` over (x, u, params) of lambda' F_d at each step
+    (forward over reverse, n + m tangents), vmapped over the steps.
+    """
+    n_steps, n = controls.shape[0], states.shape[-1]
+    nz = n + controls.shape[-1]
+    A, B = linearize(step, states, controls, problem.params, chunk=chunk)
+    costates = optimal_costates(step, problem, states, controls, A, B)
+    flat, unravel = ravel_pytree(problem.params)
+
+    def at_step(x, u, t, lam):
+        def gradient(z):
+            def value(w):
+                return lam @ step(w[:n], w[n:nz], t, unravel(w[nz:]))
+            return jax.grad(value)(jnp.concatenate([z, flat]))
+
+        second = jax.jacfwd(gradient)(jnp.concatenate([x, u]))  # (nz + P, nz)
+        jacobian = jax.jacfwd(lambda q: step(x, u, t, unravel(q)))(flat)  # (n, P)
+        return second[:nz], second[nz:], jacobian
+
+    args = (states[:n_steps], controls, _times(step, n_steps, controls.dtype), costates)
+    dynamics, mixed, params_jacobian = _per_step(jax.vmap(at_step), args, chunk, (False,) * 4)
+    Q, R, _ = problem.weights
+    cost = jax.scipy.linalg.block_diag(0.5 * (Q + Q.T), 0.5 * (R + R.T)).astype(states.dtype)
+    hessians = cost[None] + 0.5 * (dynamics + jnp.swapaxes(dynamics, 1, 2))
+    return SecondOrderTerms(A, B, costates, hessians, mixed, params_jacobian)
+
+
+def free_controls(problem: ILQRProblem, controls):
+    """(N, m) bool: the controls strictly inside their limits (the solver clips: clamped ones equal them)."""
+    low, high = (b.astype(controls.dtype) for b in (problem.control_lower, problem.control_upper))
+    return (controls > low[None]) & (controls < high[None])
+
+
+def _cost_gradients(problem: ILQRProblem, states, controls):
+    """grad J: (N, n + m) stage gradients [Q (x - r); R (u - u_ref)] and the terminal F (x_N - r_N)."""
+    grad_x, grad_u = jax.grad(total_cost, argnums=(0, 1))(
+        states, controls, problem.reference, problem.control_ref, problem.weights)
+    return jnp.concatenate([grad_x[:-1], grad_u], axis=1), grad_x[-1]
+
+
+def newton_step(step, problem: ILQRProblem, states, controls, terms: SecondOrderTerms):
+    """One Newton step on the KKT conditions at a feasible (states, controls), flown as a feedback rollout.
+
+    The LQR of the module doc with the exact Hessian and the cost gradient as
+    linear terms (an SQP step with the active limits fixed), then
+    u_new = clip(u + k + K (x_new - x)) rolled out on the model, as in DDP: the
+    rollout is closed loop, so it does not amplify round-off like an open-loop
+    replay. Returns (states, controls, the LQR solution).
+    """
+    gradients, terminal = _cost_gradients(problem, states, controls)
+    F = problem.weights.F.astype(states.dtype)
+    lqr = solve_tvlqr(terms.hessians, gradients, 0.5 * (F + F.T), terminal, terms.A, terms.B,
+                      free_controls(problem, controls))
+    low, high = (b.astype(controls.dtype) for b in (problem.control_lower, problem.control_upper))
+    new_states, new_controls = feedback_rollout(step, problem, states, controls, lqr.gains, lqr.feedforward,
+                                                jnp.ones((), controls.dtype), low, high)
+    return new_states, new_controls, lqr
+
+
+def newton_polish(step, problem: ILQRProblem, states, controls, steps: int = NEWTON_STEPS, *,
+                  chunk: int = LINEARIZE_CHUNK):
+    """`steps` Newton steps (`newton_step`) from a converged solution; the second-order terms at the last.
+
+    A step whose rollout is not finite, or whose LQR finds a Q_uu that is not
+    positive definite, is not taken. Returns (states, controls,
+    SecondOrderTerms at them). The second derivatives are evaluated once per
+    step inside one `lax.fori_loop` (one copy of them to compile).
+    """
+    def body(i, carry):
+        x, u, terms = carry
+        x_new, u_new, lqr = newton_step(step, problem, x, u, terms)
+        take = (i > 0) & lqr.success & jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(u_new))
+        x, u = jnp.where(take, x_new, x), jnp.where(take, u_new, u)
+        return x, u, second_order_terms(step, problem, x, u, chunk=chunk)
+
+    shapes = jax.eval_shape(functools.partial(second_order_terms, step, chunk=chunk), problem, states,
+                            controls)
+    placeholder = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    placeholder = placeholder._replace(hessians=placeholder.hessians + jnp.eye(shapes.hessians.shape[-1],
+                                                                               dtype=states.dtype)[None])
+    return jax.lax.fori_loop(0, steps + 1, body, (states, controls, placeholder))
+
+
+class KKTCotangents(NamedTuple):
+    """The reverse pass's result: the problem's cotangent and the LQR solve it came from."""
+
+    problem: ILQRProblem  # the cotangent of every array field
+    lqr: TimeVaryingLQRSolution  # (v_x, v_u, eta, K, k, success)
+
+
+def kkt_cotangents(problem: ILQRProblem, states, controls, terms: SecondOrderTerms, states_bar,
+                   controls_bar) -> KKTCotangents:
+    """The cotangent of the problem data for output cotangents on the optimal states and controls.
+
+    Args:
+        problem: the problem solved.
+        states: X* (N + 1, n), a rollout of controls u* (N, m).
+        terms: the second-order terms at (X*, u*) (`second_order_terms`).
+        states_bar: (N + 1, n); controls_bar: (N, m), the incoming cotangents.
+
+    Returns:
+        KKTCotangents (module doc for the formulas).
+    """
+    n = states.shape[-1]
+    F = problem.weights.F.astype(states.dtype)
+    free = free_controls(problem, controls)
+    gradients = jnp.concatenate([states_bar[:-1], controls_bar], axis=1)
+    lqr = solve_tvlqr(terms.hessians, gradients, 0.5 * (F + F.T), states_bar[-1], terms.A, terms.B, free)
+    v_x, v_u, eta = lqr.states, lqr.controls, lqr.costates
+    w = jnp.concatenate([v_x[:-1], v_u], axis=1)  # (N, n + m)
+
+    def cost_directional(weights, reference, control_ref):
+        cost = functools.partial(total_cost, reference=reference, control_ref=control_ref, weights=weights)
+        return jax.jvp(lambda xs, us: cost(xs, us), (states, controls), (v_x, v_u))[1]
+
+    weights_bar, reference_bar, control_ref_bar = jax.grad(cost_directional, argnums=(0, 1, 2))(
+        problem.weights, problem.reference, problem.control_ref)
+    _, unravel = ravel_pytree(problem.params)
+    params_bar = unravel(jnp.einsum("kpz,kz->p", terms.mixed, w)
+                         + jnp.einsum("kip,ki->p", terms.params_jacobian, eta[1:]))
+
+    # Multipliers of the active limits: the QP's stationarity residual in the clamped controls.
+    residual = (jnp.einsum("kij,kj->ki", terms.hessians[:, n:, :], w) + controls_bar
+                + jnp.einsum("kij,ki->kj", terms.B, eta[1:]))
+    low, high = (b.astype(controls.dtype) for b in (problem.control_lower, problem.control_upper))
+    at_low, at_high = ~free & (controls <= low[None]), ~free & (controls >= high[None])
+    lower_bar = jnp.sum(jnp.where(at_low, residual, 0.0), axis=0)
+    upper_bar = jnp.sum(jnp.where(at_high & ~at_low, residual, 0.0), axis=0)
+
+    bar = ILQRProblem(
+        initial_state=eta[0].astype(problem.initial_state.dtype),
+        reference=reference_bar,
+        control_ref=control_ref_bar,
+        weights=weights_bar,
+        params=params_bar,
+        control_lower=lower_bar.astype(problem.control_lower.dtype),
+        control_upper=upper_bar.astype(problem.control_upper.dtype),
+    )
+    return KKTCotangents(bar, lqr)
+
+
+def forward_config(config: ILQRConfig) -> ILQRConfig:
+    """The config of the forward solve: the normal while-loop solver (`differentiable=False`).
+
+    Raises:
+        ValueError: the "paper" variant, whose states are not a rollout of its controls.
+    """
+    if config.variant != "robust":
+        raise ValueError("implicit gradients need the 'robust' variant: the 'paper' variant's states are not "
+                         "a rollout of its controls, so the KKT conditions do not hold at its solution")
+    return dataclasses.replace(config, differentiable=False)
+
+
+def kkt_residual(problem: ILQRProblem, controls, terms: SecondOrderTerms):
+    """The relative stationarity residual at a trajectory: max |Q_u| / max |R (u - u_ref)|, free controls.
+
+    Q_u = R (u_k - u_ref,k) + B_k' lambda_{k+1}, lambda the value gradients
+    of `terms` (a backward pass at the trajectory): zero on every free
+    channel exactly at a stationary point. About 2e-9 after the Newton
+    polish on the 4 s hover, 0.38 at the solver's tolerance 1e-10 before it.
+    """
+    free = free_controls(problem, controls)
+    control_cost = (controls - problem.control_ref) @ problem.weights.R
+    q_u = control_cost + jnp.einsum("kij,ki->kj", terms.B, terms.costates)
+    scale = jnp.max(jnp.where(free, jnp.abs(control_cost), 0.0))
+    return jnp.max(jnp.where(free, jnp.abs(q_u), 0.0)) / jnp.maximum(scale, jnp.finfo(controls.dtype).tiny)
+
+
+def _solve_and_polish(problem, initial, config):
+    solution = solve_unchecked(problem, initial, forward_config(config))
+    states, controls, terms = newton_polish(config.step, problem, solution.states, solution.controls,
+                                            chunk=config.linearize_chunk)
+    return states, controls, solution.status, kkt_residual(problem, controls, terms), terms
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def optimal_trajectory(problem: ILQRProblem, initial, config: ILQRConfig):
+    """(X* (N + 1, n), u* (N, m), status, KKT residual) of the solver and `newton_polish`, in KKT form.
+
+    `initial` (an `InitialGuess` or bare controls) gets a zero cotangent: the
+    optimum does not depend on where the solver started. A solve that did
+    not end CONVERGED, a polished point whose `kkt_residual` exceeds
+    `KKT_TOLERANCE` (not an optimum: the solver stopped too early), or a
+    KKT LQR that finds a Q_uu that is not positive definite (not a strict
+    local minimum) gives NaN for every cotangent: never a silent number.
+    """
+    states, controls, status, residual, _ = _solve_and_polish(problem, initial, config)
+    return states, controls, status, residual
+
+
+def _optimal_trajectory_fwd(problem, initial, config):
+    states, controls, status, residual, terms = _solve_and_polish(problem, initial, config)
+    return (states, controls, status, residual), (problem, initial, states, controls, status, residual, terms)
+
+
+def _optimal_trajectory_bwd(config, residuals, cotangents):
+    problem, initial, states, controls, status, residual, terms = residuals
+    states_bar, controls_bar, _, _ = cotangents
+    result = kkt_cotangents(problem, states, controls, terms, states_bar, controls_bar)
+    ok = (status == SolverStatus.CONVERGED) & result.lqr.success & (residual <= KKT_TOLERANCE)
+    problem_bar = jax.tree.map(lambda g: jnp.where(ok, g, jnp.nan), result.problem)
+    return problem_bar, jax.tree.map(jnp.zeros_like, initial)
+
+
+optimal_trajectory.defvjp(_optimal_trajectory_fwd, _optimal_trajectory_bwd)
