@@ -24,12 +24,14 @@ jax.config.update("jax_enable_x64", True)
 
 from duhsls_jax.studies import scenarios  # noqa: E402
 
-from . import bench_batch, bench_ilqr  # noqa: E402
+from . import bench_batch, bench_ilqr, bench_limits, bench_peers  # noqa: E402
 from .common import RESULTS_DIR, machine_info, plot_iteration_times, write_json  # noqa: E402
 
-SECTIONS = ("iteration", "solve", "throughput", "baselines", "batch_solve", "monte_carlo", "tuning")
-# Run only when named in --sections: minutes of compilation.
-OPT_IN = ("tuning",)
+SECTIONS = ("iteration", "solve", "throughput", "baselines", "batch_solve", "monte_carlo", "tuning", "peers",
+            "limits")
+# Run only when named in --sections: minutes of compilation ("tuning"), an extra package ("peers":
+# diffilqrax, `pip install -e ".[peers]"`, and about half an hour at full size).
+OPT_IN = ("tuning", "peers")
 
 
 def _ints(text: str) -> list[int]:
@@ -71,6 +73,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--mc-redesign-batches", type=_ints, help="redesign-mode batch sizes (default 4)")
     parser.add_argument("--tuning-duration", type=float, help="tuning problem duration, s (default 1)")
     parser.add_argument("--tuning-ts", type=float, help="tuning hover problem step, s (default 0.1)")
+    parser.add_argument("--peer-horizons", type=_ints, help="peers: horizons (default 1000,5000)")
+    parser.add_argument("--peer-scenarios", type=_names, help="peers: scenarios (default hover,tracking1)")
+    parser.add_argument("--peer-rounds", type=int, help="peers: alternating timing rounds (default 3)")
+    parser.add_argument("--peer-repeats", type=int, help="peers: iteration calls per round (default 3)")
+    parser.add_argument("--peer-max-iter", type=int, help="peers: diffilqrax's iteration cap (default 200)")
+    parser.add_argument("--peer-gn-iterations", type=int,
+                        help="peers: our Gauss-Newton variant's iteration cap (default 1000)")
+    parser.add_argument("--peer-gradient-horizons", type=_ints,
+                        help="peers: gradient horizons (default 200,5000; an empty list skips them)")
+    parser.add_argument("--limits-horizons", type=_ints,
+                        help="limits: iteration horizons (default 1000,5000)")
+    parser.add_argument("--limits-matmul-n", type=int, help="limits: matmul probe size n (default 2048)")
+    parser.add_argument("--limits-copy-mb", type=float,
+                        help="limits: bandwidth probe array, MB (default 256)")
     parser.add_argument("--sections", type=_names, default=[s for s in SECTIONS if s not in OPT_IN],
                         help=f"comma-separated subset of {','.join(SECTIONS)} (default all but "
                              f"{','.join(OPT_IN)})")
@@ -97,6 +113,16 @@ def parse_args(argv=None) -> argparse.Namespace:
         mc_redesign_batches=[2] if quick else [4],
         tuning_duration=1.0,
         tuning_ts=0.1,
+        peer_horizons=[20] if quick else [1000, 5000],
+        peer_scenarios=["hover", "tracking1"],
+        peer_rounds=1 if quick else 3,
+        peer_repeats=1 if quick else 3,
+        peer_max_iter=200,
+        peer_gn_iterations=50 if quick else 1000,
+        peer_gradient_horizons=[10] if quick else [200, 5000],
+        limits_horizons=[20] if quick else [1000, 5000],
+        limits_matmul_n=256 if quick else 2048,
+        limits_copy_mb=8.0 if quick else 256.0,
         output_dir=RESULTS_DIR / "quick" if quick else RESULTS_DIR,
     )
     for key, value in defaults.items():
@@ -106,6 +132,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         args.no_casadi = True
     if set(args.solve_scenarios) - set(scenarios.SCENARIOS):
         parser.error(f"--solve-scenarios {','.join(args.solve_scenarios)}: use names from "
+                     f"{','.join(scenarios.SCENARIOS)}")
+    if set(args.peer_scenarios) - set(scenarios.SCENARIOS):
+        parser.error(f"--peer-scenarios {','.join(args.peer_scenarios)}: use names from "
                      f"{','.join(scenarios.SCENARIOS)}")
     unknown = set(args.sections) - set(SECTIONS)
     if unknown:
@@ -183,6 +212,18 @@ def main(argv=None) -> dict:
         t = start()
         data = bench_batch.bench_tuning(args.tuning_duration, args.tuning_ts, args.repeats, log=log)
         finish("tuning", data, t)
+    if "peers" in args.sections:
+        t = start()
+        data = {"comparison": bench_peers.bench_peers(
+                    args.peer_horizons, args.peer_scenarios, args.peer_rounds, args.peer_repeats,
+                    args.peer_max_iter, args.peer_gn_iterations, log=log),
+                "gradients": bench_peers.bench_peer_gradients(args.peer_gradient_horizons,
+                                                              max_iter=args.peer_max_iter, log=log)}
+        finish("peers", data, t)
+    if "limits" in args.sections:
+        t = start()
+        finish("limits", bench_limits.bench_limits(args.limits_horizons, args.repeats, args.limits_matmul_n,
+                                                   args.limits_copy_mb, log=log), t)
     if not args.no_plot and results.get("iteration"):
         png = args.output_dir / "iteration.png"
         plot_iteration_times(png, results["iteration"],

@@ -100,3 +100,14 @@ def moving_state() -> np.ndarray:
 @pytest.fixture(scope="session")
 def generic_control() -> np.ndarray:
     return np.array([5600.0, 5200.0, 0.1, -0.05])
+
+
+# The files that take longest (minutes of compiling), collected first, so that the two xdist workers
+# (pyproject `addopts`) start on them and the short files fill the rest of the time.
+_LONGEST_FIRST = ("test_tuning.py", "test_gradient.py", "test_permass.py", "test_examples.py",
+                  "test_benchmarks_smoke.py", "test_reproduce.py", "test_distributed.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))

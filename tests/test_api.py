@@ -1,7 +1,6 @@
 """The package's shape: the front door, the public/private boundary, the layers' import order, the CLI."""
 
 import ast
-import json
 import subprocess
 import sys
 from pathlib import Path
@@ -12,7 +11,6 @@ import duhsls_jax as dj
 from duhsls_jax import cli
 
 PACKAGE = Path(dj.__file__).parent
-DATA = Path(__file__).parent / "data"
 # Each layer imports only from the layers before it.
 LAYERS = ("validation", "linalg", "model", "control", "studies", "cli")
 NAMEDTUPLE_API = {"_fields", "_replace", "_asdict", "_make"}  # public, despite the underscore
@@ -102,20 +100,6 @@ def test_every_subcommand_has_help(command, capsys):
         cli.build_parser().parse_args([command, "--help"])
     assert stop.value.code == 0
     assert f"usage: duhsls {command}" in capsys.readouterr().out
-
-
-@pytest.mark.slow
-def test_quick_reproduce_keeps_every_results_key(tmp_path):
-    assert cli.main(["reproduce", "--quick", "--out", str(tmp_path)]) == 0
-
-    def paths(tree, prefix=""):
-        out = set()
-        for key, value in tree.items() if isinstance(tree, dict) else ():
-            out |= {f"{prefix}/{key}"} | paths(value, f"{prefix}/{key}")
-        return out
-
-    written = paths(json.loads((tmp_path / "results.json").read_text()))
-    assert set(json.loads((DATA / "reproduce_quick_keys.json").read_text())) <= written
 
 
 def test_library_modules_print_nothing_and_parse_no_arguments():

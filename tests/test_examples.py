@@ -17,6 +17,7 @@ def run_example(name: str, *args: str, timeout: int = 300) -> str:
 
 
 def test_every_example_has_a_smoke_test():
+    # tune_weights.py's is in test_tuning.py, where it reuses the tests' compiled objective.
     tested = {"solve_and_fly.py", "montecarlo_sweep.py", "tune_weights.py", "time_iteration.py"}
     assert {p.name for p in EXAMPLES.glob("*.py")} == tested
 
@@ -34,13 +35,6 @@ def test_montecarlo_sweep(tmp_path):
                       "0.05", "--out", str(tmp_path))
     assert "| 300 |" in out and "on 2 devices" in out
     assert (tmp_path / "montecarlo.json").exists()
-
-
-@pytest.mark.slow
-def test_tune_weights(tmp_path):
-    out = run_example("tune_weights.py", "--quick", "--steps", "1", "--duration", "1", "--ts", "0.1",
-                      "--scenarios", "hover", "--out", str(tmp_path), timeout=1500)
-    assert "held-out objective" in out and (tmp_path / "tuning.json").exists()
 
 
 @pytest.mark.slow

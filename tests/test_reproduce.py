@@ -1,15 +1,15 @@
 """`duhsls reproduce` on short horizons writes a complete, well-formed results.json."""
 
-import dataclasses
 import json
 import math
+from pathlib import Path
 
 import pytest
 
+from duhsls_jax import cli
 from duhsls_jax.studies.reproduce import report as reproduce_report
-from duhsls_jax.studies.reproduce import run as reproduce
 
-TINY = dataclasses.replace(reproduce.QUICK, duration=2.0, ts=0.1, max_iterations=3, wind_window_s=0.5)
+DATA = Path(__file__).parent / "data"
 
 
 def _finite_numbers(tree):
@@ -21,10 +21,19 @@ def _finite_numbers(tree):
 
 
 @pytest.mark.slow
+def _key_paths(tree, prefix=""):
+    out = set()
+    for key, value in tree.items() if isinstance(tree, dict) else ():
+        out |= {f"{prefix}/{key}"} | _key_paths(value, f"{prefix}/{key}")
+    return out
+
+
 def test_quick_reproduce_writes_every_key(tmp_path):
-    results = reproduce.run_reproduce(tmp_path, TINY)
+    # `duhsls reproduce --quick` at an even shorter horizon: the keys do not depend on it.
+    assert cli.main(["reproduce", "--quick", "--duration", "2", "--ts", "0.1", "--out", str(tmp_path)]) == 0
     on_disk = json.loads((tmp_path / "results.json").read_text())
-    assert on_disk["failed_stages"] == [] and results["failed_stages"] == []
+    assert set(json.loads((DATA / "reproduce_quick_keys.json").read_text())) <= _key_paths(on_disk)
+    assert on_disk["failed_stages"] == []
     assert on_disk["settings"]["Ts_s"] == 0.1 and on_disk["settings"]["horizon_steps"] == 20
     for c in reproduce_report.CONTROLLERS:
         hover = on_disk["hover"][c]
