@@ -218,13 +218,33 @@ def test_changed_setting_is_recomputed_not_mixed(config, sweep, tmp_path):
             (tmp_path / name).write_bytes(source.read_bytes())
     other = dataclasses.replace(config, seed=1)
     assert mc.settings_hash(other, np.float64) != mc.settings_hash(config, np.float64)
-    rerun = mc.run_sweep(other, tmp_path)
+    with pytest.raises(ValueError, match=r"holds a sweep with other settings \(files of another sweep: "
+                                         r"chunks/chunk_0000.npz.*--overwrite"):
+        mc.run_sweep(other, tmp_path)
+    (tmp_path / "montecarlo.json").write_bytes((out / "montecarlo.json").read_bytes())
+    with pytest.raises(ValueError, match=r"other settings \(differing: seed\)"):
+        mc.run_sweep(other, tmp_path)
+    rerun = mc.run_sweep(other, tmp_path, overwrite=True)
     assert rerun["timing_s"]["simulate"] > 0.0 and rerun["timing_s"]["design"] > 0.0
     fresh = mc.run_sweep(other, tmp_path / "fresh")
     assert _strip(rerun) == _strip(fresh)
     assert not np.array_equal(_chunks(tmp_path)["position_error_m"], _chunks(out)["position_error_m"])
     for f in (tmp_path / "chunks").glob("*.npz"):
         assert str(np.load(f)["settings_hash"]) == rerun["settings"]["settings_hash"]
+
+
+def test_corrupt_chunk_is_named_and_recomputed_only_when_asked(config, sweep, tmp_path):
+    report, out = sweep
+    (tmp_path / "chunks").mkdir()
+    for f in (out / "chunks").iterdir():
+        (tmp_path / "chunks" / f.name).write_bytes(f.read_bytes())
+    (tmp_path / "designs.npz").write_bytes((out / "designs.npz").read_bytes())
+    damaged = tmp_path / "chunks" / "chunk_0001.npz"
+    damaged.write_bytes(damaged.read_bytes()[:200])  # truncated
+    with pytest.raises(ValueError, match=r"chunk_0001.npz is corrupt .*--recompute-corrupt"):
+        mc.run_sweep(config, tmp_path)
+    again = mc.run_sweep(config, tmp_path, recompute_corrupt=True)
+    assert _strip(again) == _strip(report)
 
 
 def test_cli_offers_the_mode():

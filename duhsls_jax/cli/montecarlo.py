@@ -71,6 +71,10 @@ def add_parser(sub) -> None:
     cluster.add_argument("--num-processes", type=int, help="processes in the job")
     cluster.add_argument("--process-id", type=int, help="this process's index, 0 to --num-processes - 1")
     parser.add_argument("--out", required=True)
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace the results of a sweep with other settings in --out (else refused)")
+    parser.add_argument("--recompute-corrupt", action="store_true",
+                        help="compute a chunk or design file that cannot be read again (else refused)")
     parser.set_defaults(func=run)
 
 
@@ -96,7 +100,8 @@ def run(args, progress) -> int:
         gauss_newton=args.gauss_newton, tolerance=args.tolerance, redesign_tolerance=args.redesign_tolerance,
         design_chains=args.design_chains, integrator=args.integrator,
     )
-    report = run_sweep(config, args.out, progress=progress)
+    report = run_sweep(config, args.out, progress=progress, overwrite=args.overwrite,
+                       recompute_corrupt=args.recompute_corrupt)
     if jax.process_index() != 0:
         return OK
     t = report["timing_s"]

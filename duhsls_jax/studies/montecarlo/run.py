@@ -37,6 +37,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+import zipfile
 from pathlib import Path
 from typing import NamedTuple
 
@@ -46,7 +47,7 @@ import numpy as np
 from jax.sharding import Mesh
 
 from ...control import ilqr
-from ..files import save_npz
+from ..files import load_json, save_npz, strict_json
 from ..progress import ProgressCallback, notify
 from .batch import RunMetrics, evaluate_chunk
 from .config import SweepConfig, design_nominal, disturbance_half_widths, initial_states, run_masses
@@ -73,23 +74,64 @@ def settings_hash(config: SweepConfig, dtype) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def _load_npz(path: Path, digest: str, names) -> dict | None:
-    """The arrays `names` of an npz file written with these settings, else None.
+def _load_npz(path: Path, digest: str, names, recompute_corrupt: bool = False) -> dict | None:
+    """The arrays `names` of an npz file written with these settings; None if it is missing or not ours.
 
-    None also for a missing or unreadable file and for one saved by an older
-    version that lacks a field: those are computed again.
+    A file that cannot be read (truncated, damaged) raises ValueError naming
+    it, unless `recompute_corrupt`: then it is computed again like a missing
+    one. (Files are written whole, so a corrupt one was damaged afterwards.)
     """
+    if not path.exists():
+        return None
     try:
         with np.load(path) as data:
             if str(data["settings_hash"]) != digest or not set(names) <= set(data.files):
                 return None
             return {name: data[name] for name in names}
-    except (OSError, KeyError, ValueError):
-        return None
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as error:
+        if recompute_corrupt:
+            return None
+        raise ValueError(f"the sweep file {path} is corrupt ({type(error).__name__}: {error}): rerun with "
+                         "--recompute-corrupt to compute it again") from None
 
 
-def _load_chunk(path: Path, digest: str, indices: np.ndarray):
-    loaded = _load_npz(path, digest, RunMetrics._fields + ("run_index",))
+def _held_hashes(out: Path) -> dict:
+    """{file name: settings hash} of the result files already in `out` (unreadable ones left out)."""
+    held = {}
+    report = out / "montecarlo.json"
+    if report.exists():
+        held[report.name] = load_json(report, "the sweep report").get("settings", {}).get("settings_hash")
+    for path in [out / "design.npz", out / "designs.npz", *sorted((out / "chunks").glob("chunk_*.npz"))]:
+        try:
+            with np.load(path) as data:
+                held[str(path.relative_to(out))] = str(data["settings_hash"])
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+            continue
+    return held
+
+
+def claim_folder(out: Path, config: SweepConfig, digest: str, overwrite: bool = False) -> None:
+    """Refuse a folder that holds another sweep's results unless `overwrite` (the message says what differs).
+
+    Another sweep: montecarlo.json or a design or chunk file with another
+    settings hash. With `overwrite` its files are replaced as the new sweep
+    reaches them (never mixed in: every file carries its hash).
+    """
+    others = {name: h for name, h in _held_hashes(out).items() if h != digest}
+    if not others or overwrite:
+        return
+    report = out / "montecarlo.json"
+    theirs = load_json(report, "the sweep report").get("settings", {}) if report.exists() else {}
+    ours = strict_json({k: v for k, v in config.to_dict().items() if k not in _VERDICT_ONLY})
+    changed = sorted(k for k in ours if k in theirs and theirs[k] != ours[k])
+    what = (f"differing: {', '.join(changed)}" if changed else
+            f"files of another sweep: {', '.join(sorted(others)[:3])}{', ...' if len(others) > 3 else ''}")
+    raise ValueError(f"{out} holds a sweep with other settings ({what}); choose another --out, or pass "
+                     "--overwrite to replace it")
+
+
+def _load_chunk(path: Path, digest: str, indices: np.ndarray, recompute_corrupt: bool = False):
+    loaded = _load_npz(path, digest, RunMetrics._fields + ("run_index",), recompute_corrupt)
     if loaded is None or not np.array_equal(loaded.pop("run_index"), indices):
         return None
     return loaded
@@ -110,10 +152,10 @@ def _solution(arrays: dict, prefix: str = "") -> ilqr.ILQRSolution:
     return ilqr.ILQRSolution(**{name: jnp.asarray(arrays[prefix + name]) for name in fields})
 
 
-def _robust_design(config, out: Path, digest, dtype, writer, progress) -> _Designs:
+def _robust_design(config, out: Path, digest, dtype, writer, progress, recompute_corrupt=False) -> _Designs:
     """The robust design, loaded from out/design.npz when it matches, else solved (and saved)."""
     path = out / "design.npz"
-    stored = _load_npz(path, digest, ilqr.ILQRSolution._fields)
+    stored = _load_npz(path, digest, ilqr.ILQRSolution._fields, recompute_corrupt)
     elapsed = 0.0
     if stored is not None:
         solution = _solution(stored)
@@ -133,7 +175,7 @@ def _robust_design(config, out: Path, digest, dtype, writer, progress) -> _Desig
 _SOLUTION_KEYS = tuple("solution_" + name for name in ilqr.ILQRSolution._fields)
 
 
-def _mass_designs(config, out: Path, digest, dtype, writer, progress) -> _Designs:
+def _mass_designs(config, out: Path, digest, dtype, writer, progress, recompute_corrupt=False) -> _Designs:
     """The per-mass designs, loaded from out/designs.npz when it matches, else solved (and saved).
 
     Under `jax.distributed` every process solves them (or loads them) on its
@@ -141,7 +183,7 @@ def _mass_designs(config, out: Path, digest, dtype, writer, progress) -> _Design
     designs that process 0 writes.
     """
     path = out / "designs.npz"
-    stored = _load_npz(path, digest, ("masses", "records") + _SOLUTION_KEYS)
+    stored = _load_npz(path, digest, ("masses", "records") + _SOLUTION_KEYS, recompute_corrupt)
     if stored is not None:
         designs = MassDesigns(jnp.asarray(stored["masses"]), _solution(stored, "solution_"))
         records, compile_s = json.loads(str(stored["records"])), 0.0
@@ -183,7 +225,7 @@ def solve_summary(runs: dict) -> dict:
 
 
 def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None = None, devices=None,
-              dtype=None, after_chunk=None) -> dict:
+              dtype=None, after_chunk=None, overwrite: bool = False, recompute_corrupt: bool = False) -> dict:
     """Run (or resume) the sweep, write its files to `out_dir` and return the montecarlo.json content.
 
     Args:
@@ -194,6 +236,10 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
         dtype: float dtype; default JAX's default float (float64 under x64).
         after_chunk: optional hook called with the chunk index after each
             chunk file is written (tests use it to interrupt a sweep).
+        overwrite: replace the results of a sweep with other settings in
+            `out_dir` (without it such a folder is refused: `claim_folder`).
+        recompute_corrupt: compute a chunk or design file that cannot be
+            read again (without it a corrupt file raises ValueError naming it).
 
     Returns:
         {"settings", "verdict_rules" ({rule: meaning}), "design" (robust:
@@ -223,15 +269,16 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
     out = Path(out_dir)
     (out / "chunks").mkdir(parents=True, exist_ok=True)
     digest = settings_hash(config, dtype)
+    claim_folder(out, config, digest, overwrite)
     states0, masses = initial_states(config).astype(dtype), run_masses(config).astype(dtype)
     chunk = min(config.chunk_size, config.num_runs)
     padded = -(-chunk // len(devices)) * len(devices)
     n_chunks = -(-config.num_runs // chunk)
     designs = _Designs(None, None, {}, 0.0, 0.0)
     if config.mode == "robust":
-        designs = _robust_design(config, out, digest, dtype, writer, progress)
+        designs = _robust_design(config, out, digest, dtype, writer, progress, recompute_corrupt)
     else:
-        designs = _mass_designs(config, out, digest, dtype, writer, progress)
+        designs = _mass_designs(config, out, digest, dtype, writer, progress, recompute_corrupt)
     timing = {"design": designs.solve_s, "compile": designs.compile_s, "simulate": 0.0}
     if config.mode != "robust":
         timing["design_compile"] = designs.compile_s
@@ -239,7 +286,7 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
     for c in range(n_chunks):
         indices = np.arange(c * chunk, min((c + 1) * chunk, config.num_runs))
         path = out / "chunks" / f"chunk_{c:04d}.npz"
-        loaded = _load_chunk(path, digest, indices)
+        loaded = _load_chunk(path, digest, indices, recompute_corrupt)
         if loaded is not None:
             results.append(loaded)
             notify(progress, "montecarlo", c + 1, n_chunks, "chunk",
