@@ -39,7 +39,7 @@ from ...model.discretisation import linearize, rollout
 from ..cost import total_cost
 from ..lqr import riccati_backward
 from .kkt import free_controls, optimal_trajectory
-from .solver import initial_guess, solve_unchecked
+from .solver import initial_guess, solve_unchecked, validate_problem
 from .types import ILQRConfig, ILQRProblem, SolverStatus
 
 GRADIENTS = ("implicit", "shooting", "unrolled")
@@ -192,7 +192,10 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
         finish.
 
     Raises:
-        ValueError: an unknown gradient, or a `config` that is not an `ILQRConfig`.
+        ValueError: an unknown gradient, a `config` that is not an
+            `ILQRConfig`, or a problem `solve` refuses (`validate_problem`:
+            shapes, finite values, ordered limits, PSD weights, the problem's
+            ts against the config's), checked where the inputs are concrete.
     """
     if not isinstance(config, ILQRConfig):
         raise ValueError(f"config must be an ILQRConfig, not {type(config).__name__}: call "
@@ -200,7 +203,9 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
     if gradient not in GRADIENTS:
         raise ValueError(f"gradient {gradient!r} is unknown: use one of {GRADIENTS}")
     step = config.step
-    initial = jax.lax.stop_gradient(_default_initial(problem, config) if initial is None else initial)
+    initial = _default_initial(problem, config) if initial is None else initial
+    validate_problem(problem, initial, config)  # concrete inputs only: under jit or grad, shapes
+    initial = jax.lax.stop_gradient(initial)
     residual = jnp.full((), jnp.nan, problem.initial_state.dtype)
     if gradient == "implicit":
         states, controls, status, residual = optimal_trajectory(problem, initial, config)
