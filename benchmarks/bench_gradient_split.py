@@ -1,0 +1,84 @@
+"""Where the N = 5000 closed-loop gradient goes wrong: three objectives, KKT against central differences.
+
+Run: python -m benchmarks.bench_gradient_split [--groups Q,F] [--duration 50] [--ts 0.01]
+
+Objectives of one `ilqr.design` of the hover problem: a weighted sum of its
+states and controls ("design"), a weighted sum of its gains ("gains"), and
+the closed loop flown on a 330 kg plant (mean squared load position error,
+"closed"). theta: the `--groups` among diag Q, diag F and m3, differentiated
+in one reverse pass (`jax.jacrev`); the differences are of full re-solves
+warm-started from the base design, step 1e-4 relative. Prints one line per
+entry (docs/tuning.md, "At the paper's scale").
+"""
+
+import argparse
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import duhsls_jax as dj  # noqa: E402
+from duhsls_jax.control import ilqr  # noqa: E402
+from duhsls_jax.control.ilqr.kkt import free_controls  # noqa: E402
+from duhsls_jax.model.simulation import simulate  # noqa: E402
+from duhsls_jax.studies import scenarios  # noqa: E402
+
+ENTRIES = (("F", 1), ("Q", 0), ("Q", 9), ("Q", 4))
+NAMES = ("design", "gains", "closed")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_gradient_split", description=__doc__)
+    parser.add_argument("--groups", default="Q,F", help="theta: Q, F and optionally m3 (default Q,F)")
+    parser.add_argument("--duration", type=float, default=50.0)
+    parser.add_argument("--ts", type=float, default=0.01)
+    args = parser.parse_args(argv)
+    problem = scenarios.scenario_problem("hover", duration=args.duration, ts=args.ts)
+    config = ilqr.ILQRConfig(ts=args.ts, tolerance=1e-10, max_iterations=300)
+    n = problem.control_ref.shape[0]
+    rng = np.random.default_rng(0)
+    weights = (jnp.asarray(rng.standard_normal((n + 1, 14))),
+               jnp.asarray(rng.standard_normal((n, 4))) * jnp.asarray([[1e-3, 1e-3, 1.0, 1.0]]),
+               jnp.asarray(rng.standard_normal((n, 4, 14))) * 1e-3)
+    plant = problem.params.replace(m3=330.0)
+    full = {"Q": jnp.diag(problem.weights.Q), "F": jnp.diag(problem.weights.F),
+            "m3": jnp.asarray([problem.params.m3])}
+    theta = {g: full[g] for g in args.groups.split(",")}
+
+    def objectives(theta, initial):
+        t = dict(full, **theta)
+        p = problem._replace(weights=problem.weights._replace(Q=jnp.diag(t["Q"]), F=jnp.diag(t["F"])),
+                             params=problem.params.replace(m3=t["m3"][0]))
+        d = dj.design(p, config, initial=initial)
+        run = simulate(ilqr.ilqr_policy(d), p.initial_state, plant, steps=n, dt=args.ts)
+        error = run.states[:, :2] - p.reference[:, :2]
+        return jnp.stack([jnp.sum(weights[0] * d.states) + jnp.sum(weights[1] * d.controls),
+                          jnp.sum(weights[2] * d.gains), jnp.mean(jnp.sum(error**2, axis=1))]), d
+
+    start = time.perf_counter()
+    jacobian, design = jax.jit(jax.jacrev(objectives, has_aux=True))(theta, ilqr.initial_guess(problem, "lqr",
+                                                                                                config))
+    print(f"theta {args.groups}: compile and first call {time.perf_counter() - start:.1f} s, status "
+          f"{ilqr.status_name(design.status)}, KKT residual {float(design.kkt_residual):.1e}, "
+          f"{int(jnp.sum(~free_controls(problem, design.controls)))} controls at a limit", flush=True)
+    forward = jax.jit(objectives)
+    warm = ilqr.InitialGuess(design.controls, design.states, design.gains)
+    for group, i in ENTRIES:
+        h = 1e-4 * abs(float(full[group][i]))
+        ends = [np.asarray(forward(dict(theta, **{group: full[group].at[i].add(s * h)}), warm)[0])
+                for s in (1.0, -1.0)] if group in theta else None
+        if ends is None:
+            continue
+        fd = (ends[0] - ends[1]) / (2 * h)
+        kkt = np.asarray(jacobian[group][:, i])
+        print(f"{group}[{i}] " + "  ".join(
+            f"{name}: KKT {kkt[k]:.7e} FD {fd[k]:.7e} rel {abs(kkt[k] - fd[k]) / max(abs(fd[k]), 1e-300):.1e}"
+            for k, name in enumerate(NAMES)), flush=True)
+
+
+if __name__ == "__main__":
+    main()
