@@ -1,6 +1,6 @@
 """Where the N = 5000 closed-loop gradient goes wrong: three objectives, KKT against central differences.
 
-Run: python -m benchmarks.bench_gradient_split [--groups Q,F] [--duration 50] [--ts 0.01]
+Run: python -m benchmarks.bench_gradient_split [--groups Q,F] [--duration 50] [--ts 0.01] [--chunk 1024]
 
 Objectives of one `ilqr.design` of the hover problem: a weighted sum of its
 states and controls ("design"), a weighted sum of its gains ("gains"), and
@@ -36,9 +36,11 @@ def main(argv=None):
     parser.add_argument("--groups", default="Q,F", help="theta: Q, F and optionally m3 (default Q,F)")
     parser.add_argument("--duration", type=float, default=50.0)
     parser.add_argument("--ts", type=float, default=0.01)
+    parser.add_argument("--chunk", type=int, default=ilqr.ILQRConfig.linearize_chunk,
+                        help="ILQRConfig.linearize_chunk (steps per chunk of the KKT terms)")
     args = parser.parse_args(argv)
     problem = scenarios.scenario_problem("hover", duration=args.duration, ts=args.ts)
-    config = ilqr.ILQRConfig(ts=args.ts, tolerance=1e-10, max_iterations=300)
+    config = ilqr.ILQRConfig(ts=args.ts, tolerance=1e-10, max_iterations=300, linearize_chunk=args.chunk)
     n = problem.control_ref.shape[0]
     rng = np.random.default_rng(0)
     weights = (jnp.asarray(rng.standard_normal((n + 1, 14))),
