@@ -88,3 +88,12 @@ def test_infeasible_payload_is_refused_with_value_and_limit(tmp_path, capsys):
 def test_bad_time_step_is_refused(tmp_path, capsys):
     assert cli.main(["simulate", "--ts", "-1", "--out", str(tmp_path)]) == 2
     assert "argument --ts: '-1' must be a finite number > 0" in capsys.readouterr().err
+
+
+def test_reproduce_refuses_a_folder_of_other_sweeps_before_any_stage(tmp_path, capsys):
+    held = tmp_path / "montecarlo" / "per_mass"
+    held.mkdir(parents=True)
+    (held / "montecarlo.json").write_text(json.dumps({"settings": {"settings_hash": "other", "seed": 7}}))
+    assert cli.main(["reproduce", "--duration", "20", "--ts", "0.1", "--out", str(tmp_path)]) == 2
+    assert "holds a sweep with other settings (differing: seed)" in capsys.readouterr().err
+    assert not (tmp_path / "results.json").exists()  # refused before the first stage

@@ -14,11 +14,16 @@ def add_parser(sub) -> None:
     rep.add_argument("--skip-montecarlo", action="store_true", help="leave out the Monte Carlo sweep")
     rep.add_argument("--montecarlo-runs-per-mass", type=count, default=20, help="runs per payload")
     rep.add_argument("--devices", type=count, default=2, help="CPU cores exposed as XLA devices")
+    rep.add_argument("--overwrite", action="store_true",
+                     help="replace Monte Carlo results of other settings in --out (else refused)")
     rep.set_defaults(func=run)
 
 
 def run(args, progress) -> int:
     import dataclasses
+    from pathlib import Path
+
+    import numpy as np
 
     from ..studies import montecarlo, reproduce
 
@@ -30,9 +35,16 @@ def run(args, progress) -> int:
                                            runs_per_mass=args.montecarlo_runs_per_mass)
               for mode in ("per-mass", "robust")}
 
+    folders = {mode: Path(args.out) / "montecarlo" / mode.replace("-", "_") for mode in sweeps}
+    if config.montecarlo:  # a folder of other sweeps is refused now, not after the other stages
+        for mode, sweep in sweeps.items():
+            montecarlo.claim_folder(folders[mode], sweep, montecarlo.settings_hash(sweep, np.float64),
+                                    args.overwrite)
+
     def run_montecarlo(out_dir):
         return reproduce.montecarlo_results({
-            mode: montecarlo.run_sweep(sweep, out_dir / mode.replace("-", "_"), progress=progress)
+            mode: montecarlo.run_sweep(sweep, out_dir / mode.replace("-", "_"), progress=progress,
+                                       overwrite=args.overwrite)
             for mode, sweep in sweeps.items()})
 
     try:

@@ -35,6 +35,7 @@ from .report import rule_descriptions as rule_descriptions
 from .report import summarise as summarise
 from .report import table6_markdown as table6_markdown
 from .report import verdict_rules as verdict_rules
+from .run import claim_folder as claim_folder
 from .run import run_sweep as run_sweep
 from .run import settings_hash as settings_hash
 from .run import solve_summary as solve_summary
@@ -50,6 +51,7 @@ __all__ = [
     "RunMetrics",
     "SweepConfig",
     "chain_plan",
+    "claim_folder",
     "classify_runs",
     "continuation_guess",
     "design_index",
