@@ -194,28 +194,33 @@ def _interrupt_after_first(chunk):
     raise _Interrupt(chunk)
 
 
+def _interrupted_after_one_chunk(config, out):
+    """Run the sweep into `out`, stopped after its first chunk; check what it left."""
+    with pytest.raises(_Interrupt):
+        mc.run_sweep(config, out, after_chunk=_interrupt_after_first)
+    assert [f.name for f in (out / "chunks").iterdir()] == ["chunk_0000.npz"]
+    assert (out / "designs.npz").exists() and not (out / "montecarlo.json").exists()
+
+
 def test_interrupt_and_resume_give_the_same_report(config, sweep, tmp_path):
     report, _ = sweep
-    with pytest.raises(_Interrupt):
-        mc.run_sweep(config, tmp_path, after_chunk=_interrupt_after_first)
-    assert [f.name for f in (tmp_path / "chunks").iterdir()] == ["chunk_0000.npz"]
-    assert (tmp_path / "designs.npz").exists() and not (tmp_path / "montecarlo.json").exists()
+    _interrupted_after_one_chunk(config, tmp_path)
     resumed = mc.run_sweep(config, tmp_path)
     assert resumed["timing_s"]["design"] == resumed["timing_s"]["design_compile"] == 0.0  # from designs.npz
     assert _strip(resumed) == _strip(report)
     assert json.loads((tmp_path / "montecarlo.json").read_text()) == resumed
 
 
+def _copy_chunks_and_designs(source, target):
+    (target / "chunks").mkdir()
+    for f in (source / "chunks").iterdir():
+        (target / "chunks" / f.name).write_bytes(f.read_bytes())
+    (target / "designs.npz").write_bytes((source / "designs.npz").read_bytes())
+
+
 def test_changed_setting_is_recomputed_not_mixed(config, sweep, tmp_path):
     _, out = sweep
-    for name in ("chunks", "designs.npz"):  # start from the finished sweep's files
-        source = out / name
-        if source.is_dir():
-            (tmp_path / name).mkdir()
-            for f in source.iterdir():
-                (tmp_path / name / f.name).write_bytes(f.read_bytes())
-        else:
-            (tmp_path / name).write_bytes(source.read_bytes())
+    _copy_chunks_and_designs(out, tmp_path)  # start from the finished sweep's files
     other = dataclasses.replace(config, seed=1)
     assert mc.settings_hash(other, np.float64) != mc.settings_hash(config, np.float64)
     with pytest.raises(ValueError, match=r"holds a sweep with other settings \(files of another sweep: "
@@ -235,10 +240,7 @@ def test_changed_setting_is_recomputed_not_mixed(config, sweep, tmp_path):
 
 def test_corrupt_chunk_is_named_and_recomputed_only_when_asked(config, sweep, tmp_path):
     report, out = sweep
-    (tmp_path / "chunks").mkdir()
-    for f in (out / "chunks").iterdir():
-        (tmp_path / "chunks" / f.name).write_bytes(f.read_bytes())
-    (tmp_path / "designs.npz").write_bytes((out / "designs.npz").read_bytes())
+    _copy_chunks_and_designs(out, tmp_path)
     damaged = tmp_path / "chunks" / "chunk_0001.npz"
     damaged.write_bytes(damaged.read_bytes()[:200])  # truncated
     with pytest.raises(ValueError, match=r"chunk_0001.npz is corrupt .*--recompute-corrupt"):
@@ -383,10 +385,7 @@ def test_redesign_cold_vmapped_batches_equal_the_loop(redesign_config, designs, 
 
 def test_redesign_interrupt_and_resume(redesign_config, redesign_sweep, tmp_path):
     report, _ = redesign_sweep
-    with pytest.raises(_Interrupt):
-        mc.run_sweep(redesign_config, tmp_path, after_chunk=_interrupt_after_first)
-    assert [f.name for f in (tmp_path / "chunks").iterdir()] == ["chunk_0000.npz"]
-    assert (tmp_path / "designs.npz").exists() and not (tmp_path / "montecarlo.json").exists()
+    _interrupted_after_one_chunk(redesign_config, tmp_path)
     first = np.load(tmp_path / "chunks" / "chunk_0000.npz")["solver_iterations"].copy()
     resumed = mc.run_sweep(redesign_config, tmp_path)
     assert resumed["timing_s"]["design"] == resumed["timing_s"]["design_compile"] == 0.0  # from designs.npz

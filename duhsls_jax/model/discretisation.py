@@ -31,7 +31,7 @@ from .wind import WindProfile
 VectorField = Callable[..., jnp.ndarray]
 INTEGRATORS = ("rk4", "euler")
 FORMS = ("closed", "autodiff")
-LINEARIZE_CHUNK = 1024  # default time steps linearised together (vmapped) in one chunk (`_over_steps`)
+LINEARIZE_CHUNK = 1024  # default time steps linearised together (vmapped) in one chunk (`over_steps`)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -274,7 +274,7 @@ def linearize(step: Discretisation, states, controls, params: Params, t0=0.0, co
             control curvature (`control_curvature`), from the same
             evaluation of the vector field's Jacobians where the field has a
             closed form for it (the DUH-SLS model: `dynamics.thrust_angle_curvature`).
-        chunk: time steps vmapped together (`_over_steps`; a static size).
+        chunk: time steps vmapped together (`over_steps`; a static size).
 
     Returns:
         A (N, 14, 14) and B (N, 14, 4); with `costates`, (A, B, curvature (N, 4)).
@@ -302,10 +302,10 @@ def linearize(step: Discretisation, states, controls, params: Params, t0=0.0, co
         at_each_step = jax.vmap(functools.partial(_curvature_at, step, params))
         return A, B, at_each_step(x, u, t, costate, control_jacobian)
 
-    return _over_steps(at_steps, states[:n], controls, times, costates, batched=True, chunk=chunk)
+    return over_steps(at_steps, states[:n], controls, times, costates, batched=True, chunk=chunk)
 
 
-def _over_steps(fn, *per_step, batched=False, chunk=LINEARIZE_CHUNK):
+def over_steps(fn, *per_step, batched=False, chunk=LINEARIZE_CHUNK):
     """fn vmapped over the leading (time) axis of its arguments, in chunks of `chunk` steps.
 
     Chunks keep the intermediates in cache; every kernel of the body is
@@ -361,7 +361,7 @@ def control_curvature(step, states, controls, costates, params: Params, t0=0.0):
     """
     n = controls.shape[0]
     times = t0 + step.dt * jnp.arange(n, dtype=controls.dtype)
-    return _over_steps(functools.partial(_curvature_at, step, params), states[:n], controls, times, costates)
+    return over_steps(functools.partial(_curvature_at, step, params), states[:n], controls, times, costates)
 
 
 def _curvature_at(step, params, state, control, t, costate, control_jacobian=None):

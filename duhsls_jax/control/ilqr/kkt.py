@@ -73,7 +73,7 @@ import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
 from ...linalg import cholesky_factor, cholesky_solve, factor_is_finite, matmul
-from ...model.discretisation import LINEARIZE_CHUNK, linearize
+from ...model.discretisation import LINEARIZE_CHUNK, linearize, over_steps
 from ..cost import total_cost
 from ..lqr import riccati_backward
 from .line_search import feedback_rollout
@@ -162,28 +162,6 @@ def solve_tvlqr(hessians, gradients, terminal_hessian, terminal_gradient, A, B,
     return TimeVaryingLQRSolution(v_x, v_u, costates, K, k, ok)
 
 
-def _per_step(fn, args, chunk, zero_padded):
-    """fn (which takes a whole chunk of steps) over the leading time axis of `args`, in chunks.
-
-    Padded steps repeat the last step's values, or are zero for the
-    arguments flagged in `zero_padded`. Returns the per-step results
-    (N, ...) with the padding dropped.
-    """
-    n = args[0].shape[0]
-    if n <= chunk:
-        return fn(*args)
-    chunks = -(-n // chunk)
-    pad = chunks * chunk - n
-
-    def padded(a, zero):
-        tail = jnp.zeros_like(a[-1:]) if zero else a[-1:]
-        a = jnp.concatenate([a, jnp.broadcast_to(tail, (pad,) + a.shape[1:])])
-        return a.reshape((chunks, chunk) + a.shape[1:])
-
-    result = jax.lax.map(lambda a: fn(*a), tuple(padded(a, z) for a, z in zip(args, zero_padded)))
-    return jax.tree.map(lambda r: r.reshape((-1,) + r.shape[2:])[:n], result)
-
-
 def _times(step, n, dtype):
     return step.dt * jnp.arange(n, dtype=dtype)
 
@@ -250,7 +228,7 @@ def second_order_terms(step, problem: ILQRProblem, states, controls, *,
         return second[:nz], second[nz:], jacobian
 
     args = (states[:n_steps], controls, _times(step, n_steps, controls.dtype), costates)
-    dynamics, mixed, params_jacobian = _per_step(jax.vmap(at_step), args, chunk, (False,) * 4)
+    dynamics, mixed, params_jacobian = over_steps(at_step, *args, chunk=chunk)
     Q, R, _ = problem.weights
     cost = jax.scipy.linalg.block_diag(0.5 * (Q + Q.T), 0.5 * (R + R.T)).astype(states.dtype)
     hessians = cost[None] + 0.5 * (dynamics + jnp.swapaxes(dynamics, 1, 2))

@@ -145,8 +145,8 @@ class _Chain:
     def prepare(self, mass) -> float:
         """Compile (or fetch) this device's first guess and solve (the same for every mass): seconds."""
         with jax.default_device(self.device):
-            return _compiled(run_problem(self.config, self.config.params.replace(m3=mass), dtype=self.dtype),
-                      self.solver, self.config.design_init, self.device)[1]
+            problem = run_problem(self.config, self.config.params.replace(m3=mass), dtype=self.dtype)
+            return _compiled(problem, self.solver, self.config.design_init, self.device)[1]
 
     def run(self, masses, previous=None) -> list:
         """[(mass, record, solution on the host)] in solve order; `previous`: (params, solution) or None."""
