@@ -11,9 +11,15 @@ For each scenario (default hover and tracking 1, 50 s at Ts = 0.01 s, N = 5000):
 - its gradient w.r.t. the diagonals of Q, R and F, the design model's
   payload mass m3 and the initial state (of the design and of the plant),
   by `jax.value_and_grad` through the KKT reverse pass;
-- central finite differences of full re-solves (warm-started from the base
-  design, so they stay in its basin) for a set of entries, at three step
-  sizes each (a step-size study);
+- central finite differences of full re-solves for a set of entries, at
+  three step sizes each (a step-size study), warm-started from the design
+  the gradient was taken at, so they stay at its local minimum: the
+  forward and the gradient are two compiled programs, whose round-off can
+  take the same solve from the same LQR guess to different local minima
+  (`base` in the record says whether it did; a gradient compared with
+  differences taken at another minimum is off by up to 2x). Each difference
+  records how many controls entered or left their limits (a kink of the
+  solution map);
 - the old single-shooting gradient (`gradient="shooting"`) at the same size;
 - compile times apart from run times (medians of `--repeats` calls), the
   forward (solve + closed loop) against the value and gradient, and the
@@ -40,13 +46,14 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from duhsls_jax.control import ilqr  # noqa: E402
+from duhsls_jax.control.ilqr.kkt import free_controls  # noqa: E402
 from duhsls_jax.model.simulation import simulate  # noqa: E402
 from duhsls_jax.studies import scenarios  # noqa: E402
 
 from .common import RESULTS_DIR, machine_info, summary, write_json  # noqa: E402
 
 PLANT_PAYLOAD = 330.0  # kg
-STEP_SCALES = (1e-3, 1e-4, 1e-5)  # FD steps, relative to max(|entry|, floor)
+STEP_SCALES = (1e-4, 1e-5, 1e-6)  # FD steps, relative to max(|entry|, floor)
 # (group, index): the entries differentiated by finite differences ("all" in --entries: every one).
 DEFAULT_ENTRIES = (("Q", 0), ("Q", 1), ("Q", 4), ("Q", 9), ("R", 0), ("R", 2), ("F", 0), ("F", 1),
                    ("m3", 0), ("x0", 0), ("x0", 1), ("x0", 3), ("x0", 10))
@@ -116,8 +123,14 @@ def _step(theta, group, index, scale):
     return scale * max(value, floor)
 
 
+def _design_summary(problem, value, design) -> dict:
+    return {"objective": value, "status": ilqr.status_name(design.status),
+            "controls_at_limit": int(np.sum(~np.asarray(free_controls(problem, design.controls))))}
+
+
 def finite_differences(objective: Objective, forward, theta, warm, entries, log):
     """Central differences of full re-solves warm-started at the base design, at each of STEP_SCALES."""
+    base_free = np.asarray(free_controls(objective.problem, warm.controls))
     out = {}
     for group, index in entries:
         values = []
@@ -127,9 +140,10 @@ def finite_differences(objective: Objective, forward, theta, warm, entries, log)
             for sign in (1.0, -1.0):
                 moved = dict(theta, **{group: theta[group].at[index].add(sign * h)})
                 value, design = forward(moved, warm)
-                ends.append((float(value), ilqr.status_name(design.status)))
+                moved_set = int(np.sum(np.asarray(free_controls(objective.problem, design.controls)) != base_free))
+                ends.append((float(value), ilqr.status_name(design.status), moved_set))
             values.append({"h": h, "fd": (ends[0][0] - ends[1][0]) / (2 * h),
-                           "status": [ends[0][1], ends[1][1]]})
+                           "status": [ends[0][1], ends[1][1]], "active_set_changes": ends[0][2] + ends[1][2]})
         out[f"{group}[{index}]"] = values
         log(f"  FD {group}[{index}]: " + ", ".join(f"h={v['h']:.3g}: {v['fd']:.10g}" for v in values))
     return out
@@ -175,7 +189,7 @@ def bench_scenario(name, duration, ts, repeats, entries, shooting, log=print,
 
     grad_fn = jax.value_and_grad(objective, has_aux=True)
     gradient, gradient_compile = _compiled(grad_fn, theta, guess)
-    gradient_run, ((_, _), grads) = _timed(gradient, (theta, guess), repeats)
+    gradient_run, ((gradient_value, base), grads) = _timed(gradient, (theta, guess), repeats)
     record["value_and_gradient"] = {"compile_s": gradient_compile, **gradient_run,
                                     "peak_rss_mb": peak_rss_mb(), "xla_buffers_mb": _buffers_mb(gradient),
                                     "ratio_to_forward": gradient_run["median_s"] / forward_run["median_s"]}
@@ -185,9 +199,17 @@ def bench_scenario(name, duration, ts, repeats, entries, shooting, log=print,
     record["gradient"] = {k: np.asarray(v).tolist() for k, v in grads.items()}
     save(record)
 
-    warm = ilqr.InitialGuess(design.controls, design.states, design.gains)
-    warm_run, _ = _timed(forward, (theta, warm), repeats)
+    warm = ilqr.InitialGuess(base.controls, base.states, base.gains)
+    warm_run, (warm_value, warm_design) = _timed(forward, (theta, warm), repeats)
     record["forward_warm_start"] = warm_run
+    record["base"] = {
+        "gradient_program": _design_summary(problem, float(gradient_value), base),
+        "forward_program_from_lqr_guess": _design_summary(problem, float(value), design),
+        "forward_from_gradient_base": _design_summary(problem, float(warm_value), warm_design),
+        "note": "the differences are re-solves warm-started at the gradient program's design",
+    }
+    log("  base: " + "; ".join(f"{k} objective {v['objective']:.10g}, {v['controls_at_limit']} at a limit"
+                               for k, v in record["base"].items() if k != "note"))
     fd = finite_differences(objective, forward, theta, warm, entries, log)
     record["finite_differences"] = {}
     for key, values in fd.items():

@@ -33,6 +33,14 @@ FD_RTOL = 1e-4  # central differences of a solve converged to ~1e-12 relative co
 # ---------------------------------------------------------------------------- fast tests
 
 
+def test_wind_cases_whose_disturbance_starts_after_the_horizon_are_left_out_of_the_heldout_set():
+    assert tuning.skipped_wind_cases(tuning.TuningConfig()) == []  # 50 s holds the step (25 s) and gust (20 s)
+    assert tuning.skipped_wind_cases(tuning.TuningConfig(duration=22.0)) == ["hover_wind_step"]
+    assert tuning.skipped_wind_cases(tuning.TuningConfig(duration=10.0)) == ["hover_wind_step",
+                                                                              "hover_wind_gust"]
+    assert tuning.skipped_wind_cases(tuning.QUICK) == []  # winds off
+
+
 def test_log_weights_round_trip():
     lw = tuning.paper_log_weights()
     w = lw.to_weights()
@@ -130,7 +138,7 @@ class Setup:
         problem = scenarios.scenario_problem("hover", duration=tuning.QUICK.duration, ts=tuning.QUICK.ts)
         self.problems = tuning.stack_trees([problem])
         self.implicit = tuning.QUICK.solver()
-        self.u0 = ilqr.initial_guess(problem, "hover", self.implicit).controls[None]
+        self.u0 = tuning.stack_trees([ilqr.initial_guess(problem, "hover", self.implicit)])
         self.payloads = jnp.array(tuning.QUICK.plant_payloads)
         self.coefficients = tuning.ObjectiveCoefficients()
         self.log_weights = tuning.paper_log_weights()
@@ -208,7 +216,7 @@ def test_new_weights_do_not_recompile_and_adam_lowers_the_objective(setup, impli
         (value, aux), grads = tuning.objective_and_grad(lw, setup.params, setup.problems, state["u0"],
                                                         setup.payloads, setup.coefficients,
                                                         config=setup.implicit, gradient="implicit")
-        state["u0"] = aux["controls"]
+        state["u0"] = aux["guess"]
         return value, grads[0]
 
     value_and_grad(setup.log_weights)  # compiled here, if no test before did

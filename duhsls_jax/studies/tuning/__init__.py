@@ -18,6 +18,7 @@ from .run import QUICK as QUICK
 from .run import TuningConfig as TuningConfig
 from .run import heldout_evaluation as heldout_evaluation
 from .run import run_tuning as run_tuning
+from .run import skipped_wind_cases as skipped_wind_cases
 from .run import stack_trees as stack_trees
 
 __all__ = [
@@ -36,6 +37,7 @@ __all__ = [
     "optimise",
     "paper_log_weights",
     "run_tuning",
+    "skipped_wind_cases",
     "stack_trees",
     "training_objective",
     "weighted_objective",

@@ -113,8 +113,6 @@ def weighted_objective(terms: ClosedLoopTerms, coefficients: ObjectiveCoefficien
             + coefficients.thrust_angle_rate * terms.thrust_angle_rate)
 
 
-
-
 def with_design_params(problem: ilqr.ILQRProblem, weights: CostWeights, params: Params) -> ilqr.ILQRProblem:
     """`problem` with new weights and design params (and their hover control reference and limits)."""
     dtype = problem.initial_state.dtype
@@ -141,7 +139,7 @@ def closed_loop_objective(design_: Design, problem: ilqr.ILQRProblem, plant: Par
 
 
 def training_objective(log_weights: LogWeights, design_params: Params, problems: ilqr.ILQRProblem,
-                       initial_controls, plant_payloads, coefficients: ObjectiveCoefficients, *,
+                       initial, plant_payloads, coefficients: ObjectiveCoefficients, *,
                        config: ilqr.ILQRConfig, gradient: str = "implicit"):
     """Sum over scenarios of the mean over plants of the closed-loop objective.
 
@@ -152,53 +150,58 @@ def training_objective(log_weights: LogWeights, design_params: Params, problems:
         problems: the scenarios' problems stacked on a leading axis S (initial
             states, references; their weights, params, control references and
             limits are replaced).
-        initial_controls: (S, N, 4) solver starts.
+        initial: the solver starts, stacked on S: an `ilqr.InitialGuess`
+            (controls (S, N, 4), states (S, N + 1, 14), gains (S, N, 4, 14)),
+            flown in closed loop, which is what a 50 s horizon needs; or bare
+            controls (S, N, 4), replayed open-loop (short horizons only).
         plant_payloads: (P,) plant payload masses, kg.
         coefficients: the objective's coefficients.
         config: static solver settings; gradient: "implicit" or "unrolled".
 
     Returns:
-        (objective, aux) with aux = {"per_scenario": (S,), "controls": (S, N, 4),
-        "status": (S,)}.
+        (objective, aux) with aux = {"per_scenario": (S,), "guess": the
+        designs as an `ilqr.InitialGuess` (S, ...) to warm-start the next
+        call, "status": (S,)}.
     """
     weights = log_weights.to_weights()
 
-    def one_scenario(problem, u0):
+    def one_scenario(problem, start):
         problem = with_design_params(problem, weights, design_params)
-        design_ = design(problem, config, gradient, initial=u0)
+        design_ = design(problem, config, gradient, initial=start)
 
         def one_plant(m3):
             plant = dataclasses.replace(design_params, m3=m3)
             return closed_loop_objective(design_, problem, plant, coefficients, ts=config.ts,
                                          integrator=config.integrator)[0]
 
-        return jnp.mean(jax.vmap(one_plant)(plant_payloads)), design_.controls, design_.status
+        guess = jax.lax.stop_gradient(ilqr.InitialGuess(design_.controls, design_.states, design_.gains))
+        return jnp.mean(jax.vmap(one_plant)(plant_payloads)), guess, design_.status
 
-    per_scenario, controls, status = jax.vmap(one_scenario)(problems, initial_controls)
-    return jnp.sum(per_scenario), {"per_scenario": per_scenario, "controls": controls, "status": status}
+    per_scenario, guess, status = jax.vmap(one_scenario)(problems, initial)
+    return jnp.sum(per_scenario), {"per_scenario": per_scenario, "guess": guess, "status": status}
 
 
 @functools.partial(jax.jit, static_argnames=("config", "gradient"))
-def objective_value(log_weights, design_params, problems, initial_controls, plant_payloads, coefficients,
+def objective_value(log_weights, design_params, problems, initial, plant_payloads, coefficients,
                     *, config, gradient="implicit"):
     """Jitted `training_objective` (forward only)."""
-    return training_objective(log_weights, design_params, problems, initial_controls, plant_payloads,
+    return training_objective(log_weights, design_params, problems, initial, plant_payloads,
                               coefficients, config=config, gradient=gradient)
 
 
-@functools.partial(jax.jit, static_argnames=("config", "gradient"))
-def objective_and_grad(log_weights, design_params, problems, initial_controls, plant_payloads, coefficients,
-                       *, config, gradient="implicit"):
-    """((objective, aux), (d/d log_weights, d/d design_params, d/d problems)), jitted.
+@functools.partial(jax.jit, static_argnames=("config", "gradient", "argnums"))
+def objective_and_grad(log_weights, design_params, problems, initial, plant_payloads, coefficients,
+                       *, config, gradient="implicit", argnums=(0, 1, 2)):
+    """((objective, aux), gradients), jitted: d/d log_weights, d/d design_params, d/d problems.
 
-    Changing the weights, params or problems' values does not recompile.
+    `argnums` (static) picks which of the three, e.g. (0,) for the weights
+    alone (what `run_tuning` needs). Changing the weights, params or
+    problems' values does not recompile.
     """
-    return jax.value_and_grad(training_objective, argnums=(0, 1, 2), has_aux=True)(
-        log_weights, design_params, problems, initial_controls, plant_payloads, coefficients,
+    return jax.value_and_grad(training_objective, argnums=argnums, has_aux=True)(
+        log_weights, design_params, problems, initial, plant_payloads, coefficients,
         config=config, gradient=gradient,
     )
-
-
 
 
 class StepRecord(NamedTuple):

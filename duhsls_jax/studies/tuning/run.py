@@ -67,8 +67,8 @@ class TuningConfig:
 
     scenarios: tuple[str, ...] = ("hover", "tracking1", "tracking2")
     plant_payloads: tuple[float, ...] = (300.0, 270.0, 330.0)
-    duration: float = 10.0
-    ts: float = 0.05
+    duration: float = 50.0
+    ts: float = 0.01
     integrator: str = "rk4"
     gradient: str = "implicit"
     steps: int = 30
@@ -113,6 +113,16 @@ def stack_trees(trees):
 
 _design_jit = jax.jit(design, static_argnames=("config", "gradient"))
 
+# When the paper's wind profiles (Eq. 40) change: the step to 10 m/s at 25 s, the gust from 20 s.
+WIND_EVENT_S = {"step": 25.0, "gust": 20.0}
+
+
+def skipped_wind_cases(config: TuningConfig) -> list[str]:
+    """The held-out wind cases left out because their disturbance starts at or after the horizon."""
+    if not config.winds:
+        return []
+    return [f"hover_wind_{name}" for name, t in WIND_EVENT_S.items() if t >= config.duration]
+
 
 @functools.partial(jax.jit, static_argnames=("ts", "integrator", "wind"))
 def _evaluate(design_, problem, plants, offsets, coefficients, *, ts, integrator, wind=None):
@@ -131,10 +141,11 @@ def heldout_evaluation(log_weights: LogWeights, config: TuningConfig, params: Pa
     ("<scenario>_payload<m3>"), hover in each of the paper's wind profiles
     ("hover_wind_<name>", if `winds`), and a reduced Monte Carlo ("montecarlo":
     the mean over hover with m3 in `montecarlo_payloads` x `montecarlo_draws`
-    uniform initial disturbances, the nominal design flown on all).
+    uniform initial disturbances, the nominal design flown on all). A wind
+    case whose disturbance starts at or after the horizon is left out
+    (`skipped_wind_cases`): it would count a run that never met it.
     Returns {case: objective}.
     """
-
     params = params or Params()
     solver = dataclasses.replace(config.solver(), max_iterations=config.max_iterations, differentiable=False)
     weights = log_weights.to_weights()
@@ -143,7 +154,7 @@ def heldout_evaluation(log_weights: LogWeights, config: TuningConfig, params: Pa
     for name in config.scenarios + (() if "hover" in config.scenarios else ("hover",)):
         problem = scenarios.scenario_problem(name, duration=config.duration, ts=config.ts, params=params,
                                              weights=weights)
-        guess = ilqr.initial_guess(problem, "lqr", solver).controls
+        guess = ilqr.initial_guess(problem, "lqr", solver)
         design_ = _design_jit(problem, solver, "implicit", initial=guess)
         kwargs = {"ts": config.ts, "integrator": config.integrator}
         if name in config.scenarios:
@@ -155,6 +166,8 @@ def heldout_evaluation(log_weights: LogWeights, config: TuningConfig, params: Pa
             continue
         if config.winds:
             for wind_name, wind in paper_wind_profiles().items():
+                if WIND_EVENT_S.get(wind_name, 0.0) >= config.duration:
+                    continue  # its disturbance starts after the horizon: not a test of it
                 out[f"hover_wind_{wind_name}"] = float(_evaluate(
                     design_, problem, stack_trees([params]), zero, config.coefficients, wind=wind,
                     **kwargs)[0])
@@ -220,9 +233,11 @@ def _summary(result: dict) -> str:
         + (f" ({', '.join(wins)})" if wins else "") + f" and lose on {len(losses)}"
         + (f" ({', '.join(losses)})" if losses else "") + ".",
         "Lower is better; each value is the same outer objective as in training (tracking, swing, "
-        "peak thrust, thrust-angle rate terms, see `tuning.ObjectiveCoefficients`). The held-out runs "
-        f"last {s['duration']} s: wind events after that time (the step at 25 s, the gust at 20-25 s) "
-        "are not in them.",
+        "peak thrust, thrust-angle rate terms, see `tuning.ObjectiveCoefficients`). Every held-out run "
+        f"lasts the training horizon, {s['duration']} s"
+        + (f"; left out because their disturbance starts after it: {', '.join(result['heldout_skipped'])}."
+           if result.get("heldout_skipped") else ", which holds each wind case's disturbance (the step "
+           "at 25 s, the gust at 20-25 s)." if s["winds"] else "; no wind cases (winds off)."),
         "",
     ]
     return "\n".join(lines)
@@ -258,10 +273,11 @@ def _claim_folder(out: Path, settings: dict, digest: str, overwrite: bool) -> No
                          'version'}); choose another --out, or pass --overwrite to replace it")
 
 
-def _save_checkpoint(out: Path, digest: str, settings: dict, state: OptimiserState, controls, status) -> None:
-    """checkpoint.npz (the arrays: weights, best, optax state, warm-start controls), then checkpoint.json."""
+def _save_checkpoint(out: Path, digest: str, settings: dict, state: OptimiserState, guess, status) -> None:
+    """checkpoint.npz (the arrays: weights, best, optax state, the warm start), then checkpoint.json."""
     leaves = jax.tree_util.tree_leaves(state.optimizer_state)
-    save_npz(out / "checkpoint.npz", step=state.step, controls=np.asarray(controls),
+    save_npz(out / "checkpoint.npz", step=state.step, **{f"guess_{k}": np.asarray(v) for k, v in
+                                                          guess._asdict().items()},
              **{f"weights_{i}": np.asarray(v) for i, v in enumerate(state.weights)},
              **{f"best_{i}": np.asarray(v) for i, v in enumerate(state.best)},
              **{f"optimizer_{i}": np.asarray(v) for i, v in enumerate(leaves)})
@@ -272,7 +288,7 @@ def _save_checkpoint(out: Path, digest: str, settings: dict, state: OptimiserSta
 
 
 def _load_checkpoint(out: Path, digest: str, template: OptimiserState):
-    """(OptimiserState, controls, solver status) from out/checkpoint.*; None when it holds no such run."""
+    """(OptimiserState, warm start, solver status) from out/checkpoint.*; None when it holds no such run."""
     path = out / "checkpoint.json"
     if not path.exists():
         return None
@@ -287,7 +303,7 @@ def _load_checkpoint(out: Path, digest: str, template: OptimiserState):
             best = LogWeights(*(jnp.asarray(arrays[f"best_{i}"]) for i in range(3)))
             treedef = jax.tree_util.tree_structure(template.optimizer_state)
             leaves = [jnp.asarray(arrays[f"optimizer_{i}"]) for i in range(treedef.num_leaves)]
-            controls = jnp.asarray(arrays["controls"])
+            guess = ilqr.InitialGuess(*(jnp.asarray(arrays[f"guess_{k}"]) for k in ilqr.InitialGuess._fields))
     except (OSError, KeyError, ValueError) as error:
         raise ValueError(f"the tuning checkpoint in {out} is corrupt ({error}): delete checkpoint.json and "
                          "checkpoint.npz to start again, or rerun with --overwrite") from None
@@ -296,7 +312,7 @@ def _load_checkpoint(out: Path, digest: str, template: OptimiserState):
     best_value = math.inf if data["best_value"] is None else data["best_value"]
     state = OptimiserState(data["step"], weights, jax.tree_util.tree_unflatten(treedef, leaves), best,
                            best_value, data["since_best"], history, data["stopped"])
-    return state, controls, data["solver_status"]
+    return state, guess, data["solver_status"]
 
 
 def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | None = None,
@@ -322,10 +338,10 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
     problems = [scenarios.scenario_problem(n, duration=config.duration, ts=config.ts, params=params)
                 for n in config.scenarios]
     guess_solver = dataclasses.replace(solver, differentiable=False)
-    controls = jnp.stack([ilqr.initial_guess(p, "lqr", guess_solver).controls for p in problems])
+    guess = stack_trees([ilqr.initial_guess(p, "lqr", guess_solver) for p in problems])
     problems = stack_trees(problems)
     payloads = jnp.asarray(config.plant_payloads)
-    settings = settings_dict(config, controls.dtype)
+    settings = settings_dict(config, guess.controls.dtype)
     digest = _settings_hash(settings)
     _claim_folder(out, settings, digest, overwrite)
     initial = paper_log_weights()
@@ -334,27 +350,28 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
     optimizer_state = optax.adam(config.learning_rate).init(initial)
     template = OptimiserState(0, initial, optimizer_state, initial, math.inf, 0, (), False)
     loaded = None if overwrite else _load_checkpoint(out, digest, template)
-    resume, state = None, {"controls": controls, "status": None, "step_s": []}
+    resume, state = None, {"guess": guess, "status": None, "step_s": []}
     if loaded is not None:
-        resume, state["controls"], state["status"] = loaded
+        resume, state["guess"], state["status"] = loaded
         notify(progress, "tune", resume.step, config.steps, "step", f"resumed after step {resume.step}")
 
     def value_and_grad(log_weights):
         t0 = time.perf_counter()
-        (value, aux), grads = objective_and_grad(log_weights, params, problems, state["controls"], payloads,
-                                                 config.coefficients, config=solver, gradient=config.gradient)
+        (value, aux), grads = objective_and_grad(log_weights, params, problems, state["guess"], payloads,
+                                                 config.coefficients, config=solver, gradient=config.gradient,
+                                                 argnums=(0,))
         value = float(value)
         state["step_s"].append(time.perf_counter() - t0)
         state["status"] = [ilqr.status_name(s) for s in np.asarray(aux["status"]).round().astype(int)]
         # Warm start the next solve, implicit path only: an unrolled solve started at its optimum stops
         # after one Gauss-Newton step, and its derivative is then that step's, not the optimum's.
-        finite = math.isfinite(value) and bool(jnp.all(jnp.isfinite(aux["controls"])))
+        finite = math.isfinite(value) and all(bool(jnp.all(jnp.isfinite(a))) for a in aux["guess"])
         if config.gradient == "implicit" and finite:
-            state["controls"] = aux["controls"]
+            state["guess"] = aux["guess"]
         return value, grads[0]
 
     def checkpoint(optimiser_state):
-        _save_checkpoint(out, digest, settings, optimiser_state, state["controls"], state["status"])
+        _save_checkpoint(out, digest, settings, optimiser_state, state["guess"], state["status"])
 
     initial = paper_log_weights()
     best, history = optimise(value_and_grad, initial, steps=config.steps, learning_rate=config.learning_rate,
@@ -372,6 +389,7 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
         "paper_weights": initial.to_dict(),
         "history": [r.to_dict() for r in history],
         "heldout": heldout,
+        "heldout_skipped": skipped_wind_cases(config),
         "solver_status": state["status"],
         "settings": settings | {"device": jax.devices()[0].device_kind},
         "settings_hash": digest,
