@@ -97,3 +97,22 @@ def test_reproduce_refuses_a_folder_of_other_sweeps_before_any_stage(tmp_path, c
     assert cli.main(["reproduce", "--duration", "20", "--ts", "0.1", "--out", str(tmp_path)]) == 2
     assert "holds a sweep with other settings (differing: seed)" in capsys.readouterr().err
     assert not (tmp_path / "results.json").exists()  # refused before the first stage
+
+
+def test_reproduce_weights_from_a_tuning_file_are_checked_and_used(tmp_path, capsys):
+    from duhsls_jax.control.cost import paper_weights
+    from duhsls_jax.studies import reproduce
+
+    paper = {k: np.diag(np.asarray(m)).tolist() for k, m in zip("QRF", paper_weights())}
+    tuned = reproduce.ReproduceConfig(weights=paper | {"R": [2.0, 2.0, 3.0, 3.0]}).cost_weights()
+    np.testing.assert_array_equal(np.diag(np.asarray(tuned.R)), [2.0, 2.0, 3.0, 3.0])
+    np.testing.assert_array_equal(np.asarray(tuned.Q), np.asarray(paper_weights().Q))
+    with pytest.raises(ValueError, match=r"R\[1\] = -1.0: weights must be finite and > 0"):
+        reproduce.ReproduceConfig(weights=paper | {"R": [1.0, -1.0, 1.0, 1.0]})
+    with pytest.raises(ValueError, match="the F diagonal must have 14 entries, not 4"):
+        reproduce.ReproduceConfig(weights=paper | {"F": [1.0] * 4})
+    bad = tmp_path / "tuning.json"
+    bad.write_text(json.dumps({"weights": paper | {"Q": [1.0] * 13}}))
+    assert cli.main(["reproduce", "--quick", "--weights", str(bad), "--out", str(tmp_path / "r")]) == 2
+    assert "the Q diagonal must have 14 entries, not 13" in capsys.readouterr().err
+    assert not (tmp_path / "r" / "results.json").exists()

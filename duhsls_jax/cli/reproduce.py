@@ -14,6 +14,9 @@ def add_parser(sub) -> None:
     rep.add_argument("--skip-montecarlo", action="store_true", help="leave out the Monte Carlo sweep")
     rep.add_argument("--montecarlo-runs-per-mass", type=count, default=20, help="runs per payload")
     rep.add_argument("--devices", type=count, default=2, help="CPU cores exposed as XLA devices")
+    rep.add_argument("--weights", default=None, metavar="TUNING_JSON",
+                     help="design with the weights of a `duhsls tune` result (its tuning.json) instead of "
+                          "the paper's; the Monte Carlo keeps the paper's")
     rep.add_argument("--overwrite", action="store_true",
                      help="replace Monte Carlo results of other settings in --out (else refused)")
     rep.set_defaults(func=run)
@@ -29,6 +32,14 @@ def run(args, progress) -> int:
 
     config = reproduce.QUICK if args.quick else reproduce.ReproduceConfig()
     overrides = {k: v for k, v in (("duration", args.duration), ("ts", args.ts)) if v is not None}
+    if args.weights is not None:
+        from ..studies.files import load_json
+
+        tuned = load_json(Path(args.weights), "the weights file")
+        if "weights" not in tuned:
+            say(f"duhsls reproduce: {args.weights} holds no 'weights' (a tuning.json of `duhsls tune` does)")
+            return FAILED
+        overrides |= {"weights": tuned["weights"], "weights_source": f"tuned, from {args.weights}"}
     config = dataclasses.replace(config, montecarlo=not args.skip_montecarlo, **overrides)
     # Checked before any stage runs: a bad sweep setting fails in the first second.
     sweeps = {mode: montecarlo.SweepConfig(mode=mode, duration=config.duration, ts=config.ts,

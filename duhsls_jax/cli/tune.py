@@ -15,10 +15,25 @@ def add_parser(sub) -> None:
     parser.add_argument("--duration", type=positive, default=None, help="horizon of every scenario, s")
     parser.add_argument("--ts", type=positive, default=None, help="sampling time, s")
     parser.add_argument("--gradient", choices=GRADIENTS, default=None, help="gradient path")
+    parser.add_argument("--scenarios", type=_scenarios, default=None,
+                        help="training scenarios, comma-separated (default hover; tracking1 and tracking2 "
+                             "do not converge at 50 s, Ts 0.01 s: docs/tuning.md)")
     parser.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace a tuning of other settings in --out (default: refuse)")
     parser.set_defaults(func=run)
+
+
+def _scenarios(text: str) -> tuple[str, ...]:
+    import argparse
+
+    from ..studies.scenarios import SCENARIOS
+
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    unknown = [n for n in names if n not in SCENARIOS]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"{', '.join(unknown) or repr(text)}: use some of {', '.join(SCENARIOS)}")
+    return names
 
 
 def run(args, progress) -> int:
@@ -29,7 +44,7 @@ def run(args, progress) -> int:
 
     config = QUICK if args.quick else TuningConfig()
     changes = {"steps": args.steps, "learning_rate": args.learning_rate, "duration": args.duration,
-               "ts": args.ts, "gradient": args.gradient}
+               "ts": args.ts, "gradient": args.gradient, "scenarios": args.scenarios}
     config = dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
     result = run_tuning(config, args.out, progress=progress, overwrite=args.overwrite)
     total = result["heldout"]["total"]

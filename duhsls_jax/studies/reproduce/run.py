@@ -15,10 +15,11 @@ import traceback
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ...control import ilqr
-from ...control.cost import paper_weights
+from ...control.cost import CostWeights, paper_weights
 from ...control.lqr import design_lqr, lqr_policy
 from ...control.lyapunov import LMCGains, lmc_policy
 from ...model.discretisation import Discretisation, TabulatedWindField, wind_table
@@ -52,6 +53,12 @@ class ReproduceConfig:
             transient too; that whole-run value is reported beside it).
         gust_reading: "literal" or "smooth" (model.md).
         montecarlo: also run the Monte Carlo sweep (Table 6).
+        weights: None for the paper's Q and R (F = terminal_scale * Q), or
+            the diagonals {"Q": 14, "R": 4, "F": 14 floats} of other weights
+            (e.g. `duhsls tune`'s tuning.json), used by the iLQR and LQR
+            designs of the hover, payload, wind and tracking stages; the Monte
+            Carlo sweep keeps the paper's (its own settings).
+        weights_source: where `weights` came from, stated in the report.
     """
 
     duration: float = 50.0
@@ -65,8 +72,12 @@ class ReproduceConfig:
     tracking_steady_s: float = 10.0
     gust_reading: str = "literal"
     montecarlo: bool = True
+    weights: dict | None = None
+    weights_source: str = "the paper's Q and R"
 
     def __post_init__(self):
+        if self.weights is not None:
+            check_weight_diagonals(self.weights)
         if not self.ts > 0 or self.steps < 1:
             raise ValueError(f"duration = {self.duration} s and ts = {self.ts} s give no whole step")
         for name in ("tracking_steady_s", "wind_window_s"):
@@ -78,6 +89,12 @@ class ReproduceConfig:
     @property
     def steps(self) -> int:
         return int(round(self.duration / self.ts))
+
+    def cost_weights(self) -> CostWeights:
+        """The designs' weights: the paper's (F = terminal_scale * Q) or `weights`."""
+        if self.weights is None:
+            return paper_weights(self.terminal_scale)
+        return CostWeights(*(jnp.diag(jnp.asarray(self.weights[k], dtype=float)) for k in ("Q", "R", "F")))
 
     def ilqr_config(self) -> ilqr.ILQRConfig:
         return ilqr.ILQRConfig(
@@ -94,11 +111,24 @@ QUICK = ReproduceConfig(
 )
 
 
+def check_weight_diagonals(weights: dict) -> None:
+    """Refuse weight diagonals of the wrong length, or not finite and positive (the message names them)."""
+    for key, size in (("Q", 14), ("R", 4), ("F", 14)):
+        if key not in weights:
+            raise ValueError(f"the weights need a {key} diagonal of {size} entries; they have {sorted(weights)}")
+        values = np.asarray(weights[key], dtype=float)
+        if values.shape != (size,):
+            raise ValueError(f"the {key} diagonal must have {size} entries, not {values.size}")
+        bad = np.flatnonzero(~(np.isfinite(values) & (values > 0)))
+        if bad.size:
+            raise ValueError(f"{key}[{bad[0]}] = {values[bad[0]]}: weights must be finite and > 0")
+
+
 def _problem(name, config: ReproduceConfig, params: Params):
     """The scenario's problem with `params` as the design model (its hover control as u_ref)."""
     return scenarios.scenario_problem(name, duration=config.duration, ts=config.ts, params=params,
                                       control_ref=config.control_ref,
-                                      weights=paper_weights(config.terminal_scale))
+                                      weights=config.cost_weights())
 
 
 def _design(name, config: ReproduceConfig, params: Params):
@@ -358,9 +388,11 @@ def _settings(config: ReproduceConfig) -> dict:
         "horizon_s": config.duration,
         "horizon_steps": config.steps,
         "integrator": config.integrator,
-        "F": f"{config.terminal_scale} * Q",
-        "Q_diagonal": [float(v) for v in np.diag(np.asarray(paper_weights().Q))],
-        "R_diagonal": [float(v) for v in np.diag(np.asarray(paper_weights().R))],
+        "weights": config.weights_source + ("" if config.weights is None else
+                                            " (iLQR and LQR designs; the Monte Carlo keeps the paper's)"),
+        "F": f"{config.terminal_scale} * Q" if config.weights is None else "its own diagonal",
+        "Q_diagonal": [float(v) for v in np.diag(np.asarray(config.cost_weights().Q))],
+        "R_diagonal": [float(v) for v in np.diag(np.asarray(config.cost_weights().R))],
         "control_ref": config.control_ref,
         "ilqr_init": "lqr",
         "ilqr_variant": "robust",

@@ -15,6 +15,7 @@ from .objective import training_objective as training_objective
 from .objective import weighted_objective as weighted_objective
 from .objective import with_design_params as with_design_params
 from .run import QUICK as QUICK
+from .run import HeldOut as HeldOut
 from .run import TuningConfig as TuningConfig
 from .run import heldout_evaluation as heldout_evaluation
 from .run import run_tuning as run_tuning
@@ -24,6 +25,7 @@ from .run import stack_trees as stack_trees
 __all__ = [
     "QUICK",
     "ClosedLoopTerms",
+    "HeldOut",
     "LogWeights",
     "ObjectiveCoefficients",
     "OptimiserState",

@@ -19,6 +19,7 @@ import json
 import math
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -48,13 +49,27 @@ class TuningConfig:
     """Settings of `run_tuning` (all written into tuning.json).
 
     Attributes:
-        scenarios: training scenarios (`scenarios.SCENARIOS` names).
+        scenarios: training scenarios (`scenarios.SCENARIOS` names). The
+            default is the hover alone: at the paper's 50 s, Ts = 0.01 s the
+            tracking problems' solves do not reach a stationary point (after
+            300 iterations J still falls by 1e-7 of itself per iteration, the
+            relative KKT residual is 4 and the exact Hessian's control block
+            has eigenvalues near -700: docs/tuning.md), so their designs have
+            no implicit gradient; they are in the held-out set.
+        heldout_scenarios: the scenarios evaluated held out (each on the
+            `heldout_payloads`; the training scenarios are added).
         plant_payloads: m3 of the training plants, kg: every design flies on
             each (nominal 300 kg and +-10 %; the held-out set keeps 240 and 380).
         duration, ts, integrator: horizon (s), sampling time (s), integrator.
         gradient: "implicit" or "unrolled".
         steps, learning_rate, patience, checkpoint_every: the optax loop.
         max_iterations, tolerance: the forward solver ("implicit").
+        retries: a step whose design has no gradient (the solve from the
+            previous step's design stopped short of a verified optimum, so
+            its cotangents are NaN) but a finite objective is solved again
+            at the same weights from the design it reached, up to this many
+            times, before the step is skipped ("implicit" only; every
+            attempt's statuses are in tuning.json's `design_status_per_step`).
         unrolled_iterations: K of the unrolled solve ("unrolled").
         coefficients: the outer objective.
         heldout_payloads: plant m3 of the held-out payload cases, kg.
@@ -65,7 +80,8 @@ class TuningConfig:
         seed: of the Monte Carlo disturbances.
     """
 
-    scenarios: tuple[str, ...] = ("hover", "tracking1", "tracking2")
+    scenarios: tuple[str, ...] = ("hover",)
+    heldout_scenarios: tuple[str, ...] = ("hover", "tracking1", "tracking2")
     plant_payloads: tuple[float, ...] = (300.0, 270.0, 330.0)
     duration: float = 50.0
     ts: float = 0.01
@@ -75,7 +91,8 @@ class TuningConfig:
     learning_rate: float = 0.1
     patience: int = 8
     checkpoint_every: int = 5
-    max_iterations: int = 60
+    max_iterations: int = 100
+    retries: int = 1
     tolerance: float = 1e-9
     unrolled_iterations: int = 15
     coefficients: ObjectiveCoefficients = ObjectiveCoefficients()
@@ -103,7 +120,8 @@ class TuningConfig:
 # held-out set without the wind cases. The tests use the same setting, so they compile its objective once.
 QUICK = TuningConfig(scenarios=("hover",), plant_payloads=(330.0,), duration=1.0, ts=0.1, steps=3,
                      checkpoint_every=1, max_iterations=40, tolerance=1e-12, unrolled_iterations=10,
-                     heldout_payloads=(240.0,), montecarlo_payloads=(300.0,), montecarlo_draws=1, winds=False)
+                     heldout_scenarios=("hover",), heldout_payloads=(240.0,), montecarlo_payloads=(300.0,),
+                     montecarlo_draws=1, winds=False)
 
 
 def stack_trees(trees):
@@ -134,30 +152,41 @@ def _evaluate(design_, problem, plants, offsets, coefficients, *, ts, integrator
     return jax.vmap(one)(plants, offsets)
 
 
-def heldout_evaluation(log_weights: LogWeights, config: TuningConfig, params: Params | None = None) -> dict:
+class HeldOut(NamedTuple):
+    """`heldout_evaluation`'s result."""
+
+    values: dict  # {case: objective}
+    design_status: dict  # {scenario: the design's `SolverStatus` name}
+
+
+def heldout_evaluation(log_weights: LogWeights, config: TuningConfig, params: Params | None = None) -> HeldOut:
     """Objective values of the design with `log_weights` on cases the tuning did not see.
 
-    Cases: each training scenario on plants with m3 = `heldout_payloads`
+    Cases: each held-out and training scenario on plants with m3 = `heldout_payloads`
     ("<scenario>_payload<m3>"), hover in each of the paper's wind profiles
     ("hover_wind_<name>", if `winds`), and a reduced Monte Carlo ("montecarlo":
     the mean over hover with m3 in `montecarlo_payloads` x `montecarlo_draws`
     uniform initial disturbances, the nominal design flown on all). A wind
     case whose disturbance starts at or after the horizon is left out
-    (`skipped_wind_cases`): it would count a run that never met it.
-    Returns {case: objective}.
+    (`skipped_wind_cases`): it would count a run that never met it. Each
+    scenario's design is solved once with the tuning's solver settings; its
+    status is returned with the values (a tracking design at 50 s stops at
+    the iteration cap: its law is flown all the same and the status says so).
     """
     params = params or Params()
     solver = dataclasses.replace(config.solver(), max_iterations=config.max_iterations, differentiable=False)
     weights = log_weights.to_weights()
     zero = jnp.zeros((1, 14))
-    out = {}
-    for name in config.scenarios + (() if "hover" in config.scenarios else ("hover",)):
+    out, status = {}, {}
+    names = tuple(dict.fromkeys(config.scenarios + config.heldout_scenarios + ("hover",)))
+    for name in names:
         problem = scenarios.scenario_problem(name, duration=config.duration, ts=config.ts, params=params,
                                              weights=weights)
         guess = ilqr.initial_guess(problem, "lqr", solver)
         design_ = _design_jit(problem, solver, "implicit", initial=guess)
+        status[name] = ilqr.status_name(design_.status)
         kwargs = {"ts": config.ts, "integrator": config.integrator}
-        if name in config.scenarios:
+        if name in config.scenarios + config.heldout_scenarios:
             for m3 in config.heldout_payloads:
                 plant = stack_trees([params.replace(m3=m3)])
                 out[f"{name}_payload{m3:g}"] = float(_evaluate(design_, problem, plant, zero,
@@ -180,7 +209,7 @@ def heldout_evaluation(log_weights: LogWeights, config: TuningConfig, params: Pa
         offsets = jnp.asarray(np.tile(offsets, (len(config.montecarlo_payloads), 1)))
         values = _evaluate(design_, problem, plants, offsets, config.coefficients, **kwargs)
         out["montecarlo"] = float(jnp.mean(values))
-    return out
+    return HeldOut(out, status)
 
 
 def _plot_objective(history, path) -> None:
@@ -238,6 +267,9 @@ def _summary(result: dict) -> str:
         + (f"; left out because their disturbance starts after it: {', '.join(result['heldout_skipped'])}."
            if result.get("heldout_skipped") else ", which holds each wind case's disturbance (the step "
            "at 25 s, the gust at 20-25 s)." if s["winds"] else "; no wind cases (winds off)."),
+        "Held-out designs (solver status): " + "; ".join(
+            f"{which} weights: " + ", ".join(f"{k} {v}" for k, v in result["heldout_design_status"][which].items())
+            for which in ("paper", "tuned")) + ". A design stopped at the iteration cap is flown as it stands.",
         "",
     ]
     return "\n".join(lines)
@@ -350,24 +382,30 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
     optimizer_state = optax.adam(config.learning_rate).init(initial)
     template = OptimiserState(0, initial, optimizer_state, initial, math.inf, 0, (), False)
     loaded = None if overwrite else _load_checkpoint(out, digest, template)
-    resume, state = None, {"guess": guess, "status": None, "step_s": []}
+    resume, state = None, {"guess": guess, "status": None, "step_s": [], "attempts": []}
     if loaded is not None:
         resume, state["guess"], state["status"] = loaded
         notify(progress, "tune", resume.step, config.steps, "step", f"resumed after step {resume.step}")
 
     def value_and_grad(log_weights):
         t0 = time.perf_counter()
-        (value, aux), grads = objective_and_grad(log_weights, params, problems, state["guess"], payloads,
-                                                 config.coefficients, config=solver, gradient=config.gradient,
-                                                 argnums=(0,))
-        value = float(value)
+        attempts = []
+        for _ in range(1 + (config.retries if config.gradient == "implicit" else 0)):
+            (value, aux), grads = objective_and_grad(log_weights, params, problems, state["guess"], payloads,
+                                                     config.coefficients, config=solver,
+                                                     gradient=config.gradient, argnums=(0,))
+            value = float(value)
+            state["status"] = [ilqr.status_name(s) for s in np.asarray(aux["status"]).round().astype(int)]
+            attempts.append(state["status"])
+            # Warm start the next solve, implicit path only: an unrolled solve started at its optimum stops
+            # after one Gauss-Newton step, and its derivative is then that step's, not the optimum's.
+            finite = math.isfinite(value) and all(bool(jnp.all(jnp.isfinite(a))) for a in aux["guess"])
+            if config.gradient == "implicit" and finite:
+                state["guess"] = aux["guess"]
+            if not finite or all(bool(jnp.all(jnp.isfinite(g))) for g in grads[0]):
+                break  # a gradient, or nothing to retry from
         state["step_s"].append(time.perf_counter() - t0)
-        state["status"] = [ilqr.status_name(s) for s in np.asarray(aux["status"]).round().astype(int)]
-        # Warm start the next solve, implicit path only: an unrolled solve started at its optimum stops
-        # after one Gauss-Newton step, and its derivative is then that step's, not the optimum's.
-        finite = math.isfinite(value) and all(bool(jnp.all(jnp.isfinite(a))) for a in aux["guess"])
-        if config.gradient == "implicit" and finite:
-            state["guess"] = aux["guess"]
+        state["attempts"].append(attempts)
         return value, grads[0]
 
     def checkpoint(optimiser_state):
@@ -381,8 +419,8 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
     notify(progress, "tune", config.steps, config.steps, "step", "held-out evaluation")
     t0 = time.perf_counter()
     paper, tuned = heldout_evaluation(initial, config, params), heldout_evaluation(best, config, params)
-    heldout = {k: {"paper": paper[k], "tuned": tuned[k]} for k in paper}
-    heldout["total"] = {"paper": sum(paper.values()), "tuned": sum(tuned.values())}
+    heldout = {k: {"paper": paper.values[k], "tuned": tuned.values[k]} for k in paper.values}
+    heldout["total"] = {"paper": sum(paper.values.values()), "tuned": sum(tuned.values.values())}
     heldout_s = time.perf_counter() - t0
     result = {
         "weights": best.to_dict(),
@@ -390,6 +428,8 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
         "history": [r.to_dict() for r in history],
         "heldout": heldout,
         "heldout_skipped": skipped_wind_cases(config),
+        "heldout_design_status": {"paper": paper.design_status, "tuned": tuned.design_status},
+        "design_status_per_step": state["attempts"],
         "solver_status": state["status"],
         "settings": settings | {"device": jax.devices()[0].device_kind},
         "settings_hash": digest,
