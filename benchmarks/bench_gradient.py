@@ -140,7 +140,8 @@ def finite_differences(objective: Objective, forward, theta, warm, entries, log)
             for sign in (1.0, -1.0):
                 moved = dict(theta, **{group: theta[group].at[index].add(sign * h)})
                 value, design = forward(moved, warm)
-                moved_set = int(np.sum(np.asarray(free_controls(objective.problem, design.controls)) != base_free))
+                now_free = np.asarray(free_controls(objective.problem, design.controls))
+                moved_set = int(np.sum(now_free != base_free))
                 ends.append((float(value), ilqr.status_name(design.status), moved_set))
             values.append({"h": h, "fd": (ends[0][0] - ends[1][0]) / (2 * h),
                            "status": [ends[0][1], ends[1][1]], "active_set_changes": ends[0][2] + ends[1][2]})

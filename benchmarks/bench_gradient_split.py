@@ -9,7 +9,8 @@ the closed loop flown on a 330 kg plant (mean squared load position error,
 in one reverse pass (`jax.jacrev`); the differences are of full re-solves
 warm-started from the base design, steps `--steps` relative (default 1e-4),
 each with the number of controls whose active set (at a limit or not) moved
-between the two re-solves and the base. Prints one line per entry and step (docs/tuning.md, "At the paper's scale").
+between the two re-solves and the base. Prints one line per entry and step
+(docs/tuning.md, "At the paper's scale").
 """
 
 import argparse
@@ -51,7 +52,8 @@ def active_set_margins(problem, config, design):
     u = np.asarray(design.controls)
     distance = (np.minimum(u - low, high - u) / (high - low))[free]
     order = np.argsort(multiplier)[:3]
-    return (f"clamped: {int((~free).sum())}, smallest multipliers {np.round(multiplier[order], 12).tolist()}; "
+    smallest = np.round(multiplier[order], 12).tolist()
+    return (f"clamped: {int((~free).sum())}, smallest multipliers {smallest}; "
             f"free: smallest distance to a limit {np.sort(distance)[:3].tolist()}")
 
 
@@ -110,7 +112,8 @@ def main(argv=None):
                 moved += int(np.sum(np.asarray(free_controls(problem, d.controls)) != base_free))
             fd = (ends[0] - ends[1]) / (2 * h)
             print(f"{group}[{i}] h {relative:.0e} (active set: {moved} changes) " + "  ".join(
-                f"{name}: KKT {kkt[k]:.7e} FD {fd[k]:.7e} rel {abs(kkt[k] - fd[k]) / max(abs(fd[k]), 1e-300):.1e}"
+                f"{name}: KKT {kkt[k]:.7e} FD {fd[k]:.7e} "
+                f"rel {abs(kkt[k] - fd[k]) / max(abs(fd[k]), 1e-300):.1e}"
                 for k, name in enumerate(NAMES)), flush=True)
 
 if __name__ == "__main__":

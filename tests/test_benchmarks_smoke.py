@@ -51,11 +51,12 @@ def test_options_devices_name_and_opt_in_sections():
 
     args = parse_args(["--quick", "--devices", "2"])
     assert args.devices == 2 and args.output_dir.name == "quick"
-    assert "tuning" in OPT_IN and "tuning" not in args.sections
+    assert {"tuning", "peers", "sweeps"} <= set(OPT_IN) and not set(OPT_IN) & set(args.sections)
     assert {"batch_solve", "monte_carlo"} <= set(args.sections)
     assert args.batch_solve_sizes == [1, 2] and args.batch_solve_horizon == 10
     assert parse_args([]).output_dir.name == "results"
     assert parse_args(["--sections", "tuning"]).sections == ["tuning"]
+    assert parse_args(["--sections", "sweeps", "--sweeps-paper"]).sweeps_paper
 
 
 def test_batch_solve_map_option():

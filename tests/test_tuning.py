@@ -34,7 +34,8 @@ FD_RTOL = 1e-4  # central differences of a solve converged to ~1e-12 relative co
 
 
 def test_wind_cases_whose_disturbance_starts_after_the_horizon_are_left_out_of_the_heldout_set():
-    assert tuning.skipped_wind_cases(tuning.TuningConfig()) == []  # 50 s holds the step (25 s) and gust (20 s)
+    # 50 s holds the step (at 25 s) and the gust (from 20 s)
+    assert tuning.skipped_wind_cases(tuning.TuningConfig()) == []
     assert tuning.skipped_wind_cases(tuning.TuningConfig(duration=22.0)) == ["hover_wind_step"]
     assert tuning.skipped_wind_cases(tuning.TuningConfig(duration=10.0)) == ["hover_wind_step",
                                                                               "hover_wind_gust"]

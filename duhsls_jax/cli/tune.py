@@ -32,7 +32,8 @@ def _scenarios(text: str) -> tuple[str, ...]:
     names = tuple(n.strip() for n in text.split(",") if n.strip())
     unknown = [n for n in names if n not in SCENARIOS]
     if unknown or not names:
-        raise argparse.ArgumentTypeError(f"{', '.join(unknown) or repr(text)}: use some of {', '.join(SCENARIOS)}")
+        raise argparse.ArgumentTypeError(f"{', '.join(unknown) or repr(text)}: use some of "
+                                         f"{', '.join(SCENARIOS)}")
     return names
 
 

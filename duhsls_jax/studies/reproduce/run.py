@@ -115,7 +115,8 @@ def check_weight_diagonals(weights: dict) -> None:
     """Refuse weight diagonals of the wrong length, or not finite and positive (the message names them)."""
     for key, size in (("Q", 14), ("R", 4), ("F", 14)):
         if key not in weights:
-            raise ValueError(f"the weights need a {key} diagonal of {size} entries; they have {sorted(weights)}")
+            raise ValueError(f"the weights need a {key} diagonal of {size} entries; they have "
+                             f"{sorted(weights)}")
         values = np.asarray(weights[key], dtype=float)
         if values.shape != (size,):
             raise ValueError(f"the {key} diagonal must have {size} entries, not {values.size}")

@@ -161,7 +161,8 @@ def training_objective(log_weights: LogWeights, design_params: Params, problems:
     Returns:
         (objective, aux) with aux = {"per_scenario": (S,), "guess": the
         designs as an `ilqr.InitialGuess` (S, ...) to warm-start the next
-        call, "status": (S,)}.
+        call, "status": (S,), "kkt_residual": (S,) (`Design.kkt_residual`:
+        above `kkt.KKT_TOLERANCE` the design's gradient is NaN)}.
     """
     weights = log_weights.to_weights()
 
@@ -175,10 +176,11 @@ def training_objective(log_weights: LogWeights, design_params: Params, problems:
                                          integrator=config.integrator)[0]
 
         guess = jax.lax.stop_gradient(ilqr.InitialGuess(design_.controls, design_.states, design_.gains))
-        return jnp.mean(jax.vmap(one_plant)(plant_payloads)), guess, design_.status
+        return jnp.mean(jax.vmap(one_plant)(plant_payloads)), guess, design_.status, design_.kkt_residual
 
-    per_scenario, guess, status = jax.vmap(one_scenario)(problems, initial)
-    return jnp.sum(per_scenario), {"per_scenario": per_scenario, "guess": guess, "status": status}
+    per_scenario, guess, status, residual = jax.vmap(one_scenario)(problems, initial)
+    return jnp.sum(per_scenario), {"per_scenario": per_scenario, "guess": guess, "status": status,
+                                   "kkt_residual": residual}
 
 
 @functools.partial(jax.jit, static_argnames=("config", "gradient"))

@@ -69,7 +69,8 @@ class TuningConfig:
             its cotangents are NaN) but a finite objective is solved again
             at the same weights from the design it reached, up to this many
             times, before the step is skipped ("implicit" only; every
-            attempt's statuses are in tuning.json's `design_status_per_step`).
+            attempt's statuses and KKT residuals are in tuning.json's
+            `design_status_per_step`, for the steps this run made).
         unrolled_iterations: K of the unrolled solve ("unrolled").
         coefficients: the outer objective.
         heldout_payloads: plant m3 of the held-out payload cases, kg.
@@ -159,7 +160,8 @@ class HeldOut(NamedTuple):
     design_status: dict  # {scenario: the design's `SolverStatus` name}
 
 
-def heldout_evaluation(log_weights: LogWeights, config: TuningConfig, params: Params | None = None) -> HeldOut:
+def heldout_evaluation(log_weights: LogWeights, config: TuningConfig,
+                       params: Params | None = None) -> HeldOut:
     """Objective values of the design with `log_weights` on cases the tuning did not see.
 
     Cases: each held-out and training scenario on plants with m3 = `heldout_payloads`
@@ -268,8 +270,9 @@ def _summary(result: dict) -> str:
            if result.get("heldout_skipped") else ", which holds each wind case's disturbance (the step "
            "at 25 s, the gust at 20-25 s)." if s["winds"] else "; no wind cases (winds off)."),
         "Held-out designs (solver status): " + "; ".join(
-            f"{which} weights: " + ", ".join(f"{k} {v}" for k, v in result["heldout_design_status"][which].items())
-            for which in ("paper", "tuned")) + ". A design stopped at the iteration cap is flown as it stands.",
+            f"{which} weights: " + ", ".join(f"{k} {v}" for k, v in statuses.items())
+            for which, statuses in result["heldout_design_status"].items())
+        + ". A design stopped at the iteration cap is flown as it stands.",
         "",
     ]
     return "\n".join(lines)
@@ -396,7 +399,8 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
                                                      gradient=config.gradient, argnums=(0,))
             value = float(value)
             state["status"] = [ilqr.status_name(s) for s in np.asarray(aux["status"]).round().astype(int)]
-            attempts.append(state["status"])
+            attempts.append([f"{s}, KKT residual {r:.1e}" for s, r in zip(state["status"],
+                                                                          np.asarray(aux["kkt_residual"]))])
             # Warm start the next solve, implicit path only: an unrolled solve started at its optimum stops
             # after one Gauss-Newton step, and its derivative is then that step's, not the optimum's.
             finite = math.isfinite(value) and all(bool(jnp.all(jnp.isfinite(a))) for a in aux["guess"])
