@@ -1,4 +1,4 @@
-"""Where the N = 5000 closed-loop gradient goes wrong: three objectives, KKT against central differences.
+"""The N = 5000 closed-loop gradient taken apart: three objectives, KKT against central differences.
 
 Run: python -m benchmarks.bench_gradient_split [--groups Q,F] [--duration 50] [--ts 0.01] [--chunk 1024]
 

@@ -197,8 +197,10 @@ def objective_and_grad(log_weights, design_params, problems, initial, plant_payl
     """((objective, aux), gradients), jitted: d/d log_weights, d/d design_params, d/d problems.
 
     `argnums` (static) picks which of the three, e.g. (0,) for the weights
-    alone (what `run_tuning` needs). Changing the weights, params or
-    problems' values does not recompile.
+    alone. `run_tuning` takes all three (the params' and problems'
+    cotangents come from the same KKT solve, at little cost), so that it
+    and the tests share one compiled program. Changing the weights, params
+    or problems' values does not recompile.
     """
     return jax.value_and_grad(training_objective, argnums=argnums, has_aux=True)(
         log_weights, design_params, problems, initial, plant_payloads, coefficients,

@@ -197,7 +197,7 @@ def heldout_evaluation(log_weights: LogWeights, config: TuningConfig,
             continue
         if config.winds:
             for wind_name, wind in paper_wind_profiles().items():
-                if WIND_EVENT_S.get(wind_name, 0.0) >= config.duration:
+                if f"hover_wind_{wind_name}" in skipped_wind_cases(config):
                     continue  # its disturbance starts after the horizon: not a test of it
                 out[f"hover_wind_{wind_name}"] = float(_evaluate(
                     design_, problem, stack_trees([params]), zero, config.coefficients, wind=wind,
@@ -396,7 +396,7 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
         for _ in range(1 + (config.retries if config.gradient == "implicit" else 0)):
             (value, aux), grads = objective_and_grad(log_weights, params, problems, state["guess"], payloads,
                                                      config.coefficients, config=solver,
-                                                     gradient=config.gradient, argnums=(0,))
+                                                     gradient=config.gradient)
             value = float(value)
             state["status"] = [ilqr.status_name(s) for s in np.asarray(aux["status"]).round().astype(int)]
             attempts.append([f"{s}, KKT residual {r:.1e}" for s, r in zip(state["status"],
