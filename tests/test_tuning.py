@@ -1,8 +1,9 @@
 """Weight tuning: log-weights, the outer objective, gradients through the solve, the optax loop.
 
 The gradient tests share one small problem (`tuning.QUICK`: hover, 1 s at
-Ts 0.1, a plant with m3 = 330 kg so the gains matter) and two compiled
-function (the implicit path); FD is central differences in float64. The
+Ts 0.1, a plant with m3 = 330 kg so the gains matter) and one compiled
+function, the implicit path's value and gradient, which also evaluates
+the central differences (float64). The
 resume test and the tune_weights example run that same setting, so they
 reuse the implicit path's compiled objective.
 """
@@ -145,13 +146,13 @@ class Setup:
         self.log_weights = tuning.paper_log_weights()
 
     def value(self, lw=None, params=None, problems=None):
-        value, _ = tuning.objective_value(lw or self.log_weights, params or self.params,
-                                          self.problems if problems is None else problems, self.u0,
-                                          self.payloads, self.coefficients, config=self.implicit)
+        # The gradient's program evaluates the differences too: one compile for the tests, not two.
+        (value, _), _ = self.grad(lw, params, problems)
         return float(value)
 
-    def grad(self, lw=None):
-        return tuning.objective_and_grad(lw or self.log_weights, self.params, self.problems, self.u0,
+    def grad(self, lw=None, params=None, problems=None):
+        return tuning.objective_and_grad(lw or self.log_weights, params or self.params,
+                                         self.problems if problems is None else problems, self.u0,
                                          self.payloads, self.coefficients, config=self.implicit,
                                          gradient="implicit")
 
@@ -182,7 +183,6 @@ def test_gradients_agree_with_finite_differences(setup, implicit):
     # three more minutes here: `python -m benchmarks --sections tuning` times both.
     (value_i, aux), grads_i = implicit
     assert int(aux["status"][0]) == ilqr.SolverStatus.CONVERGED
-    assert value_i == pytest.approx(setup.value(), rel=1e-12)
     scale = max(float(jnp.max(jnp.abs(g))) for g in grads_i[0])
     for field, i in WEIGHT_ENTRIES:
         fd = _fd_weights(setup, field, i)

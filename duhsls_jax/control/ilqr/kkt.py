@@ -73,7 +73,7 @@ import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
 from ...linalg import cholesky_factor, cholesky_solve, factor_is_finite, matmul
-from ...model.discretisation import LINEARIZE_CHUNK, linearize, over_steps
+from ...model.discretisation import LINEARIZE_CHUNK, Discretisation, linearize, over_steps
 from ..cost import total_cost
 from ..lqr import riccati_backward
 from .line_search import feedback_rollout
@@ -207,9 +207,14 @@ def second_order_terms(step, problem: ILQRProblem, states, controls, *,
         chunk: steps vmapped together.
 
     The dynamics' part of the Hessian, sum_i lambda_{k+1,i} d^2 F_d,i / d(x, u)^2,
-    and the mixed derivatives in the params are one `jax.jacfwd` over (x, u)
-    of `jax.grad` over (x, u, params) of lambda' F_d at each step
-    (forward over reverse, n + m tangents), vmapped over the steps.
+    and the mixed derivatives in the params are one `jax.jacfwd` over
+    (x, u, params) of lambda' [A B] at each step, vmapped over the steps. For
+    a `Discretisation`, [A B] is its chain rule through the stages
+    (`Discretisation.jacobians`), so this is forward over forward mode
+    through the stage scan; tracing `jax.grad` of the step inside the
+    `jax.jacfwd` (forward over reverse through the scan, then vmapped) took
+    about 25 s per call site, this about a tenth of it. Any other step is
+    differentiated as `jax.jacfwd` of its `jax.grad`.
     """
     n_steps, n = controls.shape[0], states.shape[-1]
     nz = n + controls.shape[-1]
@@ -217,15 +222,17 @@ def second_order_terms(step, problem: ILQRProblem, states, controls, *,
     costates = optimal_costates(step, problem, states, controls, A, B)
     flat, unravel = ravel_pytree(problem.params)
 
-    def at_step(x, u, t, lam):
-        def gradient(z):
-            def value(w):
-                return lam @ step(w[:n], w[n:nz], t, unravel(w[nz:]))
-            return jax.grad(value)(jnp.concatenate([z, flat]))
+    def costate_jacobian(lam, t, w):  # d(lambda' F_d)/d(x, u) at w = (x, u, params flattened), (nz,)
+        x, u, params = w[:n], w[n:nz], unravel(w[nz:])
+        if isinstance(step, Discretisation):
+            A_k, B_k = step.jacobians(x, u, t, params)
+            return lam @ jnp.concatenate([A_k, B_k], axis=1)
+        return jax.grad(lambda z: lam @ step(z[:n], z[n:], t, params))(w[:nz])
 
-        second = jax.jacfwd(gradient)(jnp.concatenate([x, u]))  # (nz + P, nz)
+    def at_step(x, u, t, lam):
+        second = jax.jacfwd(functools.partial(costate_jacobian, lam, t))(jnp.concatenate([x, u, flat]))
         jacobian = jax.jacfwd(lambda q: step(x, u, t, unravel(q)))(flat)  # (n, P)
-        return second[:nz], second[nz:], jacobian
+        return second[:, :nz], second[:, nz:].T, jacobian  # (nz, nz), (P, nz), (n, P)
 
     args = (states[:n_steps], controls, _times(step, n_steps, controls.dtype), costates)
     dynamics, mixed, params_jacobian = over_steps(at_step, *args, chunk=chunk)
@@ -283,12 +290,17 @@ def newton_polish(step, problem: ILQRProblem, states, controls, steps: int = NEW
         x, u = jnp.where(take, x_new, x), jnp.where(take, u_new, u)
         return x, u, second_order_terms(step, problem, x, u, chunk=chunk)
 
-    shapes = jax.eval_shape(functools.partial(second_order_terms, step, chunk=chunk), problem, states,
-                            controls)
-    placeholder = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-    placeholder = placeholder._replace(hessians=placeholder.hessians + jnp.eye(shapes.hessians.shape[-1],
-                                                                               dtype=states.dtype)[None])
-    return jax.lax.fori_loop(0, steps + 1, body, (states, controls, placeholder))
+    return jax.lax.fori_loop(0, steps + 1, body, (states, controls, _placeholder_terms(problem, controls)))
+
+
+def _placeholder_terms(problem: ILQRProblem, controls) -> SecondOrderTerms:
+    """Terms of `second_order_terms`'s shapes (identity Hessians, zeros), built without tracing it."""
+    (n_steps, m), n = controls.shape, problem.initial_state.shape[-1]
+    p = ravel_pytree(problem.params)[0].shape[0]
+    zeros = functools.partial(jnp.zeros, dtype=controls.dtype)
+    hessians = jnp.broadcast_to(jnp.eye(n + m, dtype=controls.dtype), (n_steps, n + m, n + m))
+    return SecondOrderTerms(zeros((n_steps, n, n)), zeros((n_steps, n, m)), zeros((n_steps, n)), hessians,
+                            zeros((n_steps, p, n + m)), zeros((n_steps, n, p)))
 
 
 class KKTCotangents(NamedTuple):
