@@ -9,19 +9,22 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import NamedTuple
 
-import jax
+# The suite is mostly XLA compiles of small problems, and LLVM's optimisation passes are most of each
+# compile: without them the tuning gradient test took 311 s instead of 407 s. The flag changes how fast
+# the compiled code runs, not what it computes; subprocesses (CLI, examples, benchmarks) inherit it.
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 import contextlib  # noqa: E402
-import os  # noqa: E402
-import shutil  # noqa: E402
-import tempfile  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
@@ -30,24 +33,6 @@ import duhsls_jax as dj  # noqa: E402
 
 DATA = Path(__file__).parent / "data"
 
-# One persistent compilation cache for the whole test run, empty when it starts: both xdist workers and
-# every subprocess (the CLI's `DUHSLS_CACHE_DIR`) compile each program once between them. Trace time is
-# not cached; the XLA compiles of the programs that several files share are.
-_CACHE_VARIABLE = "DUHSLS_TEST_COMPILATION_CACHE"
-
-
-def pytest_configure(config):
-    if _CACHE_VARIABLE not in os.environ:  # the controller (or a run without xdist): make the cache
-        os.environ[_CACHE_VARIABLE] = tempfile.mkdtemp(prefix="duhsls-test-cache-")
-        config._duhsls_cache_owner = True
-    os.environ["DUHSLS_CACHE_DIR"] = os.environ[_CACHE_VARIABLE]
-    jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_VARIABLE])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
-
-def pytest_unconfigure(config):
-    if getattr(config, "_duhsls_cache_owner", False):
-        shutil.rmtree(os.environ.pop(_CACHE_VARIABLE), ignore_errors=True)
 DEG = math.pi / 180.0
 
 _TRACES = [0]

@@ -388,7 +388,10 @@ def kkt_residual(problem: ILQRProblem, controls, terms: SecondOrderTerms):
     return jnp.max(jnp.where(free, jnp.abs(q_u), 0.0)) / jnp.maximum(scale, jnp.finfo(controls.dtype).tiny)
 
 
+@functools.partial(jax.jit, static_argnums=(2,))
 def _solve_and_polish(problem, initial, config):
+    # Jitted so that the custom VJP's primal function and its forward rule share one trace (JAX traces
+    # both under `jax.grad`): the objective's gradient then traces the solve and polish once, not twice.
     solution = solve_unchecked(problem, initial, forward_config(config))
     states, controls, terms = newton_polish(config.step, problem, solution.states, solution.controls,
                                             chunk=config.linearize_chunk)

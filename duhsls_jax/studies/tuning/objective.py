@@ -178,7 +178,13 @@ def training_objective(log_weights: LogWeights, design_params: Params, problems:
         guess = jax.lax.stop_gradient(ilqr.InitialGuess(design_.controls, design_.states, design_.gains))
         return jnp.mean(jax.vmap(one_plant)(plant_payloads)), guess, design_.status, design_.kkt_residual
 
-    per_scenario, guess, status, residual = jax.vmap(one_scenario)(problems, initial)
+    if problems.initial_state.shape[0] == 1:
+        # One scenario (the default): called as it is. A vmap would batch the whole traced design
+        # (solve, polish, KKT pass) again, which doubled the objective's trace time (45 s against 100 s).
+        one = one_scenario(*jax.tree.map(lambda a: a[0], (problems, initial)))
+        per_scenario, guess, status, residual = jax.tree.map(lambda a: a[None], one)
+    else:
+        per_scenario, guess, status, residual = jax.vmap(one_scenario)(problems, initial)
     return jnp.sum(per_scenario), {"per_scenario": per_scenario, "guess": guess, "status": status,
                                    "kkt_residual": residual}
 
