@@ -32,7 +32,6 @@ import pytest  # noqa: E402
 import duhsls_jax as dj  # noqa: E402
 
 DATA = Path(__file__).parent / "data"
-
 DEG = math.pi / 180.0
 
 _TRACES = [0]

@@ -211,10 +211,11 @@ def second_order_terms(step, problem: ILQRProblem, states, controls, *,
     (x, u, params) of lambda' [A B] at each step, vmapped over the steps. For
     a `Discretisation`, [A B] is its chain rule through the stages
     (`Discretisation.jacobians`), so this is forward over forward mode
-    through the stage scan; tracing `jax.grad` of the step inside the
-    `jax.jacfwd` (forward over reverse through the scan, then vmapped) took
-    about 25 s per call site, this about a tenth of it. Any other step is
-    differentiated as `jax.jacfwd` of its `jax.grad`.
+    through the stage scan. Against `jax.jacfwd` of `jax.grad` of the step
+    (forward over reverse through the scan), its trace takes about as long,
+    and XLA compiles the tuning objective's value and gradient (N = 10) in
+    120 s instead of 156 s. Any other step is differentiated as
+    `jax.jacfwd` of its `jax.grad`.
     """
     n_steps, n = controls.shape[0], states.shape[-1]
     nz = n + controls.shape[-1]
