@@ -68,7 +68,7 @@ def test_batch_solve_map_option():
         parse_args(["--batch-solve-map", "-1"])
 
 
-@pytest.mark.slow
+@pytest.mark.extended
 @pytest.mark.parametrize("tool", ["cold_compile", "ab_interleaved"])
 def test_comparison_tools_write_both_trees(tool, tmp_path):
     # This checkout as its own base, the smallest horizon, one round.

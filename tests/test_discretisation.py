@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -219,10 +221,10 @@ def test_linearize_with_costates_adds_the_curvature_and_keeps_the_jacobians(star
     from duhsls_jax.model.discretisation import control_curvature
 
     A, B, curvature = _linearize_with_costates(states, controls, costates, params)
-    A_plain, B_plain = dj.linearize(SINE_STEP, states, controls, params)
-    np.testing.assert_allclose(A, A_plain, rtol=1e-12, atol=1e-15)  # jitted against eager: round-off
+    A_plain, B_plain = jax.jit(dj.linearize, static_argnums=0)(SINE_STEP, states, controls, params)
+    np.testing.assert_allclose(A, A_plain, rtol=1e-12, atol=1e-15)  # two programs: round-off
     np.testing.assert_allclose(B, B_plain, rtol=1e-12, atol=1e-15)
-    apart = control_curvature(SINE_STEP, states, controls, costates, params)
+    apart = jax.jit(control_curvature, static_argnums=0)(SINE_STEP, states, controls, costates, params)
     np.testing.assert_allclose(curvature, apart, rtol=1e-12, atol=1e-12 * np.max(np.asarray(apart)))
     assert np.max(np.asarray(curvature)) > 0.0
     with pytest.raises(ValueError, match=r"costates must have shape \(3, 14\), got \(3, 13\)"):
@@ -236,20 +238,23 @@ def _linearize_with_costates(states, controls, costates, params):
     return dj.linearize(SINE_STEP, states, controls, params, costates=costates)
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def _hessian_diagonal(step, state, control, costate, params):
     hessian = jax.hessian(lambda u: costate @ step(state, u, 0.0, params))(control)
-    return np.maximum(np.diag(np.asarray(hessian)), 0.0)
+    return jnp.maximum(jnp.diag(hessian), 0.0)
 
 
 def test_control_curvature_is_the_positive_diagonal_of_the_step_hessian(start, params):
     from duhsls_jax.model.discretisation import control_curvature
 
+    # Jitted (one compile each): evaluated op by op, the Hessian and the curvature took 40 s here.
+    control_curvature = jax.jit(control_curvature, static_argnums=0)
     x0, u = start
     costate = jnp.asarray(np.random.default_rng(5).uniform(-1e4, 1e4, 14))
     states, controls, costates = x0[None], u[None], costate[None]
     # One Euler step is x + h f: its second derivatives are h f's, which the function takes.
     euler = dj.model_step(0.05, "euler")
-    exact = _hessian_diagonal(euler, x0, u, costate, params)
+    exact = np.asarray(_hessian_diagonal(euler, x0, u, costate, params))
     assert np.count_nonzero(exact) >= 1 and exact[0] == exact[1] == 0.0  # the thrusts enter linearly
     np.testing.assert_allclose(control_curvature(euler, states, controls, costates, params)[0], exact,
                                rtol=1e-10, atol=1e-12 * np.max(exact))

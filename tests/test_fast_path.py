@@ -26,11 +26,16 @@ def _scaled_error(actual, expected):
     return np.max(np.abs(actual - expected)) / max(np.max(np.abs(expected)), 1.0)
 
 
+def _batched(function):
+    """`function` vmapped and jitted: one compile (evaluated op by op, the model's ops compile one by one)."""
+    return jax.jit(jax.vmap(function))
+
+
 @pytest.mark.parametrize("wind_speed", [None, 0.0, 7.5])
 def test_closed_form_derivative_matches_autodiff_model(random_batch, params, wind_speed):
     states, controls = jnp.asarray(random_batch.states), jnp.asarray(random_batch.controls)
-    fast = jax.vmap(lambda x, u: closed_form_state_derivative(x, u, params, wind_speed))(states, controls)
-    reference = jax.vmap(lambda x, u: dj.state_derivative(x, u, params, wind_speed))(states, controls)
+    fast = _batched(lambda x, u: closed_form_state_derivative(x, u, params, wind_speed))(states, controls)
+    reference = _batched(lambda x, u: dj.state_derivative(x, u, params, wind_speed))(states, controls)
     assert _scaled_error(fast, reference) < 1e-12
 
 
@@ -43,7 +48,7 @@ def test_closed_form_control_curvature_matches_the_autodiff_model(random_batch, 
     def curvature(form):
         field = ModelVectorField(wind, form)
         one = lambda x, u, c: field.control_curvature(x, u, 0.0, params, c)  # noqa: E731
-        return jax.vmap(one)(states, controls, costates)
+        return _batched(one)(states, controls, costates)
 
     fast, reference = curvature("closed"), curvature("autodiff")
     assert np.max(np.abs(np.asarray(reference)[:, 2:])) > 1.0  # the thrust angles' curvature is not small
@@ -53,33 +58,41 @@ def test_closed_form_control_curvature_matches_the_autodiff_model(random_batch, 
 @pytest.mark.parametrize("wind_speed", [None, 7.5])
 def test_closed_form_jacobians_match_jacfwd_of_autodiff_model(random_batch, params, wind_speed):
     states, controls = jnp.asarray(random_batch.states[:50]), jnp.asarray(random_batch.controls[:50])
-    f, A, B = jax.vmap(lambda x, u: closed_form_jacobians(x, u, params, wind_speed))(states, controls)
-    A_ref, B_ref = jax.vmap(jax.jacfwd(lambda x, u: dj.state_derivative(x, u, params, wind_speed), (0, 1)))(
-        states, controls
-    )
-    f_ref = jax.vmap(lambda x, u: dj.state_derivative(x, u, params, wind_speed))(states, controls)
+    f, A, B = _batched(lambda x, u: closed_form_jacobians(x, u, params, wind_speed))(states, controls)
+
+    @jax.jit
+    def reference(states, controls):
+        field = lambda x, u: dj.state_derivative(x, u, params, wind_speed)  # noqa: E731
+        return jax.vmap(field)(states, controls), jax.vmap(jax.jacfwd(field, (0, 1)))(states, controls)
+
+    f_ref, (A_ref, B_ref) = reference(states, controls)
     assert _scaled_error(f, f_ref) < 1e-12
     assert _scaled_error(A, A_ref) < 1e-11
     assert _scaled_error(B, B_ref) < 1e-11
 
 
 @pytest.mark.parametrize("method, substeps, wind", [
-    ("rk4", 1, None), ("euler", 1, None),
-    ("rk4", 2, dj.sinusoidal_wind()), ("euler", 3, dj.constant_wind(5.0)),
+    ("rk4", 1, None), ("euler", 3, dj.constant_wind(5.0)),
+    pytest.param("euler", 1, None, marks=pytest.mark.extended),
+    pytest.param("rk4", 2, dj.sinusoidal_wind(), marks=pytest.mark.extended),
 ])
 def test_step_jacobians_match_jacfwd_of_the_reference_step(random_batch, params, method, substeps, wind):
     states, controls = jnp.asarray(random_batch.states[:30]), jnp.asarray(random_batch.controls[:30])
     fast = Discretisation(ModelVectorField(wind), 0.05, method, substeps)
     reference = Discretisation(ModelVectorField(wind, form="autodiff"), 0.05, method, substeps)
     times = 0.05 * jnp.arange(30.0)
-    A, B = linearize(fast, states, controls, params)
-    A_ref, B_ref = jax.vmap(jax.jacfwd(reference, argnums=(0, 1)), in_axes=(0, 0, 0, None))(
-        states, controls, times, params
-    )
+
+    @jax.jit
+    def both(states, controls, times, params):
+        A, B = linearize(fast, states, controls, params)
+        reference_jacobians = jax.vmap(jax.jacfwd(reference, argnums=(0, 1)), in_axes=(0, 0, 0, None))
+        next_fast = jax.vmap(fast, in_axes=(0, 0, 0, None))(states, controls, times, params)
+        next_ref = jax.vmap(reference, in_axes=(0, 0, 0, None))(states, controls, times, params)
+        return (A, B), reference_jacobians(states, controls, times, params), next_fast, next_ref
+
+    (A, B), (A_ref, B_ref), next_fast, next_ref = both(states, controls, times, params)
     assert _scaled_error(A, A_ref) < 1e-11
     assert _scaled_error(B, B_ref) < 1e-11
-    next_fast = jax.vmap(fast, in_axes=(0, 0, 0, None))(states, controls, times, params)
-    next_ref = jax.vmap(reference, in_axes=(0, 0, 0, None))(states, controls, times, params)
     assert _scaled_error(next_fast, next_ref) < 1e-12
 
 
@@ -129,7 +142,7 @@ def test_closed_form_runs_in_float32(random_batch, params):
     assert _scaled_error(f32, f64) < 1e-4
 
 
-@pytest.mark.slow
+@pytest.mark.extended  # the solver on the reference model; the default run checks the Jacobians it uses
 def test_solved_hover_matches_the_autodiff_reference_solver():
     problem = scenarios.scenario_problem("hover", duration=3.0, ts=0.05)
     fast = ilqr.ILQRConfig(ts=0.05, tolerance=1e-9, max_iterations=60)

@@ -242,10 +242,14 @@ HOVER_CASES = [
     ("x0[10]", lambda p, h: p._replace(initial_state=p.initial_state.at[10].add(h)), 1e-5,
      lambda g: g.initial_state[10]),
 ]
+# The default run checks one entry of each field (and a rate of x0); each re-solve pair costs seconds.
+EXTENDED_HOVER_CASES = {"Q[4,4]", "Q[9,9]", "R[1,1]", "x0[0]", "x0[3]"}
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name, perturb, h, pick", HOVER_CASES, ids=[c[0] for c in HOVER_CASES])
+@pytest.mark.parametrize("name, perturb, h, pick", [
+    pytest.param(*case, id=case[0], marks=[pytest.mark.extended] if case[0] in EXTENDED_HOVER_CASES else [])
+    for case in HOVER_CASES])
 def test_hover_kkt_gradient_agrees_with_finite_differences(hover, name, perturb, h, pick):
     fd, same_active_set = _central_difference(hover, lambda dh: perturb(hover.problem, dh), h)
     kkt = float(pick(hover.grad))

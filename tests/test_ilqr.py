@@ -219,7 +219,7 @@ def overshooting_hover():
     return problem, initial, {name: ilqr.solve(problem, initial, c) for name, c in configs.items()}
 
 
-@pytest.mark.slow
+@pytest.mark.extended  # ten solves at N = 800; the default run checks the default's optimality
 def test_control_curvature_converges_in_fewer_iterations_to_a_stationary_point(overshooting_hover):
     # Round-off picks between nearby local optima here (the open loop is unstable): moving the
     # start by 1e-9 m, 8 times, gave Gauss-Newton 33-50 iterations, 47-75 rollouts and a free
@@ -268,7 +268,7 @@ def test_control_curvature_converges_in_fewer_iterations_to_a_stationary_point(o
     assert gauss_newton_runs[3] > 5 * default_runs[3]
 
 
-@pytest.mark.slow
+@pytest.mark.extended
 def test_stationarity_check_does_not_stop_on_a_short_step(overshooting_hover):
     # Gauss-Newton's accepted alpha settles at 1/8 here: its decrease per iteration falls below
     # the tolerance while the model still predicts more (at N = 5000, 60x). Measured: 48 -> 63

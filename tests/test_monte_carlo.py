@@ -115,7 +115,7 @@ def test_batched_sweep_equals_python_loop(config, design, sweep):
     assert runs["max_thrust_N"][6:].min() > runs["max_thrust_N"][3:6].max()
 
 
-@pytest.mark.slow  # one more compile; the Python-loop test already checks the sharded path
+@pytest.mark.extended  # one more compile; the Python-loop test already checks the sharded path
 def test_mesh_of_one_device_equals_plain_vmap(config, design):
     states, masses = mc.initial_states(config), mc.run_masses(config)
     batch = jax.jit(lambda *a: sweep_batch.run_batch(config, sweep_config.solver_config(config), *a))

@@ -22,7 +22,7 @@ HORIZON = 20  # steps of 0.01 s: one minimum, found by both; what costs time is 
 SAME_COST = 1e-8  # relative: both converge to the same unconstrained minimum (they agree to ~1e-11)
 
 
-@pytest.mark.slow
+@pytest.mark.extended
 @pytest.mark.skipif(not peer.available(), reason="diffilqrax is not installed: pip install -e '.[peers]'")
 def test_diffilqrax_reaches_our_cost_on_the_same_unconstrained_problem(tmp_path):
     problem = peer.unconstrained_problem("hover", HORIZON)
@@ -46,7 +46,7 @@ def test_diffilqrax_reaches_our_cost_on_the_same_unconstrained_problem(tmp_path)
     assert theirs["cost"] < theirs["initial_cost"]
 
 
-@pytest.mark.slow
+@pytest.mark.extended
 def test_limits_section_writes_sane_numbers(tmp_path):
     command = [sys.executable, "-m", "benchmarks", "--sections", "limits", "--limits-horizons", "10",
                "--limits-matmul-n", "64", "--limits-copy-mb", "1", "--repeats", "2", "--no-plot",

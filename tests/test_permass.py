@@ -358,7 +358,7 @@ def test_redesign_infeasible_masses_cost_no_solve(redesign_sweep, sweep):
     assert "540 kg: infeasible" in (out / "table6.md").read_text()
 
 
-@pytest.mark.slow
+@pytest.mark.extended
 def test_redesign_cold_vmapped_batches_equal_the_loop(redesign_config, designs, redesign_sweep, loop_solves):
     """Cold solves vmapped two at a time equal the loop's cold solves; an infeasible run vmapped beside a
     feasible one costs no iteration and flies the design, as one by one."""

@@ -20,7 +20,6 @@ def _finite_numbers(tree):
         yield tree
 
 
-@pytest.mark.slow
 def _key_paths(tree, prefix=""):
     out = set()
     for key, value in tree.items() if isinstance(tree, dict) else ():
@@ -28,6 +27,7 @@ def _key_paths(tree, prefix=""):
     return out
 
 
+@pytest.mark.slow
 def test_quick_reproduce_writes_every_key(tmp_path):
     # `duhsls reproduce --quick` at an even shorter horizon: the keys do not depend on it.
     assert cli.main(["reproduce", "--quick", "--duration", "2", "--ts", "0.1", "--out", str(tmp_path)]) == 0

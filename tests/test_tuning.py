@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import json
 import math
 from pathlib import Path
 
@@ -236,12 +237,14 @@ TINY = tuning.QUICK  # the gradient tests' problem and solver settings: the comp
 def test_tuning_resumes_from_its_checkpoint_and_refuses_other_settings(tmp_path):
     whole = tuning.run_tuning(TINY, tmp_path / "whole")
 
-    def stop_after_two_steps(event):
-        if event.unit == "step" and event.done == 2:
-            raise KeyboardInterrupt
+    def stop_after(steps):
+        def progress(event):
+            if event.unit == "step" and event.done == steps:
+                raise KeyboardInterrupt
+        return progress
 
     with pytest.raises(KeyboardInterrupt):
-        tuning.run_tuning(TINY, tmp_path / "cut", progress=stop_after_two_steps)
+        tuning.run_tuning(TINY, tmp_path / "cut", progress=stop_after(2))
     assert not (tmp_path / "cut" / "tuning.json").exists()
     resumed = tuning.run_tuning(TINY, tmp_path / "cut")
     assert resumed["resumed_from_step"] == 1  # the last checkpoint before the interrupt
@@ -251,7 +254,12 @@ def test_tuning_resumes_from_its_checkpoint_and_refuses_other_settings(tmp_path)
     other = dataclasses.replace(TINY, learning_rate=0.2)
     with pytest.raises(ValueError, match=r"other settings \(differing: learning_rate\).*--overwrite"):
         tuning.run_tuning(other, tmp_path / "cut")
-    assert tuning.run_tuning(other, tmp_path / "cut", overwrite=True)["settings"]["learning_rate"] == 0.2
+    # --overwrite starts the other run afresh, not from the old checkpoint: cut at its second step as
+    # before, its checkpoint holds the new settings.
+    with pytest.raises(KeyboardInterrupt):
+        tuning.run_tuning(other, tmp_path / "cut", overwrite=True, progress=stop_after(2))
+    held = json.loads((tmp_path / "cut" / "checkpoint.json").read_text())
+    assert held["step"] == 1 and held["settings"]["learning_rate"] == 0.2
 
 
 @pytest.mark.slow
