@@ -10,8 +10,12 @@ import numpy as np
 import pytest
 
 import duhsls_jax as dj
+from duhsls_jax.model.discretisation import control_curvature
 
 rollout = jax.jit(dj.rollout, static_argnums=0)
+# Jitted (one compile each): evaluated op by op, the model's ops compile one by one (40 s for one test).
+curvature = jax.jit(control_curvature, static_argnums=0)
+linearize = jax.jit(dj.linearize, static_argnums=0)
 SINE_STEP = dj.model_step(0.05, wind=dj.sinusoidal_wind())
 
 
@@ -218,15 +222,13 @@ def test_linearize_with_costates_adds_the_curvature_and_keeps_the_jacobians(star
     states = jnp.asarray(x0[None] + rng.normal(0.0, 0.1, (3, 14)))
     controls = jnp.asarray(u[None] + rng.normal(0.0, 1.0, (3, 4)) * np.array([[100.0, 100.0, 0.1, 0.1]]))
     costates = jnp.asarray(rng.uniform(-1e4, 1e4, (3, 14)))
-    from duhsls_jax.model.discretisation import control_curvature
-
-    A, B, curvature = _linearize_with_costates(states, controls, costates, params)
-    A_plain, B_plain = jax.jit(dj.linearize, static_argnums=0)(SINE_STEP, states, controls, params)
+    A, B, fused = _linearize_with_costates(states, controls, costates, params)
+    A_plain, B_plain = linearize(SINE_STEP, states, controls, params)
     np.testing.assert_allclose(A, A_plain, rtol=1e-12, atol=1e-15)  # two programs: round-off
     np.testing.assert_allclose(B, B_plain, rtol=1e-12, atol=1e-15)
-    apart = jax.jit(control_curvature, static_argnums=0)(SINE_STEP, states, controls, costates, params)
-    np.testing.assert_allclose(curvature, apart, rtol=1e-12, atol=1e-12 * np.max(np.asarray(apart)))
-    assert np.max(np.asarray(curvature)) > 0.0
+    apart = curvature(SINE_STEP, states, controls, costates, params)
+    np.testing.assert_allclose(fused, apart, rtol=1e-12, atol=1e-12 * np.max(np.asarray(apart)))
+    assert np.max(np.asarray(fused)) > 0.0
     with pytest.raises(ValueError, match=r"costates must have shape \(3, 14\), got \(3, 13\)"):
         dj.linearize(SINE_STEP, states, controls, params, costates=costates[:, :13])
     with pytest.raises(ValueError, match=r"chunk = 0 must be a whole number >= 1"):
@@ -245,10 +247,6 @@ def _hessian_diagonal(step, state, control, costate, params):
 
 
 def test_control_curvature_is_the_positive_diagonal_of_the_step_hessian(start, params):
-    from duhsls_jax.model.discretisation import control_curvature
-
-    # Jitted (one compile each): evaluated op by op, the Hessian and the curvature took 40 s here.
-    control_curvature = jax.jit(control_curvature, static_argnums=0)
     x0, u = start
     costate = jnp.asarray(np.random.default_rng(5).uniform(-1e4, 1e4, 14))
     states, controls, costates = x0[None], u[None], costate[None]
@@ -256,11 +254,11 @@ def test_control_curvature_is_the_positive_diagonal_of_the_step_hessian(start, p
     euler = dj.model_step(0.05, "euler")
     exact = np.asarray(_hessian_diagonal(euler, x0, u, costate, params))
     assert np.count_nonzero(exact) >= 1 and exact[0] == exact[1] == 0.0  # the thrusts enter linearly
-    np.testing.assert_allclose(control_curvature(euler, states, controls, costates, params)[0], exact,
+    np.testing.assert_allclose(curvature(euler, states, controls, costates, params)[0], exact,
                                rtol=1e-10, atol=1e-12 * np.max(exact))
     # Any other step is differentiated as a whole: exact. (Against RK4's own second derivatives
     # the field's approximation measured 733 and 576 against 684 and 556 at Ts = 0.01 s.)
     whole = lambda x, v, t, p: euler(x, v, t, p)  # noqa: E731
     whole.dt = euler.dt
-    np.testing.assert_allclose(control_curvature(whole, states, controls, costates, params)[0], exact,
+    np.testing.assert_allclose(curvature(whole, states, controls, costates, params)[0], exact,
                                rtol=1e-10, atol=1e-12 * np.max(exact))
