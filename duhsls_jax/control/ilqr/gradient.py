@@ -20,7 +20,8 @@ model's params such as the payload mass m3), three ways:
   reverse mode through K iterations.
 
 The gains are recomputed by one differentiable backward pass at the optimum
-(`_gains_at`), so the paths differ only in how dX*/dtheta and du*/dtheta are
+(`_gains_at`), so the paths differ only in how dX*/dtheta and du*/dtheta (and,
+under "implicit", the linearisation A*, B* the gains are computed from) are
 obtained. A solve that did not converge gives NaN cotangents under
 "implicit" and "shooting" (the status is in the `Design`); the unrolled path
 differentiates its K iterations whatever they reached.
@@ -136,15 +137,15 @@ def _optimal_controls_bwd(config, residuals, cotangents):
 optimal_controls.defvjp(_optimal_controls_fwd, _optimal_controls_bwd)
 
 
-def _gains_at(problem: ILQRProblem, states, controls, step):
+def _gains_at(problem: ILQRProblem, states, controls, A, B):
     """K (N, 4, 14) of one differentiable Gauss-Newton backward pass at (states, controls), mu = 0.
 
-    The rows of clamped channels are zero (the box QP). Differentiated by
-    plain reverse mode: the Riccati recursion's adjoint runs through its
-    closed loop, which is stable.
+    A, B: the linearisation at (states, controls). The rows of clamped
+    channels are zero (the box QP). Differentiated by plain reverse mode:
+    the Riccati recursion's adjoint runs through its closed loop, which is
+    stable.
     """
     Q, R, F = problem.weights
-    A, B = linearize(step, states, controls, problem.params)
     low, high = (b.astype(controls.dtype) for b in (problem.control_lower, problem.control_upper))
     back = riccati_backward(
         A, B, (states[:-1] - problem.reference[:-1]) @ Q, (controls - problem.control_ref) @ R,
@@ -208,14 +209,16 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
     initial = jax.lax.stop_gradient(initial)
     residual = jnp.full((), jnp.nan, problem.initial_state.dtype)
     if gradient == "implicit":
-        states, controls, status, residual = optimal_trajectory(problem, initial, config)
-    elif gradient == "shooting":
-        controls, status = optimal_controls(problem, initial, config)
-        states = rollout(step, problem.initial_state, controls, problem.params)
-        status = jnp.round(status).astype(jnp.int32)
+        states, controls, status, residual, A, B = optimal_trajectory(problem, initial, config)
     else:
-        unrolled = dataclasses.replace(config, differentiable=True)
-        solution = solve_unchecked(problem, initial, unrolled)
-        states, controls, status = solution.states, solution.controls, solution.status
-    return Design(states, controls, _gains_at(problem, states, controls, step), status,
+        if gradient == "shooting":
+            controls, status = optimal_controls(problem, initial, config)
+            states = rollout(step, problem.initial_state, controls, problem.params)
+            status = jnp.round(status).astype(jnp.int32)
+        else:
+            unrolled = dataclasses.replace(config, differentiable=True)
+            solution = solve_unchecked(problem, initial, unrolled)
+            states, controls, status = solution.states, solution.controls, solution.status
+        A, B = linearize(step, states, controls, problem.params)
+    return Design(states, controls, _gains_at(problem, states, controls, A, B), status,
                   jax.lax.stop_gradient(residual))

@@ -173,7 +173,7 @@ class SecondOrderTerms(NamedTuple):
     B: jnp.ndarray  # (N, n, m) dF_d/du
     costates: jnp.ndarray  # lambda_{k+1} (N, n), the value gradients at steps 1..N
     hessians: jnp.ndarray  # (N, n + m, n + m): the Lagrangian's Hessian blocks, cost and dynamics
-    mixed: jnp.ndarray  # (N, P, n + m): d^2 (lambda_{k+1}' F_d) / d params d(x, u), params flattened
+    jacobian_derivatives: jnp.ndarray  # (N, n, n + m, n + m + P): d[A B] / d(x, u, params), params flattened
     params_jacobian: jnp.ndarray  # (N, n, P): dF_d/d params (`jax.flatten_util.ravel_pytree` order)
 
 
@@ -206,16 +206,19 @@ def second_order_terms(step, problem: ILQRProblem, states, controls, *,
         states: (N + 1, n), a rollout of controls (N, m).
         chunk: steps vmapped together.
 
-    The dynamics' part of the Hessian, sum_i lambda_{k+1,i} d^2 F_d,i / d(x, u)^2,
-    and the mixed derivatives in the params are one `jax.jacfwd` over
-    (x, u, params) of lambda' [A B] at each step, vmapped over the steps. For
-    a `Discretisation`, [A B] is its chain rule through the stages
-    (`Discretisation.jacobians`), so this is forward over forward mode
-    through the stage scan. Against `jax.jacfwd` of `jax.grad` of the step
-    (forward over reverse through the scan), its trace takes about as long,
-    and XLA compiles the tuning objective's value and gradient (N = 10) in
-    120 s instead of 156 s. Any other step is differentiated as
-    `jax.jacfwd` of its `jax.grad`.
+    The derivatives of [A B] in (x, u, params) at each step are one
+    `jax.jacfwd` of [A B], vmapped over the steps (`jacobian_derivatives`);
+    the dynamics' part of the Hessian, sum_i lambda_{k+1,i} d^2 F_d,i / d(x, u)^2,
+    and the mixed derivatives in the params are their contractions with the
+    costates. For a `Discretisation`, [A B] is its chain rule through the
+    stages (`Discretisation.jacobians`), so this is forward over forward mode
+    through the stage scan. The same derivatives carry the cotangents of the
+    design's gains (a function of A and B) back to (x, u, params) in the
+    reverse pass (`kkt_cotangents`), so the gains need no reverse pass of
+    their own through the linearisation: measured on the tuning objective's
+    value and gradient at N = 20, that reverse pass was 18 of its 46 s of
+    tracing. Any other step is differentiated as `jax.jacfwd` of
+    `jax.jacfwd`.
     """
     n_steps, n = controls.shape[0], states.shape[-1]
     nz = n + controls.shape[-1]
@@ -223,24 +226,24 @@ def second_order_terms(step, problem: ILQRProblem, states, controls, *,
     costates = optimal_costates(step, problem, states, controls, A, B)
     flat, unravel = ravel_pytree(problem.params)
 
-    def costate_jacobian(lam, t, w):  # d(lambda' F_d)/d(x, u) at w = (x, u, params flattened), (nz,)
+    def jacobians(t, w):  # [A B] (n, nz) at w = (x, u, params flattened)
         x, u, params = w[:n], w[n:nz], unravel(w[nz:])
         if isinstance(step, Discretisation):
-            A_k, B_k = step.jacobians(x, u, t, params)
-            return lam @ jnp.concatenate([A_k, B_k], axis=1)
-        return jax.grad(lambda z: lam @ step(z[:n], z[n:], t, params))(w[:nz])
+            return jnp.concatenate(step.jacobians(x, u, t, params), axis=1)
+        return jnp.concatenate(jax.jacfwd(step, argnums=(0, 1))(x, u, t, params), axis=1)
 
-    def at_step(x, u, t, lam):
-        second = jax.jacfwd(functools.partial(costate_jacobian, lam, t))(jnp.concatenate([x, u, flat]))
-        jacobian = jax.jacfwd(lambda q: step(x, u, t, unravel(q)))(flat)  # (n, P)
-        return second[:, :nz], second[:, nz:].T, jacobian  # (nz, nz), (P, nz), (n, P)
+    def at_step(x, u, t):
+        derivatives = jax.jacfwd(functools.partial(jacobians, t))(jnp.concatenate([x, u, flat]))
+        params_jacobian = jax.jacfwd(lambda q: step(x, u, t, unravel(q)))(flat)  # (n, P)
+        return derivatives, params_jacobian  # (n, nz, nz + P), (n, P)
 
-    args = (states[:n_steps], controls, _times(step, n_steps, controls.dtype), costates)
-    dynamics, mixed, params_jacobian = over_steps(at_step, *args, chunk=chunk)
+    args = (states[:n_steps], controls, _times(step, n_steps, controls.dtype))
+    derivatives, params_jacobian = over_steps(at_step, *args, chunk=chunk)
+    dynamics = jnp.einsum("ki,kizw->kzw", costates, derivatives[..., :nz])
     Q, R, _ = problem.weights
     cost = jax.scipy.linalg.block_diag(0.5 * (Q + Q.T), 0.5 * (R + R.T)).astype(states.dtype)
     hessians = cost[None] + 0.5 * (dynamics + jnp.swapaxes(dynamics, 1, 2))
-    return SecondOrderTerms(A, B, costates, hessians, mixed, params_jacobian)
+    return SecondOrderTerms(A, B, costates, hessians, derivatives, params_jacobian)
 
 
 def free_controls(problem: ILQRProblem, controls):
@@ -301,7 +304,7 @@ def _placeholder_terms(problem: ILQRProblem, controls) -> SecondOrderTerms:
     zeros = functools.partial(jnp.zeros, dtype=controls.dtype)
     hessians = jnp.broadcast_to(jnp.eye(n + m, dtype=controls.dtype), (n_steps, n + m, n + m))
     return SecondOrderTerms(zeros((n_steps, n, n)), zeros((n_steps, n, m)), zeros((n_steps, n)), hessians,
-                            zeros((n_steps, p, n + m)), zeros((n_steps, n, p)))
+                            zeros((n_steps, n, n + m, n + m + p)), zeros((n_steps, n, p)))
 
 
 class KKTCotangents(NamedTuple):
@@ -312,7 +315,7 @@ class KKTCotangents(NamedTuple):
 
 
 def kkt_cotangents(problem: ILQRProblem, states, controls, terms: SecondOrderTerms, states_bar,
-                   controls_bar) -> KKTCotangents:
+                   controls_bar, A_bar=None, B_bar=None) -> KKTCotangents:
     """The cotangent of the problem data for output cotangents on the optimal states and controls.
 
     Args:
@@ -320,13 +323,25 @@ def kkt_cotangents(problem: ILQRProblem, states, controls, terms: SecondOrderTer
         states: X* (N + 1, n), a rollout of controls u* (N, m).
         terms: the second-order terms at (X*, u*) (`second_order_terms`).
         states_bar: (N + 1, n); controls_bar: (N, m), the incoming cotangents.
+        A_bar, B_bar: (N, n, n), (N, n, m) or None: cotangents of the
+            linearisation A(X*, u*, params), B(...) at the optimum (what the
+            gains are computed from), carried to (X*, u*) and the params by
+            `terms.jacobian_derivatives`.
 
     Returns:
         KKTCotangents (module doc for the formulas).
     """
-    n = states.shape[-1]
+    n, nz = states.shape[-1], terms.hessians.shape[-1]
     F = problem.weights.F.astype(states.dtype)
     free = free_controls(problem, controls)
+    _, unravel = ravel_pytree(problem.params)
+    params_direct = jnp.zeros(terms.params_jacobian.shape[-1], states.dtype)
+    if A_bar is not None:
+        jacobians_bar = jnp.concatenate([A_bar, B_bar], axis=2)  # (N, n, nz)
+        through = jnp.einsum("kiz,kizw->kw", jacobians_bar, terms.jacobian_derivatives)
+        states_bar = states_bar.at[:-1].add(through[:, :n])
+        controls_bar = controls_bar + through[:, n:nz]
+        params_direct = jnp.sum(through[:, nz:], axis=0)
     gradients = jnp.concatenate([states_bar[:-1], controls_bar], axis=1)
     lqr = solve_tvlqr(terms.hessians, gradients, 0.5 * (F + F.T), states_bar[-1], terms.A, terms.B, free)
     v_x, v_u, eta = lqr.states, lqr.controls, lqr.costates
@@ -338,8 +353,8 @@ def kkt_cotangents(problem: ILQRProblem, states, controls, terms: SecondOrderTer
 
     weights_bar, reference_bar, control_ref_bar = jax.grad(cost_directional, argnums=(0, 1, 2))(
         problem.weights, problem.reference, problem.control_ref)
-    _, unravel = ravel_pytree(problem.params)
-    params_bar = unravel(jnp.einsum("kpz,kz->p", terms.mixed, w)
+    mixed = jnp.einsum("ki,kizp->kzp", terms.costates, terms.jacobian_derivatives[..., nz:])
+    params_bar = unravel(params_direct + jnp.einsum("kzp,kz->p", mixed, w)
                          + jnp.einsum("kip,ki->p", terms.params_jacobian, eta[1:]))
 
     # Multipliers of the active limits: the QP's stationarity residual in the clamped controls.
@@ -401,7 +416,11 @@ def _solve_and_polish(problem, initial, config):
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
 def optimal_trajectory(problem: ILQRProblem, initial, config: ILQRConfig):
-    """(X* (N + 1, n), u* (N, m), status, KKT residual) of the solver and `newton_polish`, in KKT form.
+    """(X*, u*, status, KKT residual, A*, B*) of the solver and `newton_polish`, in KKT form.
+
+    X* (N + 1, n), u* (N, m); A*, B* (N, n, n), (N, n, m): the linearisation
+    at (X*, u*), what the design's gains are computed from, differentiable
+    here without a reverse pass through the linearisation (`kkt_cotangents`).
 
     `initial` (an `InitialGuess` or bare controls) gets a zero cotangent: the
     optimum does not depend on where the solver started. A solve that did
@@ -410,19 +429,20 @@ def optimal_trajectory(problem: ILQRProblem, initial, config: ILQRConfig):
     KKT LQR that finds a Q_uu that is not positive definite (not a strict
     local minimum) gives NaN for every cotangent: never a silent number.
     """
-    states, controls, status, residual, _ = _solve_and_polish(problem, initial, config)
-    return states, controls, status, residual
+    states, controls, status, residual, terms = _solve_and_polish(problem, initial, config)
+    return states, controls, status, residual, terms.A, terms.B
 
 
 def _optimal_trajectory_fwd(problem, initial, config):
     states, controls, status, residual, terms = _solve_and_polish(problem, initial, config)
-    return (states, controls, status, residual), (problem, initial, states, controls, status, residual, terms)
+    return ((states, controls, status, residual, terms.A, terms.B),
+            (problem, initial, states, controls, status, residual, terms))
 
 
 def _optimal_trajectory_bwd(config, residuals, cotangents):
     problem, initial, states, controls, status, residual, terms = residuals
-    states_bar, controls_bar, _, _ = cotangents
-    result = kkt_cotangents(problem, states, controls, terms, states_bar, controls_bar)
+    states_bar, controls_bar, _, _, A_bar, B_bar = cotangents
+    result = kkt_cotangents(problem, states, controls, terms, states_bar, controls_bar, A_bar, B_bar)
     ok = (status == SolverStatus.CONVERGED) & result.lqr.success & (residual <= KKT_TOLERANCE)
     problem_bar = jax.tree.map(lambda g: jnp.where(ok, g, jnp.nan), result.problem)
     return problem_bar, jax.tree.map(jnp.zeros_like, initial)
