@@ -145,3 +145,24 @@ def test_tabulated_wind_equals_the_profile_at_every_rk4_stage(moving_state, gene
     calm = wind_table(params, dj.constant_wind(0.0), steps, dt)
     x, u = jnp.asarray(moving_state), jnp.asarray(generic_control)
     assert not np.allclose(TabulatedWindField()(x, u, 20.0, calm), TabulatedWindField()(x, u, 20.0, table))
+
+
+def test_tabulated_wind_step_and_jacobians_equal_the_profile_models(moving_state, generic_control, params):
+    # The discretised step with a WindTable as its params (arrays of the horizon's length among the leaves):
+    # its value and its chain-rule Jacobians equal those of the step with the profile in the model.
+    from duhsls_jax.model.discretisation import (
+        Discretisation,
+        ModelVectorField,
+        TabulatedWindField,
+        wind_table,
+    )
+
+    profile, dt, steps = dj.gust_wind(), 0.5, 60
+    table = wind_table(params, profile, steps, dt)
+    tabulated = Discretisation(TabulatedWindField(), dt)
+    exact = Discretisation(ModelVectorField(wind=profile), dt)
+    x, u = jnp.asarray(moving_state), jnp.asarray(generic_control)
+    for t in (0.0, 19.5, 20.0, 24.5):
+        np.testing.assert_allclose(tabulated(x, u, t, table), exact(x, u, t, params), rtol=1e-13, atol=1e-13)
+        for a, b in zip(tabulated.jacobians(x, u, t, table), exact.jacobians(x, u, t, params)):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)

@@ -229,18 +229,17 @@ class Discretisation:
 def _dependence(state, control, params):
     """Zero, shaped like the batch axes of `state` (n,) or (C, n), that depends on every input.
 
-    (The params through `jnp.where`, not a product: a parameter the field does
-    not use may be infinite, and 0 x inf is NaN.)
-
     Added to the stage scan's initial carries (the zero increments, the
     identity [A B]) so that they carry the inputs' tangents and batch axes
     from the start: transforming the scan (jvp, vmap) then finds which carries
     have tangents in one pass instead of re-tracing its body (measured:
-    `jax.jacfwd` of the step's Jacobians traces in 1.8 s instead of 3.2 s;
-    the tuning objective's value and gradient in 12 s instead of 15 s).
+    `jax.jacfwd` of the step's Jacobians traces in 1.8 s instead of 3.2 s).
+    Each params leaf enters by its first entry (a leaf may be a long table)
+    through `jnp.where`, not a product: a parameter the field does not use
+    may be infinite, and 0 x inf is NaN.
     """
     leaves = [0.0 * jnp.sum(state, -1), 0.0 * jnp.sum(control, -1)]
-    leaves += [jnp.where(True, 0.0, v) for v in jax.tree.leaves(params)]
+    leaves += [jnp.where(True, 0.0, jnp.sum(jnp.ravel(v)[:1])) for v in jax.tree.leaves(params)]
     return sum(leaves).astype(state.dtype)
 
 
