@@ -20,6 +20,10 @@
   count (XLA's `known_trip_count`); loops whose count is data-dependent
   (the line search, the regularisation) are counted once, and the line
   search is then scaled by the trials that iteration made.
+- The same for the iteration's parts (`parts`: the linearisation, the
+  backward pass, one feedback rollout with its cost, as `bench_ilqr`
+  times them), so that the multiples say which part the remaining factor
+  is made of.
 - One iteration's time (median of repeats, this run) as a multiple of the
   time its FLOP would take at each measured rate and of the time its bytes
   accessed would take at the measured bandwidth. XLA's bytes accessed
@@ -246,6 +250,7 @@ def _iteration_record(n: int, repeats: int, log=print) -> dict[str, Any]:
         "horizon": n, "dtype": "float64", "integrator": "rk4", "scenario": "hover", "ts": TS,
         "config": "ILQRConfig(ts=0.01) (the default: limits enforced), from the LQR guess",
         "iteration": figures, "line_search_trials": trials,
+        "parts": _parts_records(config, problem, loop, repeats),
         "flops": flops, "bytes_accessed": moved,
         "flops_per_step": flops / n, "bytes_accessed_per_step": moved / n,
         "xla_cost_analysis": {"flops": cost["xla_flops"], "bytes_accessed": cost["xla_bytes_accessed"],
@@ -253,6 +258,23 @@ def _iteration_record(n: int, repeats: int, log=print) -> dict[str, Any]:
         "loop_aware": {"flops": cost["flops"], "bytes_accessed": cost["bytes_accessed"],
                        "loops": cost["loops"]},
     }
+
+
+def _parts_records(config, problem, loop, repeats: int) -> dict[str, Any]:
+    """The iteration's parts at `loop` (`bench_ilqr._components`): time and loop-aware cost of each."""
+    from .bench_ilqr import _components
+
+    jacobians, backward, feedback_rollout, _ = _components(config)
+    A, B = jax.jit(jacobians)(problem, loop)
+    back = jax.jit(backward)(problem, loop, A, B)
+    records = {}
+    for name, fn, args in (("linearisation", jacobians, (problem, loop)),
+                           ("backward_pass", backward, (problem, loop, A, B)),
+                           ("feedback_rollout", feedback_rollout, (problem, loop, back.K, back.k))):
+        figures, _ = time_jitted(fn, args, repeats)
+        cost = loop_aware_cost(jax.jit(fn).lower(*args).compile())
+        records[name] = {"time": figures, "flops": cost["flops"], "bytes_accessed": cost["bytes_accessed"]}
+    return records
 
 
 def _entry_name(compiled) -> str | None:
@@ -286,6 +308,17 @@ def bench_limits(horizons, repeats: int, matmul_n: int = 2048, copy_mb: float = 
                 "time_over_arithmetic_limit": t / (record["flops"] / p["matmul"]["best_flop_per_s"]),
                 "time_over_memory_limit": t / (record["bytes_accessed"] / p["copy"]["best_bytes_per_s"]),
             }
+        one = probes["one_core"]
+        for name, part in record["parts"].items():
+            seconds = part["time"]["median_s"]
+            arithmetic = part["flops"] / one["matmul"]["best_flop_per_s"]
+            memory = part["bytes_accessed"] / one["copy"]["best_bytes_per_s"]
+            part["one_core_multiples"] = {"arithmetic_limit_s": arithmetic, "memory_limit_s": memory,
+                                          "time_over_arithmetic_limit": seconds / arithmetic,
+                                          "time_over_memory_limit": seconds / memory}
+            log(f"limits: N={n} {name}: {seconds * 1e3:.1f} ms, {part['flops'] / 1e6:.1f} MFLOP "
+                f"({seconds / arithmetic:.1f}x the one-core arithmetic limit), "
+                f"{part['bytes_accessed'] / 1e6:.1f} MB ({seconds / memory:.2f}x its memory limit)")
         m1, m2 = record["multiples"]["one_core"], record["multiples"]["all_cores"]
         log(f"limits: iteration N={n} is {m1['time_over_arithmetic_limit']:.0f}x the one-core and "
             f"{m2['time_over_arithmetic_limit']:.0f}x the all-core arithmetic limit, "

@@ -240,7 +240,7 @@ def _dependence(state, control, params):
     """
     leaves = [0.0 * jnp.sum(state, -1), 0.0 * jnp.sum(control, -1)]
     leaves += [jnp.where(True, 0.0, jnp.sum(jnp.ravel(v)[:1])) for v in jax.tree.leaves(params)]
-    return sum(leaves).astype(state.dtype)
+    return sum(leaf.astype(state.dtype) for leaf in leaves)
 
 
 def euler(vector_field: VectorField, dt: float, substeps: int = 1) -> Discretisation:
