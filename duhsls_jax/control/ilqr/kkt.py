@@ -73,7 +73,7 @@ import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
 from ...linalg import cholesky_factor, cholesky_solve, factor_is_finite, matmul
-from ...model.discretisation import LINEARIZE_CHUNK, Discretisation, linearize, over_steps
+from ...model.discretisation import LINEARIZE_CHUNK, Discretisation, over_steps
 from ..cost import total_cost
 from ..lqr import riccati_backward
 from .line_search import feedback_rollout
@@ -206,39 +206,46 @@ def second_order_terms(step, problem: ILQRProblem, states, controls, *,
         states: (N + 1, n), a rollout of controls (N, m).
         chunk: steps vmapped together.
 
-    The derivatives of [A B] in (x, u, params) at each step are one
-    `jax.jacfwd` of [A B], vmapped over the steps (`jacobian_derivatives`);
-    the dynamics' part of the Hessian, sum_i lambda_{k+1,i} d^2 F_d,i / d(x, u)^2,
-    and the mixed derivatives in the params are their contractions with the
-    costates. For a `Discretisation`, [A B] is its chain rule through the
-    stages (`Discretisation.jacobians`), so this is forward over forward mode
-    through the stage scan. The same derivatives carry the cotangents of the
-    design's gains (a function of A and B) back to (x, u, params) in the
-    reverse pass (`kkt_cotangents`), so the gains need no reverse pass of
-    their own through the linearisation: measured on the tuning objective's
-    value and gradient at N = 20, that reverse pass was 18 of its 46 s of
-    tracing. Any other step is differentiated as `jax.jacfwd` of
-    `jax.jacfwd`.
+    One forward-mode evaluation per step gives everything: the step's value
+    and [A B] at w = (x, u, params flattened), and their derivatives in w,
+    `jax.jvp` vmapped over the unit tangents of w (as `jax.jacfwd` does,
+    with the primal computed once), vmapped over the steps. The derivative
+    of the value holds dF_d/d params; that of [A B] is
+    `jacobian_derivatives`, whose contractions with the costates are the
+    dynamics' part of the Hessian, sum_i lambda_{k+1,i} d^2 F_d,i / d(x, u)^2,
+    and the mixed derivatives in the params. For a `Discretisation`, [A B]
+    is its chain rule through the stages (`Discretisation.jacobians`), so
+    this is forward over forward mode through the stage scan. The same
+    derivatives carry the cotangents of the design's gains (a function of A
+    and B) back to (x, u, params) in the reverse pass (`kkt_cotangents`), so
+    the gains need no reverse pass of their own through the linearisation:
+    measured on the tuning objective's value and gradient at N = 20, that
+    reverse pass was 18 of its 46 s of tracing. Any other step is
+    differentiated as `jax.jacfwd` of `jax.jacfwd`.
     """
     n_steps, n = controls.shape[0], states.shape[-1]
     nz = n + controls.shape[-1]
-    A, B = linearize(step, states, controls, problem.params, chunk=chunk)
-    costates = optimal_costates(step, problem, states, controls, A, B)
     flat, unravel = ravel_pytree(problem.params)
 
-    def jacobians(t, w):  # [A B] (n, nz) at w = (x, u, params flattened)
+    def value_and_jacobians(t, w):  # (F_d (n,), [A B] (n, nz)) at w = (x, u, params flattened)
         x, u, params = w[:n], w[n:nz], unravel(w[nz:])
         if isinstance(step, Discretisation):
-            return jnp.concatenate(step.jacobians(x, u, t, params), axis=1)
-        return jnp.concatenate(jax.jacfwd(step, argnums=(0, 1))(x, u, t, params), axis=1)
+            value, jacobians, _ = step._integrate(x, u, t, params, linearise=True)
+            return value, jacobians
+        A, B = jax.jacfwd(step, argnums=(0, 1))(x, u, t, params)
+        return step(x, u, t, params), jnp.concatenate([A, B], axis=1)
 
     def at_step(x, u, t):
-        derivatives = jax.jacfwd(functools.partial(jacobians, t))(jnp.concatenate([x, u, flat]))
-        params_jacobian = jax.jacfwd(lambda q: step(x, u, t, unravel(q)))(flat)  # (n, P)
-        return derivatives, params_jacobian  # (n, nz, nz + P), (n, P)
+        w = jnp.concatenate([x, u, flat])
+        along = functools.partial(jax.jvp, functools.partial(value_and_jacobians, t), (w,))
+        (_, jacobians), (value_derivatives, derivatives) = jax.vmap(
+            lambda v: along((v,)), out_axes=((None, None), (-1, -1)))(jnp.eye(w.shape[0], dtype=w.dtype))
+        return jacobians, derivatives, value_derivatives[:, nz:]  # (n, nz), (n, nz, nz + P), (n, P)
 
     args = (states[:n_steps], controls, _times(step, n_steps, controls.dtype))
-    derivatives, params_jacobian = over_steps(at_step, *args, chunk=chunk)
+    jacobians, derivatives, params_jacobian = over_steps(at_step, *args, chunk=chunk)
+    A, B = jacobians[..., :n], jacobians[..., n:]
+    costates = optimal_costates(step, problem, states, controls, A, B)
     dynamics = jnp.einsum("ki,kizw->kzw", costates, derivatives[..., :nz])
     Q, R, _ = problem.weights
     cost = jax.scipy.linalg.block_diag(0.5 * (Q + Q.T), 0.5 * (R + R.T)).astype(states.dtype)
