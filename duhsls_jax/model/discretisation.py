@@ -212,13 +212,19 @@ class Discretisation:
                     first_control_jacobian = Ju[0]
         return state, AB, first_control_jacobian
 
-    def jacobians(self, state, control, t, params: Params):
-        """A = d step / d state (14, 14) and B = d step / d control (14, 4) at one point.
+    def value_and_jacobians(self, state, control, t, params: Params):
+        """(next state (14,), [A B] (14, 18)) at one point, from one evaluation of the stages.
 
-        The chain rule through the integrator's stages (`_integrate`): equal
-        to `jax.jacfwd(step, argnums=(0, 1))` to round-off.
+        [A B] = d step / d [state, control], the chain rule through the
+        integrator's stages (`_integrate`): equal to
+        `jax.jacfwd(step, argnums=(0, 1))` to round-off.
         """
-        _, AB, _ = self._integrate(state, control, t, params, linearise=True)
+        value, AB, _ = self._integrate(state, control, t, params, linearise=True)
+        return value, AB
+
+    def jacobians(self, state, control, t, params: Params):
+        """A = d step / d state (14, 14) and B = d step / d control (14, 4) at one point."""
+        _, AB = self.value_and_jacobians(state, control, t, params)
         n = state.shape[0]
         return AB[:, :n], AB[:, n:]
 

@@ -214,7 +214,7 @@ def second_order_terms(step, problem: ILQRProblem, states, controls, *,
     `jacobian_derivatives`, whose contractions with the costates are the
     dynamics' part of the Hessian, sum_i lambda_{k+1,i} d^2 F_d,i / d(x, u)^2,
     and the mixed derivatives in the params. For a `Discretisation`, [A B]
-    is its chain rule through the stages (`Discretisation.jacobians`), so
+    is its chain rule through the stages (`Discretisation.value_and_jacobians`), so
     this is forward over forward mode through the stage scan. The same
     derivatives carry the cotangents of the design's gains (a function of A
     and B) back to (x, u, params) in the reverse pass (`kkt_cotangents`), so
@@ -230,8 +230,7 @@ def second_order_terms(step, problem: ILQRProblem, states, controls, *,
     def value_and_jacobians(t, w):  # (F_d (n,), [A B] (n, nz)) at w = (x, u, params flattened)
         x, u, params = w[:n], w[n:nz], unravel(w[nz:])
         if isinstance(step, Discretisation):
-            value, jacobians, _ = step._integrate(x, u, t, params, linearise=True)
-            return value, jacobians
+            return step.value_and_jacobians(x, u, t, params)
         A, B = jax.jacfwd(step, argnums=(0, 1))(x, u, t, params)
         return step(x, u, t, params), jnp.concatenate([A, B], axis=1)
 
