@@ -39,7 +39,7 @@ def check_finite(name: str, value) -> None:
     bad = ~np.isfinite(array)
     if np.any(bad):
         index = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise ValueError(f"{name}{list(index)} = {array[index]!r} is not finite")
+        raise ValueError(f"{name}{list(index)} = {array[index].item()!r} is not finite")
 
 
 def check_real_number(name: str, value, *, positive: bool = False) -> float:
