@@ -265,15 +265,18 @@ def _parts_records(config, problem, loop, repeats: int) -> dict[str, Any]:
     from .bench_ilqr import _components
 
     jacobians, backward, feedback_rollout, _ = _components(config)
-    A, B = jax.jit(jacobians)(problem, loop)
-    back = jax.jit(backward)(problem, loop, A, B)
+
+    def record(fn, *args):  # one compile: timed, cost-analysed, and its output for the next part
+        compiled = jax.jit(fn).lower(*args).compile()
+        out = jax.block_until_ready(compiled(*args))
+        figures = time_calls(lambda: jax.block_until_ready(compiled(*args)), repeats, warmup=0)
+        cost = loop_aware_cost(compiled)
+        return {"time": figures, "flops": cost["flops"], "bytes_accessed": cost["bytes_accessed"]}, out
+
     records = {}
-    for name, fn, args in (("linearisation", jacobians, (problem, loop)),
-                           ("backward_pass", backward, (problem, loop, A, B)),
-                           ("feedback_rollout", feedback_rollout, (problem, loop, back.K, back.k))):
-        figures, _ = time_jitted(fn, args, repeats)
-        cost = loop_aware_cost(jax.jit(fn).lower(*args).compile())
-        records[name] = {"time": figures, "flops": cost["flops"], "bytes_accessed": cost["bytes_accessed"]}
+    records["linearisation"], (A, B) = record(jacobians, problem, loop)
+    records["backward_pass"], back = record(backward, problem, loop, A, B)
+    records["feedback_rollout"], _ = record(feedback_rollout, problem, loop, back.K, back.k)
     return records
 
 
