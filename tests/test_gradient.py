@@ -30,7 +30,7 @@ import pytest
 import duhsls_jax as dj
 from duhsls_jax.control import ilqr
 from duhsls_jax.control.cost import CostWeights
-from duhsls_jax.control.ilqr.kkt import free_controls
+from duhsls_jax.control.ilqr.kkt import KKT_TOLERANCE, POLISH_TARGET, free_controls
 from duhsls_jax.control.lqr import riccati_backward
 from duhsls_jax.studies import scenarios
 
@@ -256,3 +256,19 @@ def test_hover_kkt_gradient_agrees_with_finite_differences(hover, name, perturb,
     print(f"d/d {name}: FD {fd:.12g}  KKT {kkt:.12g}  relative difference {abs(kkt - fd) / abs(fd):.1e}")
     assert same_active_set
     assert kkt == pytest.approx(fd, rel=FD_RTOL)
+
+
+
+@pytest.mark.slow
+def test_the_newton_polish_goes_on_until_the_kkt_residual_is_small(hover):
+    # From a loose solve (tolerance 1e-4, relative residual 62 there) Newton's residual falls
+    # quadratically, measured 0.18, 2.5e-6, 6e-11: a fixed two steps would stop above KKT_TOLERANCE
+    # and give NaN cotangents. The polished point is the tight solve's (the fixture, 1e-10 + polish).
+    loose = ilqr.ILQRConfig(ts=HOVER_TS, tolerance=1e-4, max_iterations=200)
+    d = jax.jit(dj.design, static_argnames=("config",))(hover.problem, loose)
+    assert int(d.status) == ilqr.SolverStatus.CONVERGED
+    assert float(d.kkt_residual) <= POLISH_TARGET < KKT_TOLERANCE
+    scale = jnp.max(jnp.abs(hover.warm.controls), axis=0)
+    gap = jnp.max(jnp.abs(d.controls - hover.warm.controls), axis=0) / scale
+    print("largest control difference to the tight solve, relative per channel:", gap)
+    assert float(jnp.max(gap)) < 1e-10

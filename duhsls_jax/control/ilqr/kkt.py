@@ -50,11 +50,14 @@ The implicit function theorem is exact at an exact optimum only, and the
 solver converges linearly (its Q_uu is Gauss-Newton plus a positive
 diagonal): on the 4 s hover at Ts = 0.04 s the controls still moved by
 0.01 N between tolerances 1e-10 and 1e-12. So the forward pass polishes the
-solver's solution by `NEWTON_STEPS` Newton steps on the same KKT system
-(`newton_polish`: the LQR with the exact Hessian and the cost gradient as
-linear terms, flown as a feedback rollout, as in DDP), which converge
-quadratically, and the second derivatives of the last one are the reverse
-pass's.
+solver's solution by Newton steps on the same KKT system (`newton_polish`:
+the LQR with the exact Hessian and the cost gradient as linear terms, flown
+as a feedback rollout, as in DDP): `NEWTON_STEPS_MIN` steps, then more
+while the relative residual is above `POLISH_TARGET` (at most
+`NEWTON_STEPS`). They converge quadratically: on the 50 s hover at Ts =
+0.01 s from the solver's tolerance 1e-10 the residual went 0.37, 1.0e-2,
+5.1e-6, 6.7e-11 (a fixed two steps would stop above `KKT_TOLERANCE`). The
+second derivatives at the last point are the reverse pass's.
 
 trajax's `ilqr` VJP also solves one `tvlqr` on the Hamiltonian's Hessian
 with the incoming cotangents as linear terms; its costates come from the
@@ -80,7 +83,9 @@ from .line_search import feedback_rollout
 from .solver import solve_unchecked
 from .types import ILQRConfig, ILQRProblem, SolverStatus
 
-NEWTON_STEPS = 2  # Newton steps after the solver (quadratic convergence: 1e-10 -> round-off in two)
+NEWTON_STEPS_MIN = 2  # Newton steps after the solver, at least (`newton_polish`): round-off from 1e-10
+NEWTON_STEPS = 4  # ... and at most, while the relative KKT residual is above POLISH_TARGET
+POLISH_TARGET = 1e-7  # KKT_TOLERANCE / 10
 KKT_TOLERANCE = 1e-6  # the largest relative stationarity residual (`kkt_residual`) that gets a gradient
 
 
@@ -286,21 +291,31 @@ def newton_step(step, problem: ILQRProblem, states, controls, terms: SecondOrder
 
 def newton_polish(step, problem: ILQRProblem, states, controls, steps: int = NEWTON_STEPS, *,
                   chunk: int = LINEARIZE_CHUNK):
-    """`steps` Newton steps (`newton_step`) from a converged solution; the second-order terms at the last.
+    """Newton steps (`newton_step`) from a converged solution until the KKT residual is small.
 
-    A step whose rollout is not finite, or whose LQR finds a Q_uu that is not
-    positive definite, is not taken. Returns (states, controls,
-    SecondOrderTerms at them). The second derivatives are evaluated once per
-    step inside one `lax.fori_loop` (one copy of them to compile).
+    Takes `NEWTON_STEPS_MIN` steps, then goes on while `kkt_residual` is
+    above `POLISH_TARGET`, `steps` steps at most. A step whose rollout is
+    not finite, or whose LQR finds a Q_uu that is not positive definite, is
+    not taken (and ends the polish). Returns (states, controls, SecondOrderTerms at them,
+    the KKT residual there). The second derivatives are evaluated once per
+    step inside one `lax.while_loop` (one copy of them to compile).
     """
-    def body(i, carry):
-        x, u, terms = carry
+    def body(carry):
+        i, x, u, terms, _, _ = carry
         x_new, u_new, lqr = newton_step(step, problem, x, u, terms)
         take = (i > 0) & lqr.success & jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(u_new))
         x, u = jnp.where(take, x_new, x), jnp.where(take, u_new, u)
-        return x, u, second_order_terms(step, problem, x, u, chunk=chunk)
+        terms = second_order_terms(step, problem, x, u, chunk=chunk)
+        return i + 1, x, u, terms, kkt_residual(problem, u, terms), take | (i == 0)
 
-    return jax.lax.fori_loop(0, steps + 1, body, (states, controls, _placeholder_terms(problem, controls)))
+    def more(carry):
+        i, _, _, _, residual, moved = carry
+        return moved & ((i <= NEWTON_STEPS_MIN) | ((i <= steps) & ~(residual <= POLISH_TARGET)))
+
+    inf = jnp.full((), jnp.inf, controls.dtype)
+    start = (jnp.array(0), states, controls, _placeholder_terms(problem, controls), inf, jnp.array(True))
+    _, states, controls, terms, residual, _ = jax.lax.while_loop(more, body, start)
+    return states, controls, terms, residual
 
 
 def _placeholder_terms(problem: ILQRProblem, controls) -> SecondOrderTerms:
@@ -415,9 +430,9 @@ def _solve_and_polish(problem, initial, config):
     # Jitted so that the custom VJP's primal function and its forward rule share one trace (JAX traces
     # both under `jax.grad`): the objective's gradient then traces the solve and polish once, not twice.
     solution = solve_unchecked(problem, initial, forward_config(config))
-    states, controls, terms = newton_polish(config.step, problem, solution.states, solution.controls,
-                                            chunk=config.linearize_chunk)
-    return states, controls, solution.status, kkt_residual(problem, controls, terms), terms
+    states, controls, terms, residual = newton_polish(config.step, problem, solution.states,
+                                                      solution.controls, chunk=config.linearize_chunk)
+    return states, controls, solution.status, residual, terms
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
