@@ -271,3 +271,14 @@ def test_tune_weights_example(tmp_path, capsys):
     module.main(["--quick", "--steps", "1", "--duration", str(tuning.QUICK.duration), "--ts",
                  str(tuning.QUICK.ts), "--scenarios", "hover", "--out", str(tmp_path)])
     assert "held-out objective" in capsys.readouterr().out and (tmp_path / "tuning.json").exists()
+
+
+def test_a_step_without_gradient_names_the_designs_that_are_not_verified_optima():
+    reason = tuning.no_gradient_reason(("hover", "tracking1", "tracking2"),
+                                       ["converged", "iteration_limit", "converged"], [1e-10, 12.0, 3e-6])
+    assert "hover" not in reason
+    assert "tracking1 (iteration_limit, KKT residual 1.2e+01)" in reason
+    assert "tracking2 (converged, KKT residual 3.0e-06)" in reason  # converged, but above KKT_TOLERANCE
+    assert "Q_uu" in tuning.no_gradient_reason(("hover",), ["converged"], [1e-10])
+    unrolled = tuning.no_gradient_reason(("hover", "tracking1"), ["converged", "stalled"])  # no residuals
+    assert "tracking1 (stalled)" in unrolled and "hover" not in unrolled

@@ -293,8 +293,8 @@ def newton_polish(step, problem: ILQRProblem, states, controls, steps: int = NEW
                   chunk: int = LINEARIZE_CHUNK):
     """Newton steps (`newton_step`) from a converged solution until the KKT residual is small.
 
-    Takes `NEWTON_STEPS_MIN` steps, then goes on while `kkt_residual` is
-    above `POLISH_TARGET`, `steps` steps at most. A step whose rollout is
+    Takes `NEWTON_STEPS_MIN` steps (or `steps`, if fewer), then goes on
+    while `kkt_residual` is above `POLISH_TARGET`, `steps` steps at most. A step whose rollout is
     not finite, or whose LQR finds a Q_uu that is not positive definite, is
     not taken (and ends the polish). Returns (states, controls, SecondOrderTerms at them,
     the KKT residual there). The second derivatives are evaluated once per
@@ -310,7 +310,7 @@ def newton_polish(step, problem: ILQRProblem, states, controls, steps: int = NEW
 
     def more(carry):
         i, _, _, _, residual, moved = carry
-        return moved & ((i <= NEWTON_STEPS_MIN) | ((i <= steps) & ~(residual <= POLISH_TARGET)))
+        return moved & ((i <= min(NEWTON_STEPS_MIN, steps)) | ((i <= steps) & ~(residual <= POLISH_TARGET)))
 
     inf = jnp.full((), jnp.inf, controls.dtype)
     start = (jnp.array(0), states, controls, _placeholder_terms(problem, controls), inf, jnp.array(True))

@@ -18,6 +18,7 @@ from .run import QUICK as QUICK
 from .run import HeldOut as HeldOut
 from .run import TuningConfig as TuningConfig
 from .run import heldout_evaluation as heldout_evaluation
+from .run import no_gradient_reason as no_gradient_reason
 from .run import run_tuning as run_tuning
 from .run import skipped_wind_cases as skipped_wind_cases
 from .run import stack_trees as stack_trees
@@ -34,6 +35,7 @@ __all__ = [
     "closed_loop_objective",
     "closed_loop_terms",
     "heldout_evaluation",
+    "no_gradient_reason",
     "objective_and_grad",
     "objective_value",
     "optimise",

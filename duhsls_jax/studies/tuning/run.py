@@ -27,6 +27,7 @@ import numpy as np
 
 from ...control import ilqr
 from ...control.ilqr.gradient import GRADIENTS, design
+from ...control.ilqr.kkt import KKT_TOLERANCE
 from ...model.params import DEG, Params
 from ...model.wind import paper_wind_profiles
 from .. import scenarios
@@ -350,6 +351,26 @@ def _load_checkpoint(out: Path, digest: str, template: OptimiserState):
     return state, guess, data["solver_status"]
 
 
+def no_gradient_reason(names, statuses, residuals=None) -> str:
+    """Why a training step has no gradient: the designs that are not verified optima, by name.
+
+    A design gets a gradient only when its solve ended converged and, on the
+    implicit path (`residuals` given), its polished KKT residual is at most
+    `kkt.KKT_TOLERANCE` (`ilqr.design`); when every design passed, what is
+    left (a KKT LQR whose Q_uu is not positive definite, or a closed loop
+    that is not finite) is named.
+    """
+    residuals = [None] * len(names) if residuals is None else [float(r) for r in residuals]
+    failed = [f"{name} ({status}" + ("" if residual is None else f", KKT residual {residual:.1e}") + ")"
+              for name, status, residual in zip(names, statuses, residuals)
+              if status != "converged" or (residual is not None and not residual <= KKT_TOLERANCE)]
+    if not failed:
+        return ("no gradient although every design converged: a KKT LQR found a Q_uu that is not positive "
+                "definite (not a strict local minimum), or a closed loop is not finite")
+    return (f"no gradient from the design of {', '.join(failed)}: not a verified optimum (a gradient needs "
+            f"a converged solve and a KKT residual <= {KKT_TOLERANCE:g})")
+
+
 def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | None = None,
                overwrite: bool = False) -> dict:
     """Tune the weights, evaluate them held out, write DIR/tuning.json, objective.png, summary.md.
@@ -408,6 +429,10 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
                 state["guess"] = aux["guess"]
             if not finite or all(bool(jnp.all(jnp.isfinite(g))) for g in grads[0]):
                 break  # a gradient, or nothing to retry from
+        if not all(bool(jnp.all(jnp.isfinite(g))) for g in grads[0]):
+            residuals = np.asarray(aux["kkt_residual"]) if config.gradient == "implicit" else None
+            notify(progress, "tune", len(state["step_s"]), config.steps, "step",
+                   no_gradient_reason(config.scenarios, state["status"], residuals))
         state["step_s"].append(time.perf_counter() - t0)
         state["attempts"].append(attempts)
         return value, grads[0]
