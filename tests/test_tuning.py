@@ -280,5 +280,6 @@ def test_a_step_without_gradient_names_the_designs_that_are_not_verified_optima(
     assert "tracking1 (iteration_limit, KKT residual 1.2e+01)" in reason
     assert "tracking2 (converged, KKT residual 3.0e-06)" in reason  # converged, but above KKT_TOLERANCE
     assert "Q_uu" in tuning.no_gradient_reason(("hover",), ["converged"], [1e-10])
+    assert "Q_uu" not in tuning.no_gradient_reason(("hover",), ["converged"])  # not the implicit path
     unrolled = tuning.no_gradient_reason(("hover", "tracking1"), ["converged", "stalled"])  # no residuals
     assert "tracking1 (stalled)" in unrolled and "hover" not in unrolled

@@ -294,11 +294,12 @@ def newton_polish(step, problem: ILQRProblem, states, controls, steps: int = NEW
     """Newton steps (`newton_step`) from a converged solution until the KKT residual is small.
 
     Takes `NEWTON_STEPS_MIN` steps (or `steps`, if fewer), then goes on
-    while `kkt_residual` is above `POLISH_TARGET`, `steps` steps at most. A step whose rollout is
-    not finite, or whose LQR finds a Q_uu that is not positive definite, is
-    not taken (and ends the polish). Returns (states, controls, SecondOrderTerms at them,
-    the KKT residual there). The second derivatives are evaluated once per
-    step inside one `lax.while_loop` (one copy of them to compile).
+    while `kkt_residual` is above `POLISH_TARGET`, `steps` steps at most. A
+    step whose rollout is not finite, or whose LQR finds a Q_uu that is not
+    positive definite, is not taken (and ends the polish). Returns (states,
+    controls, SecondOrderTerms at them, the KKT residual there). The second
+    derivatives are evaluated once per step inside one `lax.while_loop` (one
+    copy of them to compile).
     """
     def body(carry):
         i, x, u, terms, _, _ = carry

@@ -357,18 +357,19 @@ def no_gradient_reason(names, statuses, residuals=None) -> str:
     A design gets a gradient only when its solve ended converged and, on the
     implicit path (`residuals` given), its polished KKT residual is at most
     `kkt.KKT_TOLERANCE` (`ilqr.design`); when every design passed, what is
-    left (a KKT LQR whose Q_uu is not positive definite, or a closed loop
-    that is not finite) is named.
+    left is named.
     """
-    residuals = [None] * len(names) if residuals is None else [float(r) for r in residuals]
-    failed = [f"{name} ({status}" + ("" if residual is None else f", KKT residual {residual:.1e}") + ")"
+    checked = residuals is not None
+    residuals = [float(r) for r in residuals] if checked else [math.nan] * len(names)
+    failed = [f"{name} ({status}" + (f", KKT residual {residual:.1e})" if checked else ")")
               for name, status, residual in zip(names, statuses, residuals)
-              if status != "converged" or (residual is not None and not residual <= KKT_TOLERANCE)]
-    if not failed:
-        return ("no gradient although every design converged: a KKT LQR found a Q_uu that is not positive "
-                "definite (not a strict local minimum), or a closed loop is not finite")
-    return (f"no gradient from the design of {', '.join(failed)}: not a verified optimum (a gradient needs "
-            f"a converged solve and a KKT residual <= {KKT_TOLERANCE:g})")
+              if status != "converged" or (checked and not residual <= KKT_TOLERANCE)]
+    if failed:
+        return (f"no gradient from the design of {', '.join(failed)}: not a verified optimum (a gradient "
+                f"needs a converged solve and a KKT residual <= {KKT_TOLERANCE:g})")
+    kkt = "a KKT LQR found a Q_uu that is not positive definite (not a strict local minimum), or "
+    return (f"no gradient although every design converged: {kkt if checked else ''}a closed loop or its "
+            "reverse pass is not finite")
 
 
 def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | None = None,
