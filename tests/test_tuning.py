@@ -112,9 +112,10 @@ def test_optimise_skips_and_records_a_non_finite_gradient():
     assert [r.skipped for r in history] == [False, False, True, False, False]
     assert history[2].reason == "non-finite gradient"
     assert history[2].to_dict()["grad_norm"] is None
-    # The skipped step made no update: the next call sees the same weights.
-    for a, b in zip(calls[2], calls[3]):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # The skipped step made no optimiser update; the next call is halfway back to the best weights (the
+    # previous step's on this descending quadratic), not the same weights again.
+    for flagged_at, best, after in zip(calls[2], calls[1], calls[3]):
+        np.testing.assert_allclose(np.asarray(after), np.asarray(best + (flagged_at - best) / 2), rtol=1e-15)
     assert np.all(np.isfinite(np.concatenate([np.asarray(v) for v in calls[-1]])))
 
 

@@ -15,7 +15,7 @@ class ProgressEvent(NamedTuple):
 
     task: str  # what is running: "montecarlo", "tune", "reproduce", ...
     done: float  # units finished so far
-    total: float  # units in all
+    total: float  # units in all; 0: a message of its own (a warning, a note), no progress
     unit: str  # what a unit is: "chunk", "step", "stage"
     message: str  # one line for people about the unit just finished or started
 

@@ -260,7 +260,9 @@ def optimise(value_and_grad, initial: LogWeights, *, steps: int, learning_rate: 
 
     Returns:
         (best log-weights, history: list of StepRecord). A non-finite
-        objective or gradient skips the update and is recorded, never hidden.
+        objective or gradient skips the update and is recorded, never
+        hidden; the next step evaluates halfway between these weights and
+        the best so far (when there is one), not the same weights again.
     """
     import optax
 
@@ -300,5 +302,8 @@ def _optimiser_step(value_and_grad, optimizer, state: OptimiserState, patience: 
         with jax.numpy_dtype_promotion("standard"):
             updates, optimizer_state = optimizer.update(grad, optimizer_state, weights)
             weights = optax.apply_updates(weights, updates)
+    elif math.isfinite(best_value):
+        # No gradient at these weights, and the same weights would fail again: step halfway back to the best.
+        weights = jax.tree.map(lambda w, b: b + (w - b) / 2, weights, best)
     return OptimiserState(state.step + 1, weights, optimizer_state, best, best_value, since_best,
                           state.history + (record,), since_best >= patience)

@@ -432,8 +432,8 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
                 break  # a gradient, or nothing to retry from
         if not all(bool(jnp.all(jnp.isfinite(g))) for g in grads[0]):
             residuals = np.asarray(aux["kkt_residual"]) if config.gradient == "implicit" else None
-            notify(progress, "tune", len(state["step_s"]), config.steps, "step",
-                   no_gradient_reason(config.scenarios, state["status"], residuals))
+            reason = no_gradient_reason(config.scenarios, state["status"], residuals)
+            notify(progress, "tune", 0, 0, "step", reason)  # total 0: a line of its own, not a bar's text
         state["step_s"].append(time.perf_counter() - t0)
         state["attempts"].append(attempts)
         return value, grads[0]
