@@ -428,9 +428,10 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
             finite = math.isfinite(value) and all(bool(jnp.all(jnp.isfinite(a))) for a in aux["guess"])
             if config.gradient == "implicit" and finite:
                 state["guess"] = aux["guess"]
-            if not finite or all(bool(jnp.all(jnp.isfinite(g))) for g in grads[0]):
+            has_gradient = all(bool(jnp.all(jnp.isfinite(g))) for g in grads[0])
+            if not finite or has_gradient:
                 break  # a gradient, or nothing to retry from
-        if not all(bool(jnp.all(jnp.isfinite(g))) for g in grads[0]):
+        if not has_gradient:
             residuals = np.asarray(aux["kkt_residual"]) if config.gradient == "implicit" else None
             reason = no_gradient_reason(config.scenarios, state["status"], residuals)
             notify(progress, "tune", 0, 0, "step", reason)  # total 0: a line of its own, not a bar's text
