@@ -26,10 +26,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.flatten_util import ravel_pytree
 
 import duhsls_jax as dj
 from duhsls_jax.control import ilqr
 from duhsls_jax.control.cost import CostWeights
+from duhsls_jax.control.ilqr import kkt
 from duhsls_jax.control.ilqr.kkt import KKT_TOLERANCE, POLISH_TARGET, free_controls
 from duhsls_jax.control.lqr import riccati_backward
 from duhsls_jax.studies import scenarios
@@ -163,6 +165,50 @@ def test_a_solve_that_did_not_converge_gives_nan_cotangents(lq):
                             np.zeros(d.status.shape, jax.dtypes.float0), jnp.zeros_like(d.kkt_residual))
     (problem_bar,) = vjp(cotangent)
     assert all(bool(jnp.all(jnp.isnan(g))) for g in jax.tree.leaves(problem_bar))
+
+
+def test_an_unverified_design_gets_gauss_newton_cotangents_only_when_asked(lq):
+    problem, config, base = lq
+    one_iteration = ilqr.ILQRConfig(dynamics=LinearStep(LQ_DT), tolerance=1e-12, max_iterations=1)
+
+    def problem_bar(unverified, config, initial):
+        d, vjp = jax.vjp(lambda p: ilqr.design(p, config, initial=initial, unverified=unverified), problem)
+        cotangent = ilqr.Design(jnp.ones_like(d.states), jnp.ones_like(d.controls), jnp.ones_like(d.gains),
+                                np.zeros(d.status.shape, jax.dtypes.float0), jnp.zeros_like(d.kkt_residual))
+        return d, vjp(cotangent)[0]
+
+    d, unverified = problem_bar("gauss_newton", one_iteration, _lqr_guess(problem))
+    assert int(d.status) == ilqr.SolverStatus.ITERATION_LIMIT
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(unverified))
+    # At a verified optimum the exact cotangents, whatever `unverified` says.
+    warm = ilqr.InitialGuess(base.controls, base.states, base.gains)
+    exact, asked = (problem_bar(u, config, warm)[1] for u in ("nan", "gauss_newton"))
+    assert _max_relative_error(asked, exact) == 0.0
+    with pytest.raises(ValueError, match="unverified"):
+        ilqr.design(problem, config, gradient="shooting", unverified="gauss_newton")
+
+
+@pytest.mark.slow
+def test_the_gauss_newton_cotangents_are_exact_on_linear_dynamics_only(lq, hover):
+    # The Gauss-Newton KKT system drops the dynamics' second derivatives: nothing on linear dynamics,
+    # a different but aligned direction on the DUH-SLS (50 s hover, tuning objective: cosine 0.994).
+    def both(problem, step, design_, seed):
+        terms = kkt.second_order_terms(step, problem, design_.states, design_.controls)
+        rng = np.random.default_rng(seed)
+        bars = (jnp.asarray(rng.standard_normal(design_.states.shape)),
+                jnp.asarray(rng.standard_normal(design_.controls.shape)))
+        return [ravel_pytree(kkt.kkt_cotangents(problem, design_.states, design_.controls, terms, *bars,
+                                                exact=exact).problem)[0] for exact in (True, False)]
+
+    problem, config, base = lq
+    exact, gauss_newton = both(problem, config.step, base, 0)
+    np.testing.assert_allclose(gauss_newton, exact, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(exact))))
+    hover_config = ilqr.ILQRConfig(ts=HOVER_TS)
+    exact, gauss_newton = both(hover.problem, hover_config.step, hover.warm, 0)
+    cosine = float(exact @ gauss_newton / jnp.linalg.norm(exact) / jnp.linalg.norm(gauss_newton))
+    print(f"hover, 20 s: Gauss-Newton against exact cotangents: cosine {cosine:.4f}")
+    assert float(jnp.max(jnp.abs(gauss_newton - exact))) > 1e-3 * float(jnp.max(jnp.abs(exact)))
+    assert cosine > 0.5
 
 
 # ---------------------------------------------------------------------------- hover, finite differences

@@ -156,7 +156,7 @@ class Setup:
         return tuning.objective_and_grad(lw or self.log_weights, params or self.params,
                                          self.problems if problems is None else problems, self.u0,
                                          self.payloads, self.coefficients, config=self.implicit,
-                                         gradient="implicit")
+                                         gradient="implicit", unverified=tuning.QUICK.unverified)
 
 
 @pytest.fixture(scope="module")
@@ -218,7 +218,8 @@ def test_new_weights_do_not_recompile_and_adam_lowers_the_objective(setup, impli
     def value_and_grad(lw):
         (value, aux), grads = tuning.objective_and_grad(lw, setup.params, setup.problems, state["u0"],
                                                         setup.payloads, setup.coefficients,
-                                                        config=setup.implicit, gradient="implicit")
+                                                        config=setup.implicit, gradient="implicit",
+                                                        unverified=tuning.QUICK.unverified)
         state["u0"] = aux["guess"]
         return value, grads[0]
 
@@ -284,3 +285,10 @@ def test_a_step_without_gradient_names_the_designs_that_are_not_verified_optima(
     assert "Q_uu" not in tuning.no_gradient_reason(("hover",), ["converged"])  # not the implicit path
     unrolled = tuning.no_gradient_reason(("hover", "tracking1"), ["converged", "stalled"])  # no residuals
     assert "tracking1 (stalled)" in unrolled and "hover" not in unrolled
+    assert list(tuning.unverified_designs(("hover", "tracking1"), ["converged", "iteration_limit"],
+                                          [1e-10, 7.5])) == ["tracking1"]
+
+
+def test_config_rejects_an_unknown_reverse_pass_for_unverified_designs():
+    with pytest.raises(ValueError, match="unverified 'zero' is unknown"):
+        tuning.TuningConfig(unverified="zero")

@@ -7,17 +7,21 @@ from .common import OK, count, positive, say
 
 def add_parser(sub) -> None:
     from ..control.ilqr import GRADIENTS
+    from ..control.ilqr.kkt import UNVERIFIED
 
     parser = sub.add_parser("tune", help="gradient-based tuning of Q, R, F through iLQR and the closed loop")
     parser.add_argument("--out", default="tuning", help="output directory")
-    parser.add_argument("--steps", type=count, default=None, help="optimiser steps (default 30, quick 3)")
+    parser.add_argument("--steps", type=count, default=None, help="optimiser steps (default 15, quick 3)")
     parser.add_argument("--learning-rate", type=positive, default=None, help="Adam step, log-weight units")
     parser.add_argument("--duration", type=positive, default=None, help="horizon of every scenario, s")
     parser.add_argument("--ts", type=positive, default=None, help="sampling time, s")
     parser.add_argument("--gradient", choices=GRADIENTS, default=None, help="gradient path")
     parser.add_argument("--scenarios", type=_scenarios, default=None,
-                        help="training scenarios, comma-separated (default hover; tracking1 and tracking2 "
-                             "do not converge at 50 s, Ts 0.01 s: docs/tuning.md)")
+                        help="training scenarios, comma-separated (default hover,tracking1,tracking2)")
+    parser.add_argument("--unverified", choices=UNVERIFIED, default=None,
+                        help="gradient of a design that is not a verified optimum, such as the 50 s "
+                             "tracking designs: gauss_newton (default, approximate) or nan (none: the step "
+                             "is retried, then skipped); docs/tuning.md")
     parser.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace a tuning of other settings in --out (default: refuse)")
@@ -45,7 +49,8 @@ def run(args, progress) -> int:
 
     config = QUICK if args.quick else TuningConfig()
     changes = {"steps": args.steps, "learning_rate": args.learning_rate, "duration": args.duration,
-               "ts": args.ts, "gradient": args.gradient, "scenarios": args.scenarios}
+               "ts": args.ts, "gradient": args.gradient, "scenarios": args.scenarios,
+               "unverified": args.unverified}
     config = dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
     result = run_tuning(config, args.out, progress=progress, overwrite=args.overwrite)
     total = result["heldout"]["total"]

@@ -39,7 +39,7 @@ import jax.numpy as jnp
 from ...model.discretisation import linearize, rollout
 from ..cost import total_cost
 from ..lqr import riccati_backward
-from .kkt import free_controls, optimal_trajectory
+from .kkt import UNVERIFIED, free_controls, optimal_trajectory
 from .solver import initial_guess, solve_unchecked, validate_problem
 from .types import ILQRConfig, ILQRProblem, SolverStatus
 
@@ -162,7 +162,8 @@ def _default_initial(problem: ILQRProblem, config: ILQRConfig):
     return problem.control_ref
 
 
-def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit", *, initial=None) -> Design:
+def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit", *, initial=None,
+           unverified: str = "nan") -> Design:
     """The iLQR design of `problem`, differentiable w.r.t. every array field of `problem`.
 
     Under `jax.jit`, make `config` and `gradient` static:
@@ -182,6 +183,12 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
             None: the LQR guess (`initial_guess(problem, "lqr", config)`), or
             the control reference for a custom `config.dynamics`. No gradient
             flows through it.
+        unverified: under "implicit", the cotangents of a design that is not
+            a verified optimum (`kkt.is_verified`): "nan" (default) or
+            "gauss_newton", the Gauss-Newton KKT system's (the dynamics'
+            second derivatives dropped): an approximation for a descent
+            direction where the solve reaches no stationary point, as on the
+            50 s tracking problems (docs/tuning.md), never a derivative.
 
     Returns:
         Design(states, controls, gains, status, kkt_residual). Check
@@ -190,10 +197,10 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
         field, and so does, under "implicit", a design whose `kkt_residual`
         (`kkt.kkt_residual`) exceeds `kkt.KKT_TOLERANCE` (1e-6): a solver
         that stopped far from the optimum, which the Newton polish could not
-        finish.
+        finish (unless `unverified="gauss_newton"`).
 
     Raises:
-        ValueError: an unknown gradient, a `config` that is not an
+        ValueError: an unknown gradient or `unverified`, a `config` that is not an
             `ILQRConfig`, or a problem `solve` refuses (`validate_problem`:
             shapes, finite values, ordered limits, PSD weights, the problem's
             ts against the config's), checked where the inputs are concrete.
@@ -203,13 +210,16 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
                          "design(problem, config, gradient=..., initial=...)")
     if gradient not in GRADIENTS:
         raise ValueError(f"gradient {gradient!r} is unknown: use one of {GRADIENTS}")
+    if unverified not in UNVERIFIED or (unverified != "nan" and gradient != "implicit"):
+        raise ValueError(f"unverified={unverified!r} is unknown or not for gradient={gradient!r}: use one of "
+                         f"{UNVERIFIED} ('gauss_newton' under 'implicit' only)")
     step = config.step
     initial = _default_initial(problem, config) if initial is None else initial
     validate_problem(problem, initial, config)  # concrete inputs only: under jit or grad, shapes
     initial = jax.lax.stop_gradient(initial)
     residual = jnp.full((), jnp.nan, problem.initial_state.dtype)
     if gradient == "implicit":
-        states, controls, status, residual, A, B = optimal_trajectory(problem, initial, config)
+        states, controls, status, residual, A, B = optimal_trajectory(problem, initial, config, unverified)
     else:
         if gradient == "shooting":
             controls, status = optimal_controls(problem, initial, config)

@@ -296,18 +296,25 @@ def newton_polish(step, problem: ILQRProblem, states, controls, steps: int = NEW
     Takes `NEWTON_STEPS_MIN` steps (or `steps`, if fewer), then goes on
     while `kkt_residual` is above `POLISH_TARGET`, `steps` steps at most. A
     step whose rollout is not finite, or whose LQR finds a Q_uu that is not
-    positive definite, is not taken (and ends the polish). Returns (states,
-    controls, SecondOrderTerms at them, the KKT residual there). The second
-    derivatives are evaluated once per step inside one `lax.while_loop` (one
-    copy of them to compile).
+    positive definite, is not taken (and ends the polish, keeping the terms
+    already evaluated at that point). Returns (states, controls,
+    SecondOrderTerms at them, the KKT residual there). The second
+    derivatives are evaluated once per point inside one `lax.while_loop`
+    (one copy of them to compile).
     """
     def body(carry):
-        i, x, u, terms, _, _ = carry
+        i, x, u, terms, residual, _ = carry
         x_new, u_new, lqr = newton_step(step, problem, x, u, terms)
         take = (i > 0) & lqr.success & jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(u_new))
         x, u = jnp.where(take, x_new, x), jnp.where(take, u_new, u)
-        terms = second_order_terms(step, problem, x, u, chunk=chunk)
-        return i + 1, x, u, terms, kkt_residual(problem, u, terms), take | (i == 0)
+
+        def at_new_point():
+            new_terms = second_order_terms(step, problem, x, u, chunk=chunk)
+            return new_terms, kkt_residual(problem, u, new_terms)
+
+        # A refused step leaves the point as it was: its terms need no second evaluation (2-3 s at N = 5000).
+        terms, residual = jax.lax.cond(take | (i == 0), at_new_point, lambda: (terms, residual))
+        return i + 1, x, u, terms, residual, take | (i == 0)
 
     def more(carry):
         i, _, _, _, residual, moved = carry
@@ -337,7 +344,7 @@ class KKTCotangents(NamedTuple):
 
 
 def kkt_cotangents(problem: ILQRProblem, states, controls, terms: SecondOrderTerms, states_bar,
-                   controls_bar, A_bar=None, B_bar=None) -> KKTCotangents:
+                   controls_bar, A_bar=None, B_bar=None, exact=True) -> KKTCotangents:
     """The cotangent of the problem data for output cotangents on the optimal states and controls.
 
     Args:
@@ -349,12 +356,24 @@ def kkt_cotangents(problem: ILQRProblem, states, controls, terms: SecondOrderTer
             linearisation A(X*, u*, params), B(...) at the optimum (what the
             gains are computed from), carried to (X*, u*) and the params by
             `terms.jacobian_derivatives`.
+        exact: True (a bool, or a bool array under trace): the KKT matrix
+            with the Lagrangian's exact Hessian in (x, u); False: its
+            Gauss-Newton part, the cost's Hessian alone (the costate-weighted
+            second derivatives of the dynamics in (x, u) dropped; those in
+            (x, u) and the params, the right-hand side's, kept), whose
+            Q_uu = R + B' P B is positive definite anywhere: the reverse pass
+            of a design that is not a verified optimum (`UNVERIFIED`).
+            Exact on dynamics linear in (x, u).
 
     Returns:
         KKTCotangents (module doc for the formulas).
     """
     n, nz = states.shape[-1], terms.hessians.shape[-1]
     F = problem.weights.F.astype(states.dtype)
+    if exact is not True:
+        Q, R, _ = problem.weights
+        cost = jax.scipy.linalg.block_diag(0.5 * (Q + Q.T), 0.5 * (R + R.T)).astype(states.dtype)
+        terms = terms._replace(hessians=jnp.where(exact, terms.hessians, cost[None]))
     free = free_controls(problem, controls)
     _, unravel = ravel_pytree(problem.params)
     params_direct = jnp.zeros(terms.params_jacobian.shape[-1], states.dtype)
@@ -436,8 +455,20 @@ def _solve_and_polish(problem, initial, config):
     return states, controls, solution.status, residual, terms
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def optimal_trajectory(problem: ILQRProblem, initial, config: ILQRConfig):
+UNVERIFIED = ("nan", "gauss_newton")  # the reverse pass of a design that is not a verified optimum
+
+
+def is_verified(status, residual):
+    """Whether a design is a verified optimum: its solve ended CONVERGED and its KKT residual is small.
+
+    `status`: the solver's `SolverStatus` code; `residual`: `kkt_residual` after
+    the polish. Only there is the implicit gradient exact.
+    """
+    return (status == SolverStatus.CONVERGED) & (residual <= KKT_TOLERANCE)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def optimal_trajectory(problem: ILQRProblem, initial, config: ILQRConfig, unverified: str = "nan"):
     """(X*, u*, status, KKT residual, A*, B*) of the solver and `newton_polish`, in KKT form.
 
     X* (N + 1, n), u* (N, m); A*, B* (N, n, n), (N, n, m): the linearisation
@@ -445,27 +476,34 @@ def optimal_trajectory(problem: ILQRProblem, initial, config: ILQRConfig):
     here without a reverse pass through the linearisation (`kkt_cotangents`).
 
     `initial` (an `InitialGuess` or bare controls) gets a zero cotangent: the
-    optimum does not depend on where the solver started. A solve that did
-    not end CONVERGED, a polished point whose `kkt_residual` exceeds
-    `KKT_TOLERANCE` (not an optimum: the solver stopped too early), or a
-    KKT LQR that finds a Q_uu that is not positive definite (not a strict
-    local minimum) gives NaN for every cotangent: never a silent number.
+    optimum does not depend on where the solver started. A design that is
+    not a verified optimum (`is_verified`: a solve that did not end
+    CONVERGED, or a polished point whose `kkt_residual` exceeds
+    `KKT_TOLERANCE`), under `unverified="nan"`, or a KKT LQR that finds a
+    Q_uu that is not positive definite (not a strict local minimum) gives
+    NaN for every cotangent: never a silent number. Under
+    `unverified="gauss_newton"` an unverified design's cotangents are those
+    of the Gauss-Newton KKT system instead (`kkt_cotangents(exact=False)`):
+    an approximation, a descent direction for tuning, not a derivative; the
+    status and residual say which designs got it.
     """
     states, controls, status, residual, terms = _solve_and_polish(problem, initial, config)
     return states, controls, status, residual, terms.A, terms.B
 
 
-def _optimal_trajectory_fwd(problem, initial, config):
+def _optimal_trajectory_fwd(problem, initial, config, unverified):
     states, controls, status, residual, terms = _solve_and_polish(problem, initial, config)
     return ((states, controls, status, residual, terms.A, terms.B),
             (problem, initial, states, controls, status, residual, terms))
 
 
-def _optimal_trajectory_bwd(config, residuals, cotangents):
+def _optimal_trajectory_bwd(config, unverified, residuals, cotangents):
     problem, initial, states, controls, status, residual, terms = residuals
     states_bar, controls_bar, _, _, A_bar, B_bar = cotangents
-    result = kkt_cotangents(problem, states, controls, terms, states_bar, controls_bar, A_bar, B_bar)
-    ok = (status == SolverStatus.CONVERGED) & result.lqr.success & (residual <= KKT_TOLERANCE)
+    verified = is_verified(status, residual)
+    exact = True if unverified == "nan" else verified
+    result = kkt_cotangents(problem, states, controls, terms, states_bar, controls_bar, A_bar, B_bar, exact)
+    ok = result.lqr.success & (verified | (unverified == "gauss_newton"))
     problem_bar = jax.tree.map(lambda g: jnp.where(ok, g, jnp.nan), result.problem)
     return problem_bar, jax.tree.map(jnp.zeros_like, initial)
 

@@ -22,6 +22,7 @@ from .run import no_gradient_reason as no_gradient_reason
 from .run import run_tuning as run_tuning
 from .run import skipped_wind_cases as skipped_wind_cases
 from .run import stack_trees as stack_trees
+from .run import unverified_designs as unverified_designs
 
 __all__ = [
     "QUICK",
@@ -44,6 +45,7 @@ __all__ = [
     "skipped_wind_cases",
     "stack_trees",
     "training_objective",
+    "unverified_designs",
     "weighted_objective",
     "with_design_params",
 ]

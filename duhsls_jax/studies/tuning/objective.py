@@ -140,7 +140,7 @@ def closed_loop_objective(design_: Design, problem: ilqr.ILQRProblem, plant: Par
 
 def training_objective(log_weights: LogWeights, design_params: Params, problems: ilqr.ILQRProblem,
                        initial, plant_payloads, coefficients: ObjectiveCoefficients, *,
-                       config: ilqr.ILQRConfig, gradient: str = "implicit"):
+                       config: ilqr.ILQRConfig, gradient: str = "implicit", unverified: str = "nan"):
     """Sum over scenarios of the mean over plants of the closed-loop objective.
 
     Args:
@@ -156,7 +156,9 @@ def training_objective(log_weights: LogWeights, design_params: Params, problems:
             controls (S, N, 4), replayed open-loop (short horizons only).
         plant_payloads: (P,) plant payload masses, kg.
         coefficients: the objective's coefficients.
-        config: static solver settings; gradient: "implicit" or "unrolled".
+        config: static solver settings; gradient: "implicit" or "unrolled";
+            unverified: the reverse pass of a design that is not a verified
+            optimum (`ilqr.design`): "nan" or "gauss_newton".
 
     Returns:
         (objective, aux) with aux = {"per_scenario": (S,), "guess": the
@@ -168,7 +170,7 @@ def training_objective(log_weights: LogWeights, design_params: Params, problems:
 
     def one_scenario(problem, start):
         problem = with_design_params(problem, weights, design_params)
-        design_ = design(problem, config, gradient, initial=start)
+        design_ = design(problem, config, gradient, initial=start, unverified=unverified)
 
         def one_plant(m3):
             plant = dataclasses.replace(design_params, m3=m3)
@@ -197,9 +199,9 @@ def objective_value(log_weights, design_params, problems, initial, plant_payload
                               coefficients, config=config, gradient=gradient)
 
 
-@functools.partial(jax.jit, static_argnames=("config", "gradient", "argnums"))
+@functools.partial(jax.jit, static_argnames=("config", "gradient", "argnums", "unverified"))
 def objective_and_grad(log_weights, design_params, problems, initial, plant_payloads, coefficients,
-                       *, config, gradient="implicit", argnums=(0, 1, 2)):
+                       *, config, gradient="implicit", argnums=(0, 1, 2), unverified="nan"):
     """((objective, aux), gradients), jitted: d/d log_weights, d/d design_params, d/d problems.
 
     `argnums` (static) picks which of the three, e.g. (0,) for the weights
@@ -210,7 +212,7 @@ def objective_and_grad(log_weights, design_params, problems, initial, plant_payl
     """
     return jax.value_and_grad(training_objective, argnums=argnums, has_aux=True)(
         log_weights, design_params, problems, initial, plant_payloads, coefficients,
-        config=config, gradient=gradient,
+        config=config, gradient=gradient, unverified=unverified,
     )
 
 

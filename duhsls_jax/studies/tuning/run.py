@@ -27,7 +27,7 @@ import numpy as np
 
 from ...control import ilqr
 from ...control.ilqr.gradient import GRADIENTS, design
-from ...control.ilqr.kkt import KKT_TOLERANCE
+from ...control.ilqr.kkt import KKT_TOLERANCE, UNVERIFIED
 from ...model.params import DEG, Params
 from ...model.wind import paper_wind_profiles
 from .. import scenarios
@@ -50,19 +50,26 @@ class TuningConfig:
     """Settings of `run_tuning` (all written into tuning.json).
 
     Attributes:
-        scenarios: training scenarios (`scenarios.SCENARIOS` names). The
-            default is the hover alone: at the paper's 50 s, Ts = 0.01 s the
-            tracking problems' solves do not reach a stationary point (after
-            300 iterations J still falls by 1e-7 of itself per iteration, the
-            relative KKT residual is 4 and the exact Hessian's control block
-            has eigenvalues near -700: docs/tuning.md), so their designs have
-            no implicit gradient; they are in the held-out set.
+        scenarios: training scenarios (`scenarios.SCENARIOS` names), each
+            solved and differentiated on its own (one compiled program for
+            all: they have the same shapes). At the paper's 50 s, Ts = 0.01 s
+            the tracking problems' solves reach no stationary point (after
+            300 iterations J still falls by 1e-7 of itself per iteration and
+            the relative KKT residual is 4: docs/tuning.md), so their designs
+            have no exact implicit gradient: see `unverified`.
         heldout_scenarios: the scenarios evaluated held out (each on the
             `heldout_payloads`; the training scenarios are added).
         plant_payloads: m3 of the training plants, kg: every design flies on
             each (nominal 300 kg and +-10 %; the held-out set keeps 240 and 380).
         duration, ts, integrator: horizon (s), sampling time (s), integrator.
         gradient: "implicit" or "unrolled".
+        unverified: the reverse pass of a design that is not a verified
+            optimum ("implicit" only; `ilqr.design`): "gauss_newton" (default),
+            the Gauss-Newton KKT system's cotangents, an approximate descent
+            direction (on the 50 s hover, cosine 0.994 with the exact
+            gradient and a quarter of its length); "nan", no gradient (the
+            step is retried, then skipped). Which designs got it is in
+            `design_status_per_step` and the progress output.
         steps, learning_rate, patience, checkpoint_every: the optax loop.
         max_iterations, tolerance: the forward solver ("implicit").
         retries: a step whose design has no gradient (the solve from the
@@ -82,14 +89,15 @@ class TuningConfig:
         seed: of the Monte Carlo disturbances.
     """
 
-    scenarios: tuple[str, ...] = ("hover",)
+    scenarios: tuple[str, ...] = ("hover", "tracking1", "tracking2")
     heldout_scenarios: tuple[str, ...] = ("hover", "tracking1", "tracking2")
     plant_payloads: tuple[float, ...] = (300.0, 270.0, 330.0)
     duration: float = 50.0
     ts: float = 0.01
     integrator: str = "rk4"
     gradient: str = "implicit"
-    steps: int = 30
+    unverified: str = "gauss_newton"
+    steps: int = 15
     learning_rate: float = 0.1
     patience: int = 8
     checkpoint_every: int = 5
@@ -109,6 +117,8 @@ class TuningConfig:
     def __post_init__(self):
         if self.gradient not in GRADIENTS:
             raise ValueError(f"gradient {self.gradient!r} is unknown: use one of {GRADIENTS}")
+        if self.unverified not in UNVERIFIED:
+            raise ValueError(f"unverified {self.unverified!r} is unknown: use one of {UNVERIFIED}")
         if not self.ts > 0 or int(round(self.duration / self.ts)) < 2:
             raise ValueError(f"duration {self.duration} s must hold at least two steps of ts {self.ts} s")
 
@@ -351,21 +361,33 @@ def _load_checkpoint(out: Path, digest: str, template: OptimiserState):
     return state, guess, data["solver_status"]
 
 
-def no_gradient_reason(names, statuses, residuals=None) -> str:
-    """Why a training step has no gradient: the designs that are not verified optima, by name.
+def unverified_designs(names, statuses, residuals=None) -> dict[str, str]:
+    """The designs that are not verified optima: {name: "(status, KKT residual r)"}.
 
-    A design gets a gradient only when its solve ended converged and, on the
-    implicit path (`residuals` given), its polished KKT residual is at most
-    `kkt.KKT_TOLERANCE` (`ilqr.design`); when every design passed, what is
-    left is named.
+    A design is a verified optimum when its solve ended converged and, on
+    the implicit path (`residuals` given), its polished KKT residual is at
+    most `kkt.KKT_TOLERANCE` (`ilqr.design`): only there is its gradient exact.
     """
     checked = residuals is not None
     residuals = [float(r) for r in residuals] if checked else [math.nan] * len(names)
-    failed = [f"{name} ({status}" + (f", KKT residual {residual:.1e})" if checked else ")")
-              for name, status, residual in zip(names, statuses, residuals)
-              if status != "converged" or (checked and not residual <= KKT_TOLERANCE)]
+    return {name: f"({status}" + (f", KKT residual {residual:.1e})" if checked else ")")
+            for name, status, residual in zip(names, statuses, residuals)
+            if status != "converged" or (checked and not residual <= KKT_TOLERANCE)}
+
+
+def _named(designs: dict[str, str]) -> str:
+    return ", ".join(f"{name} {why}" for name, why in designs.items())
+
+
+def no_gradient_reason(names, statuses, residuals=None) -> str:
+    """Why a training step has no gradient: the designs that are not verified optima, by name.
+
+    When every design passed (`unverified_designs`), what is left is named.
+    """
+    checked = residuals is not None
+    failed = unverified_designs(names, statuses, residuals)
     if failed:
-        return (f"no gradient from the design of {', '.join(failed)}: not a verified optimum (a gradient "
+        return (f"no gradient from the design of {_named(failed)}: not a verified optimum (a gradient "
                 f"needs a converged solve and a KKT residual <= {KKT_TOLERANCE:g})")
     kkt = "a KKT LQR found a Q_uu that is not positive definite (not a strict local minimum), or "
     return (f"no gradient although every design converged: {kkt if checked else ''}a closed loop or its "
@@ -407,20 +429,35 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
     optimizer_state = optax.adam(config.learning_rate).init(initial)
     template = OptimiserState(0, initial, optimizer_state, initial, math.inf, 0, (), False)
     loaded = None if overwrite else _load_checkpoint(out, digest, template)
-    resume, state = None, {"guess": guess, "status": None, "step_s": [], "attempts": []}
+    resume, state = None, {"guess": guess, "status": None, "step_s": [], "attempts": [], "approximate": []}
     if loaded is not None:
         resume, state["guess"], state["status"] = loaded
         notify(progress, "tune", resume.step, config.steps, "step", f"resumed after step {resume.step}")
+
+    def one_scenario(i, log_weights):
+        """((objective, aux), gradient) of training scenario i, from its warm start."""
+        def pick(tree):
+            return jax.tree.map(lambda a: a[i:i + 1], tree)
+
+        return objective_and_grad(log_weights, params, pick(problems), pick(state["guess"]), payloads,
+                                  config.coefficients, config=solver, gradient=config.gradient,
+                                  unverified=config.unverified if config.gradient == "implicit" else "nan")
+
+    def evaluate(log_weights):
+        """(objective, aux, gradient) summed over the training scenarios, one call each (one program)."""
+        parts = [one_scenario(i, log_weights) for i in range(len(config.scenarios))]
+        value = sum(float(value) for (value, _), _ in parts)
+        aux = jax.tree.map(lambda *a: jnp.concatenate(a), *(aux for (_, aux), _ in parts))
+        grads = jax.tree.map(lambda *g: sum(g), *(grads[0] for _, grads in parts))
+        return value, aux, grads
 
     def value_and_grad(log_weights):
         t0 = time.perf_counter()
         attempts = []
         for _ in range(1 + (config.retries if config.gradient == "implicit" else 0)):
-            (value, aux), grads = objective_and_grad(log_weights, params, problems, state["guess"], payloads,
-                                                     config.coefficients, config=solver,
-                                                     gradient=config.gradient)
-            value = float(value)
+            value, aux, grads = evaluate(log_weights)
             state["status"] = [ilqr.status_name(s) for s in np.asarray(aux["status"]).round().astype(int)]
+            residuals = np.asarray(aux["kkt_residual"]) if config.gradient == "implicit" else None
             attempts.append([f"{s}, KKT residual {r:.1e}" for s, r in zip(state["status"],
                                                                           np.asarray(aux["kkt_residual"]))])
             # Warm start the next solve, implicit path only: an unrolled solve started at its optimum stops
@@ -428,16 +465,21 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
             finite = math.isfinite(value) and all(bool(jnp.all(jnp.isfinite(a))) for a in aux["guess"])
             if config.gradient == "implicit" and finite:
                 state["guess"] = aux["guess"]
-            has_gradient = all(bool(jnp.all(jnp.isfinite(g))) for g in grads[0])
+            has_gradient = all(bool(jnp.all(jnp.isfinite(g))) for g in grads)
             if not finite or has_gradient:
                 break  # a gradient, or nothing to retry from
+        approximate = unverified_designs(config.scenarios, state["status"], residuals)
         if not has_gradient:
-            residuals = np.asarray(aux["kkt_residual"]) if config.gradient == "implicit" else None
-            reason = no_gradient_reason(config.scenarios, state["status"], residuals)
-            notify(progress, "tune", 0, 0, "step", reason)  # total 0: a line of its own, not a bar's text
+            notify(progress, "tune", 0, 0, "step", no_gradient_reason(config.scenarios, state["status"],
+                                                                      residuals))
+        elif approximate and config.gradient == "implicit" and list(approximate) != state["approximate"]:
+            # total 0: a line of its own, not a bar's text; said again only when the set of designs changes
+            notify(progress, "tune", 0, 0, "step", f"Gauss-Newton (approximate) gradient from the design of "
+                   f"{_named(approximate)}: not a verified optimum")
+        state["approximate"] = list(approximate)
         state["step_s"].append(time.perf_counter() - t0)
         state["attempts"].append(attempts)
-        return value, grads[0]
+        return value, grads
 
     def checkpoint(optimiser_state):
         _save_checkpoint(out, digest, settings, optimiser_state, state["guess"], state["status"])
