@@ -66,8 +66,19 @@ def test_closed_loop_terms_by_hand():
     assert float(terms.swing) == pytest.approx(0.01)
     assert float(terms.peak_thrust) == pytest.approx(0.2, abs=1e-4 * math.log(8) + 1e-9)
     assert float(terms.thrust_angle_rate) == pytest.approx(1.0)
+    assert float(terms.steady_tracking) == 0.0  # the run (0.4 s) ends before t_s = 10 s
     value = tuning.weighted_objective(terms, tuning.ObjectiveCoefficients(1.0, 2.0, 3.0, 4.0, 1e-4))
     assert float(value) == pytest.approx(25.0 + 0.02 + 3 * float(terms.peak_thrust) + 4.0)
+    # Eq. (44) from t_s: the error is 5 m before t = 0.2 s and 0 from it on (t_s = 0.2: steps 2-4 of 0-4).
+    settling = states.at[2:, :2].set(0.0)
+    assert float(tuning.closed_loop_terms(settling, controls, reference, hover, 0.1, 1e-4, 0.2)
+                 .steady_tracking) == pytest.approx(0.0, abs=1e-12)
+    assert float(tuning.closed_loop_terms(settling, controls, reference, hover, 0.1, 1e-4, 0.1)
+                 .steady_tracking) == pytest.approx(5.0 / 4)
+    from_start = tuning.closed_loop_terms(states, controls, reference, hover, 0.1, 1e-4, 0.0)
+    assert float(from_start.steady_tracking) == pytest.approx(5.0)  # |(3, 4)| at every step
+    steady = tuning.ObjectiveCoefficients(0.0, 0.0, 0.0, 0.0, 1e-4, steady_tracking=100.0)
+    assert float(tuning.weighted_objective(from_start, steady)) == pytest.approx(500.0)
 
 
 def _quadratic(target):

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .common import OK, count, positive, say
+from .common import OK, count, non_negative, positive, say
 
 
 def add_parser(sub) -> None:
@@ -22,6 +22,8 @@ def add_parser(sub) -> None:
                         help="gradient of a design that is not a verified optimum, such as the 50 s "
                              "tracking designs: gauss_newton (default, approximate) or nan (none: the step "
                              "is retried, then skipped); docs/tuning.md")
+    parser.add_argument("--steady-tracking", type=non_negative, default=None, metavar="COEF",
+                        help="objective coefficient per m of Eq. (44)'s e_ss (t >= 10 s; default 0: off)")
     parser.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace a tuning of other settings in --out (default: refuse)")
@@ -52,6 +54,9 @@ def run(args, progress) -> int:
                "ts": args.ts, "gradient": args.gradient, "scenarios": args.scenarios,
                "unverified": args.unverified}
     config = dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
+    if args.steady_tracking is not None:
+        config = dataclasses.replace(config, coefficients=config.coefficients._replace(
+            steady_tracking=args.steady_tracking))
     result = run_tuning(config, args.out, progress=progress, overwrite=args.overwrite)
     total = result["heldout"]["total"]
     say(f"tune: held-out total objective: paper {total['paper']:.6g}, tuned {total['tuned']:.6g}; "

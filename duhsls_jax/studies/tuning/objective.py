@@ -67,7 +67,9 @@ class ObjectiveCoefficients(NamedTuple):
     """Coefficients of the outer objective (`weighted_objective`); defaults make each term 1 at its scale.
 
     Scales: 1 m RMS position error, 5 deg RMS swing error, a thrust peak 10 %
-    of hover thrust above hover, 10 deg/s RMS thrust-angle rate.
+    of hover thrust above hover, 10 deg/s RMS thrust-angle rate. The
+    steady-state tracking error of Eq. (44) (e_ss over t >= `settle_time`, m)
+    is off by default (0); `steady_tracking` = 100 makes 1 cm of it count 1.
     """
 
     tracking: float = 1.0  # per m^2 of mean squared position error
@@ -75,6 +77,8 @@ class ObjectiveCoefficients(NamedTuple):
     peak_thrust: float = 10.0  # per unit of smooth-max (P - P_hover) / P_hover
     thrust_angle_rate: float = 1.0 / (10.0 * DEG) ** 2  # per (rad/s)^2 of mean squared lambda rate
     temperature: float = 0.01  # of the smooth max, in units of hover thrust
+    steady_tracking: float = 0.0  # per m of Eq. (44)'s e_ss, the mean position error over t >= settle_time
+    settle_time: float = 10.0  # s: Eq. (44)'s t_s (the paper's figures use 10 s)
 
 
 class ClosedLoopTerms(NamedTuple):
@@ -84,15 +88,21 @@ class ClosedLoopTerms(NamedTuple):
     swing: jnp.ndarray  # mean over k of (theta1 - theta1c)^2 + (theta2 - theta2c)^2, rad^2
     peak_thrust: jnp.ndarray  # smooth max over k, i of (P_i - P_hover_i) / P_hover_i, -
     thrust_angle_rate: jnp.ndarray  # mean over k of |lambda_{k+1} - lambda_k|^2 / Ts^2, (rad/s)^2
+    steady_tracking: jnp.ndarray  # Eq. (44) e_ss: mean over t_k >= settle_time of |position error|, m
 
 
-def closed_loop_terms(states, controls, reference, hover_thrust, ts, temperature) -> ClosedLoopTerms:
+def closed_loop_terms(states, controls, reference, hover_thrust, ts, temperature,
+                      settle_time=10.0) -> ClosedLoopTerms:
     """The objective's terms for states (N + 1, 14), applied controls (N, 4), reference (N + 1, 14).
 
     The smooth max is a log-mean-exp, T log(mean exp(z / T)): between the mean
-    and the max of z, within T log(2N) of the max.
+    and the max of z, within T log(2N) of the max. `settle_time` (s, may be
+    traced): where Eq. (44)'s average starts; a run shorter than it has
+    steady_tracking 0.
     """
     position = states[:, :2] - reference[:, :2]
+    distance = jnp.sqrt(jnp.sum(position**2, axis=1) + jnp.finfo(states.dtype).tiny)  # smooth at 0
+    settled = ts * jnp.arange(states.shape[0], dtype=states.dtype) >= settle_time
     swing = states[:, _THETA1:_THETA2 + 1] - reference[:, _THETA1:_THETA2 + 1]
     hover_thrust = jnp.broadcast_to(hover_thrust, controls[:, :2].shape)
     excess = (controls[:, :2] - hover_thrust) / hover_thrust
@@ -103,14 +113,17 @@ def closed_loop_terms(states, controls, reference, hover_thrust, ts, temperature
         swing=jnp.mean(jnp.sum(swing**2, axis=1)),
         peak_thrust=smooth_max,
         thrust_angle_rate=jnp.mean(jnp.sum(rate**2, axis=1)) if rate.shape[0] else jnp.zeros_like(smooth_max),
+        steady_tracking=(jnp.sum(jnp.where(settled, distance, 0.0))
+                         / jnp.maximum(jnp.sum(settled, dtype=states.dtype), 1.0)),
     )
 
 
 def weighted_objective(terms: ClosedLoopTerms, coefficients: ObjectiveCoefficients):
-    """c_e tracking + c_theta swing + c_P peak_thrust + c_lambda thrust_angle_rate."""
+    """c_e tracking + c_theta swing + c_P peak_thrust + c_lambda thrust_angle_rate + c_ss steady_tracking."""
     return (coefficients.tracking * terms.tracking + coefficients.swing * terms.swing
             + coefficients.peak_thrust * terms.peak_thrust
-            + coefficients.thrust_angle_rate * terms.thrust_angle_rate)
+            + coefficients.thrust_angle_rate * terms.thrust_angle_rate
+            + coefficients.steady_tracking * terms.steady_tracking)
 
 
 def with_design_params(problem: ilqr.ILQRProblem, weights: CostWeights, params: Params) -> ilqr.ILQRProblem:
@@ -134,7 +147,7 @@ def closed_loop_objective(design_: Design, problem: ilqr.ILQRProblem, plant: Par
                    dt=ts, method=integrator, wind=wind)
     hover = hover_control(plant, x0.dtype)[:2]
     terms = closed_loop_terms(run.states, run.controls, problem.reference, hover, ts,
-                              coefficients.temperature)
+                              coefficients.temperature, coefficients.settle_time)
     return weighted_objective(terms, coefficients), terms
 
 
