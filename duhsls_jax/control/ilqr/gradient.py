@@ -23,8 +23,10 @@ The gains are recomputed by one differentiable backward pass at the optimum
 (`_gains_at`), so the paths differ only in how dX*/dtheta and du*/dtheta (and,
 under "implicit", the linearisation A*, B* the gains are computed from) are
 obtained. A solve that did not converge gives NaN cotangents under
-"implicit" and "shooting" (the status is in the `Design`); the unrolled path
-differentiates its K iterations whatever they reached.
+"implicit" and "shooting" (the status is in the `Design`), or under
+"implicit" with `unverified="gauss_newton"` the Gauss-Newton KKT system's
+(an approximation, for tuning where no stationary point is reached); the
+unrolled path differentiates its K iterations whatever they reached.
 """
 
 from __future__ import annotations
