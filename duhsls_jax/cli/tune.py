@@ -23,7 +23,7 @@ def add_parser(sub) -> None:
                              "tracking designs: gauss_newton (default, approximate) or nan (none: the step "
                              "is retried, then skipped); docs/tuning.md")
     parser.add_argument("--steady-tracking", type=non_negative, default=None, metavar="COEF",
-                        help="objective coefficient per m of Eq. (44)'s e_ss (t >= 10 s; default 0: off)")
+                        help="objective coefficient per m of Eq. (44) e_ss, t >= 10 s (default 1e4, 0: off)")
     parser.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace a tuning of other settings in --out (default: refuse)")

@@ -67,9 +67,11 @@ class ObjectiveCoefficients(NamedTuple):
     """Coefficients of the outer objective (`weighted_objective`); defaults make each term 1 at its scale.
 
     Scales: 1 m RMS position error, 5 deg RMS swing error, a thrust peak 10 %
-    of hover thrust above hover, 10 deg/s RMS thrust-angle rate. The
-    steady-state tracking error of Eq. (44) (e_ss over t >= `settle_time`, m)
-    is off by default (0); `steady_tracking` = 100 makes 1 cm of it count 1.
+    of hover thrust above hover, 10 deg/s RMS thrust-angle rate, and 0.1 mm
+    of Eq. (44)'s steady-state tracking error e_ss (the mean position error
+    over t >= `settle_time`): 1 cm of it counts as much as 10 m RMS of
+    position error over the run, so that the fit reaches the paper's
+    centimetre-level tracking (docs/tuning.md measures both settings).
     """
 
     tracking: float = 1.0  # per m^2 of mean squared position error
@@ -77,7 +79,7 @@ class ObjectiveCoefficients(NamedTuple):
     peak_thrust: float = 10.0  # per unit of smooth-max (P - P_hover) / P_hover
     thrust_angle_rate: float = 1.0 / (10.0 * DEG) ** 2  # per (rad/s)^2 of mean squared lambda rate
     temperature: float = 0.01  # of the smooth max, in units of hover thrust
-    steady_tracking: float = 0.0  # per m of Eq. (44)'s e_ss, the mean position error over t >= settle_time
+    steady_tracking: float = 1e4  # per m of Eq. (44)'s e_ss, the mean position error over t >= settle_time
     settle_time: float = 10.0  # s: Eq. (44)'s t_s (the paper's figures use 10 s)
 
 
