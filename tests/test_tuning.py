@@ -300,6 +300,14 @@ def test_a_step_without_gradient_names_the_designs_that_are_not_verified_optima(
                                           [1e-10, 7.5])) == ["tracking1"]
 
 
+def test_the_summary_counts_the_exact_gradients():
+    steps = [[["converged, KKT residual 1.0e-10", "iteration_limit, KKT residual 7.5e+00"]],
+             [["converged, KKT residual 2.0e+00"], ["converged, KKT residual 3.0e-09"]]]  # retried
+    line = tuning.run._gradient_line({"settings": {"gradient": "implicit", "unverified": "gauss_newton"},
+                                      "design_status_per_step": steps})
+    assert "exact for 2 of 3 training designs" in line and "Gauss-Newton" in line
+
+
 def test_config_rejects_an_unknown_reverse_pass_for_unverified_designs():
     with pytest.raises(ValueError, match="unverified 'zero' is unknown"):
         tuning.TuningConfig(unverified="zero")

@@ -275,11 +275,13 @@ def _summary(result: dict) -> str:
         + (f" ({', '.join(wins)})" if wins else "") + f" and lose on {len(losses)}"
         + (f" ({', '.join(losses)})" if losses else "") + ".",
         "Lower is better; each value is the same outer objective as in training (tracking, swing, "
-        "peak thrust, thrust-angle rate terms, see `tuning.ObjectiveCoefficients`). Every held-out run "
+        "peak thrust, thrust-angle rate and Eq. (44) steady tracking terms, see "
+        "`tuning.ObjectiveCoefficients`). Every held-out run "
         f"lasts the training horizon, {s['duration']} s"
         + (f"; left out because their disturbance starts after it: {', '.join(result['heldout_skipped'])}."
            if result.get("heldout_skipped") else ", which holds each wind case's disturbance (the step "
            "at 25 s, the gust at 20-25 s)." if s["winds"] else "; no wind cases (winds off)."),
+        _gradient_line(result),
         "Held-out designs (solver status): " + "; ".join(
             f"{which} weights: " + ", ".join(f"{k} {v}" for k, v in statuses.items())
             for which, statuses in result["heldout_design_status"].items())
@@ -287,6 +289,19 @@ def _summary(result: dict) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _gradient_line(result: dict) -> str:
+    """How many training designs had an exact gradient (verified optima), from `design_status_per_step`."""
+    if result["settings"]["gradient"] != "implicit":
+        return f"Gradients: {result['settings']['gradient']}, through the solver's iterations."
+    last = [attempts[-1] for attempts in result["design_status_per_step"] if attempts]
+    designs = [d.split(", KKT residual ") for step in last for d in step]
+    exact = sum(status == "converged" and float(r) <= KKT_TOLERANCE for status, r in designs)
+    rest = ("Gauss-Newton (approximate)" if result["settings"].get("unverified") == "gauss_newton"
+            else "none (the step skipped)")
+    return (f"Gradients (the last attempt of each step this run made): exact for {exact} of {len(designs)} "
+            f"training designs (verified optima), {rest} for the others.")
 
 
 def settings_dict(config: TuningConfig, dtype) -> dict:
