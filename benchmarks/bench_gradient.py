@@ -27,12 +27,15 @@ For each scenario (default hover and tracking 1, 50 s at Ts = 0.01 s, N = 5000):
   with XLA's own count of each executable's buffers.
 
 Enables float64 itself. `--quick`: 4 s horizons at Ts = 0.04 s, into
-benchmarks/results/quick/gradient.json.
+benchmarks/results/quick/gradient.json. `--weights TUNING_JSON`: the designs
+with a tuning's weights (at the paper's, the 50 s tracking solves reach no
+stationary point, so their exact gradient is NaN; at the tuned ones they do).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import resource
 import sys
 import time
@@ -48,7 +51,7 @@ import numpy as np  # noqa: E402
 from duhsls_jax.control import ilqr  # noqa: E402
 from duhsls_jax.control.ilqr.kkt import free_controls  # noqa: E402
 from duhsls_jax.model.simulation import simulate  # noqa: E402
-from duhsls_jax.studies import scenarios  # noqa: E402
+from duhsls_jax.studies import scenarios, tuning  # noqa: E402
 
 from .common import RESULTS_DIR, machine_info, summary, write_json  # noqa: E402
 
@@ -158,15 +161,20 @@ def _agreement(gradient, fd_values):
 
 
 def bench_scenario(name, duration, ts, repeats, entries, shooting, log=print,
-                   save=lambda record: None) -> dict:
-    """Every figure of one scenario (module doc); `save(record)` is called after each phase."""
-    problem = scenarios.scenario_problem(name, duration=duration, ts=ts)
+                   save=lambda record: None, weights=None) -> dict:
+    """Every figure of one scenario (module doc); `save(record)` is called after each phase.
+
+    `weights`: {"Q", "R", "F": diagonals} (a tuning.json's `weights`), or None for the paper's.
+    """
+    cost = None if weights is None else tuning.LogWeights.from_dict(weights).to_weights()
+    problem = scenarios.scenario_problem(name, duration=duration, ts=ts, weights=cost)
     config = ilqr.ILQRConfig(ts=ts, tolerance=1e-10, max_iterations=300)
     n = problem.control_ref.shape[0]
     log(f"{name}: N = {n}, Ts = {ts} s")
     record = {"scenario": name, "duration_s": duration, "ts": ts, "horizon": n, "dtype": "float64",
               "plant_payload_kg": PLANT_PAYLOAD, "solver_tolerance": config.tolerance,
-              "objective": "mean over k of |(x_s, y_s) - reference|^2 of the closed loop, m^2"}
+              "objective": "mean over k of |(x_s, y_s) - reference|^2 of the closed loop, m^2",
+              "weights": "paper" if weights is None else weights}
     start = time.perf_counter()
     guess = jax.block_until_ready(ilqr.initial_guess(problem, "lqr", config))
     record["initial_guess_s_with_compile"] = time.perf_counter() - start
@@ -255,6 +263,8 @@ def parse_args(argv=None):
                         help="'default' (13 entries), 'all' (every entry of theta) or e.g. Q0,R2,m30,x03")
     parser.add_argument("--no-shooting", action="store_true", help="skip the single-shooting gradient")
     parser.add_argument("--quick", action="store_true", help="4 s at Ts = 0.04 s, into results/quick/")
+    parser.add_argument("--weights", type=Path, default=None, metavar="TUNING_JSON",
+                        help="design with a tuning.json's weights instead of the paper's")
     parser.add_argument("--output", type=Path, default=None)
     return parser.parse_args(argv)
 
@@ -287,9 +297,11 @@ def main(argv=None) -> int:
         payload["peak_rss_mb"] = peak_rss_mb()
         write_json(output, payload)
 
+    weights = None if args.weights is None else json.loads(args.weights.read_text())["weights"]
     for name in args.scenarios.split(","):
         save(bench_scenario(name, args.duration, args.ts, args.repeats, _entries(args.entries),
-                            not args.no_shooting, log=lambda m: print(m, flush=True), save=save))
+                            not args.no_shooting, log=lambda m: print(m, flush=True), save=save,
+                            weights=weights))
     print(f"wrote {output}")
     return 0
 
