@@ -296,8 +296,10 @@ def _gradient_line(result: dict) -> str:
     if result["settings"]["gradient"] != "implicit":
         return f"Gradients: {result['settings']['gradient']}, through the solver's iterations."
     last = [attempts[-1] for attempts in result["design_status_per_step"] if attempts]
-    designs = [d.split(", KKT residual ") for step in last for d in step]
-    exact = sum(status == "converged" and float(r) <= KKT_TOLERANCE for status, r in designs)
+    pairs = [d.split(", KKT residual ") for step in last for d in step]
+    statuses, residuals = zip(*pairs) if pairs else ((), ())
+    designs = range(len(statuses))  # one rule for "verified": `unverified_designs`
+    exact = len(designs) - len(unverified_designs(designs, statuses, [float(r) for r in residuals]))
     rest = ("Gauss-Newton (approximate)" if result["settings"].get("unverified") == "gauss_newton"
             else "none (the step skipped)")
     return (f"Gradients (the last attempt of each step this run made): exact for {exact} of {len(designs)} "
