@@ -44,11 +44,19 @@ from .model.params import hover_thrusts as hover_thrusts
 from .model.params import max_payload as max_payload
 from .model.params import require_feasible_payload as require_feasible_payload
 from .model.simulation import simulate as simulate
+from .model.wind import ConstantWind as ConstantWind
+from .model.wind import GustWind as GustWind
+from .model.wind import SineWind as SineWind
+from .model.wind import StepWind as StepWind
+from .model.wind import TabulatedWind as TabulatedWind
+from .model.wind import WindyParams as WindyParams
 from .model.wind import constant_wind as constant_wind
 from .model.wind import gust_wind as gust_wind
 from .model.wind import paper_wind_profiles as paper_wind_profiles
 from .model.wind import sinusoidal_wind as sinusoidal_wind
 from .model.wind import step_wind as step_wind
+from .model.wind import tabulate as tabulate_wind
+from .model.wind import with_wind as with_wind
 from .studies import metrics as metrics
 from .studies import scenarios as scenarios
 
@@ -76,8 +84,10 @@ def __getattr__(name):
 
 __all__ = [
     "CONTROL_NAMES",
+    "ConstantWind",
     "CostWeights",
     "Discretisation",
+    "GustWind",
     "ILQRConfig",
     "ILQRProblem",
     "ILQRSolution",
@@ -85,7 +95,11 @@ __all__ = [
     "ModelVectorField",
     "Params",
     "STATE_NAMES",
+    "SineWind",
     "SolverStatus",
+    "StepWind",
+    "TabulatedWind",
+    "WindyParams",
     "body_positions",
     "constant_wind",
     "control_limits",
@@ -120,5 +134,7 @@ __all__ = [
     "sinusoidal_wind",
     "state_derivative",
     "step_wind",
+    "tabulate_wind",
     "tuning",
+    "with_wind",
 ]

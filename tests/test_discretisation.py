@@ -16,7 +16,12 @@ rollout = jax.jit(dj.rollout, static_argnums=0)
 # Jitted (one compile each): evaluated op by op, the model's ops compile one by one (40 s for one test).
 curvature = jax.jit(control_curvature, static_argnums=0)
 linearize = jax.jit(dj.linearize, static_argnums=0)
-SINE_STEP = dj.model_step(0.05, wind=dj.sinusoidal_wind())
+SINE_STEP = dj.model_step(0.05)
+
+
+def in_sine_wind(params):
+    """The model's parameters in the sinusoidal wind of Eq. (40a): a time-dependent step."""
+    return dj.with_wind(params, dj.sinusoidal_wind())
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +71,7 @@ def test_convergence_orders(start, params):
 @pytest.mark.slow
 def test_rollout_equals_loop_of_steps(start, params):
     x0, u = start
-    step = SINE_STEP  # time-dependent, so the step times matter
+    step, params = SINE_STEP, in_sine_wind(params)  # time-dependent, so the step times matter
     rng = np.random.default_rng(3)
     controls = jnp.asarray(u[None] + rng.normal(0.0, 1.0, (12, 4)) * np.array([[100.0, 100.0, 0.05, 0.05]]))
     states = rollout(step, x0, controls, params, 2.0)
@@ -135,7 +140,7 @@ def test_generic_vector_field():
 def test_linearize_matches_finite_differences(start, params):
     # linearize is method-agnostic; Euler in a wind keeps the compilation short and covers the drag
     x0, u = start
-    step = dj.model_step(0.05, "euler", wind=dj.constant_wind(5.0))
+    step, params = dj.model_step(0.05, "euler"), dj.with_wind(params, dj.constant_wind(5.0))
     rng = np.random.default_rng(5)
     controls = jnp.asarray(u[None] + rng.normal(0.0, 1.0, (3, 4)) * np.array([[100.0, 100.0, 0.05, 0.05]]))
     states = jnp.asarray(x0[None] + rng.normal(0.0, 0.1, (4, 14)))  # (N + 1, 14): the last is not used
@@ -199,12 +204,12 @@ def test_bad_discretisation_raises(kwargs, match):
 
 def test_discretisation_is_hashable():
     assert hash(dj.model_step(0.05)) == hash(dj.model_step(0.05))
-    assert dj.model_step(0.05, wind=None) == dj.model_step(0.05)
+    assert dj.model_step(0.05, substeps=1) == dj.model_step(0.05)
 
 
 def test_float32_rollout(start, params):
     x0, u = start
-    controls = jnp.tile(u, (12, 1))
+    controls, params = jnp.tile(u, (12, 1)), in_sine_wind(params)
     states32 = rollout(SINE_STEP, x0.astype(jnp.float32), controls.astype(jnp.float32), params, 2.0)
     states64 = rollout(SINE_STEP, x0, controls, params, 2.0)
     assert states32.dtype == jnp.float32 and states64.dtype == jnp.float64
@@ -222,6 +227,7 @@ def test_linearize_with_costates_adds_the_curvature_and_keeps_the_jacobians(star
     states = jnp.asarray(x0[None] + rng.normal(0.0, 0.1, (3, 14)))
     controls = jnp.asarray(u[None] + rng.normal(0.0, 1.0, (3, 4)) * np.array([[100.0, 100.0, 0.1, 0.1]]))
     costates = jnp.asarray(rng.uniform(-1e4, 1e4, (3, 14)))
+    params = in_sine_wind(params)
     A, B, fused = _linearize_with_costates(states, controls, costates, params)
     A_plain, B_plain = linearize(SINE_STEP, states, controls, params)
     np.testing.assert_allclose(A, A_plain, rtol=1e-12, atol=1e-15)  # two programs: round-off

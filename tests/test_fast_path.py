@@ -46,8 +46,8 @@ def test_closed_form_control_curvature_matches_the_autodiff_model(random_batch, 
     costates = jnp.asarray(np.random.default_rng(6).uniform(-1e4, 1e4, (20, 14)))
 
     def curvature(form):
-        field = ModelVectorField(wind, form)
-        one = lambda x, u, c: field.control_curvature(x, u, 0.0, params, c)  # noqa: E731
+        field, model = ModelVectorField(form), dj.with_wind(params, wind)
+        one = lambda x, u, c: field.control_curvature(x, u, 0.0, model, c)  # noqa: E731
         return _batched(one)(states, controls, costates)
 
     fast, reference = curvature("closed"), curvature("autodiff")
@@ -78,8 +78,8 @@ def test_closed_form_jacobians_match_jacfwd_of_autodiff_model(random_batch, para
 ])
 def test_step_jacobians_match_jacfwd_of_the_reference_step(random_batch, params, method, substeps, wind):
     states, controls = jnp.asarray(random_batch.states[:30]), jnp.asarray(random_batch.controls[:30])
-    fast = Discretisation(ModelVectorField(wind), 0.05, method, substeps)
-    reference = Discretisation(ModelVectorField(wind, form="autodiff"), 0.05, method, substeps)
+    fast = Discretisation(ModelVectorField(), 0.05, method, substeps)
+    reference = Discretisation(ModelVectorField(form="autodiff"), 0.05, method, substeps)
     times = 0.05 * jnp.arange(30.0)
 
     @jax.jit
@@ -90,7 +90,7 @@ def test_step_jacobians_match_jacfwd_of_the_reference_step(random_batch, params,
         next_ref = jax.vmap(reference, in_axes=(0, 0, 0, None))(states, controls, times, params)
         return (A, B), reference_jacobians(states, controls, times, params), next_fast, next_ref
 
-    (A, B), (A_ref, B_ref), next_fast, next_ref = both(states, controls, times, params)
+    (A, B), (A_ref, B_ref), next_fast, next_ref = both(states, controls, times, dj.with_wind(params, wind))
     assert _scaled_error(A, A_ref) < 1e-11
     assert _scaled_error(B, B_ref) < 1e-11
     assert _scaled_error(next_fast, next_ref) < 1e-12

@@ -132,37 +132,97 @@ def test_paper_profiles_and_dtypes():
 
 
 def test_tabulated_wind_equals_the_profile_at_every_rk4_stage(moving_state, generic_control, params):
-    from duhsls_jax.model.discretisation import ModelVectorField, TabulatedWindField, wind_table
+    from duhsls_jax.model.discretisation import ModelVectorField
 
     profile, dt, steps = dj.gust_wind(), 0.5, 60  # 0..30 s: the gust's jump at 20 s included
-    table = wind_table(params, profile, steps, dt)
+    table = dj.tabulate_wind(profile, steps, dt)
+    x, u, field = jnp.asarray(moving_state), jnp.asarray(generic_control), ModelVectorField()
     for t in (0.0, 0.25, 19.75, 20.0, 20.25, 24.5, 29.75, 30.0):
-        tabulated = TabulatedWindField()(jnp.asarray(moving_state), jnp.asarray(generic_control), t, table)
-        exact = ModelVectorField(wind=profile)(jnp.asarray(moving_state), jnp.asarray(generic_control), t,
-                                               params)
+        tabulated = field(x, u, t, dj.with_wind(params, table))
+        exact = field(x, u, t, dj.with_wind(params, profile))
         np.testing.assert_allclose(tabulated, exact, rtol=1e-13, atol=1e-13)
     # Between the stage times the table interpolates linearly; a different wind changes the result.
-    calm = wind_table(params, dj.constant_wind(0.0), steps, dt)
-    x, u = jnp.asarray(moving_state), jnp.asarray(generic_control)
-    assert not np.allclose(TabulatedWindField()(x, u, 20.0, calm), TabulatedWindField()(x, u, 20.0, table))
+    calm = dj.with_wind(params, dj.tabulate_wind(dj.constant_wind(0.0), steps, dt))
+    assert not np.allclose(field(x, u, 20.0, calm), field(x, u, 20.0, dj.with_wind(params, table)))
+    assert dj.with_wind(params, None) is params
 
 
 def test_tabulated_wind_step_and_jacobians_equal_the_profile_models(moving_state, generic_control, params):
-    # The discretised step with a WindTable as its params (arrays of the horizon's length among the leaves):
-    # its value and its chain-rule Jacobians equal those of the step with the profile in the model.
-    from duhsls_jax.model.discretisation import (
-        Discretisation,
-        ModelVectorField,
-        TabulatedWindField,
-        wind_table,
-    )
-
+    # The discretised step with a tabulated wind (arrays of the horizon's length among the params' leaves):
+    # its value and its chain-rule Jacobians equal those of the step in the profile itself.
     profile, dt, steps = dj.gust_wind(), 0.5, 60
-    table = wind_table(params, profile, steps, dt)
-    tabulated = Discretisation(TabulatedWindField(), dt)
-    exact = Discretisation(ModelVectorField(wind=profile), dt)
+    tabulated = dj.with_wind(params, dj.tabulate_wind(profile, steps, dt))
+    exact = dj.with_wind(params, profile)
+    step = dj.model_step(dt)
     x, u = jnp.asarray(moving_state), jnp.asarray(generic_control)
     for t in (0.0, 19.5, 20.0, 24.5):
-        np.testing.assert_allclose(tabulated(x, u, t, table), exact(x, u, t, params), rtol=1e-13, atol=1e-13)
-        for a, b in zip(tabulated.jacobians(x, u, t, table), exact.jacobians(x, u, t, params)):
+        np.testing.assert_allclose(step(x, u, t, tabulated), step(x, u, t, exact), rtol=1e-13, atol=1e-13)
+        for a, b in zip(step.jacobians(x, u, t, tabulated), step.jacobians(x, u, t, exact)):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_profiles_are_pytrees_of_their_numbers():
+    leaves = {name: jax.tree.leaves(p) for name, p in dj.paper_wind_profiles().items()}
+    assert leaves == {"constant5": [5.0], "constant10": [10.0], "sine": [5.0, 3.0, 0.5],
+                      "step": [5.0, 10.0, 25.0], "gust": [3.0, 8.0, 20.0]}
+    # the gust's reading shapes the trace (a static field), its numbers do not
+    literal, smooth = jax.tree.structure(dj.gust_wind()), jax.tree.structure(dj.gust_wind("smooth"))
+    assert literal != smooth
+    assert jax.tree.structure(dj.constant_wind(5.0)) == jax.tree.structure(dj.constant_wind(7.0))
+    onsets = {name: float(p.onset) for name, p in dj.paper_wind_profiles().items()}
+    assert onsets == {"constant5": 0.0, "constant10": 0.0, "sine": 0.0, "step": 25.0, "gust": 20.0}
+
+
+def _hover_replay(steps):
+    return dj.simulation.zero_order_hold_policy(jnp.tile(dj.hover_control(dj.Params()), (steps, 1)))
+
+
+def test_a_new_wind_speed_compiles_nothing():
+    x0, steps = dj.hover_state(), 20
+    policy = _hover_replay(steps)
+    first = dj.simulate(policy, x0, dj.Params(), steps=steps, dt=0.05, wind=dj.constant_wind(5.0))
+    compiled = dj.simulation.simulate_unchecked._cache_size()
+    second = dj.simulate(policy, x0, dj.Params(), steps=steps, dt=0.05, wind=dj.constant_wind(7.0))
+    assert dj.simulation.simulate_unchecked._cache_size() == compiled
+    np.testing.assert_array_equal(second.wind_speed, np.full(steps, 7.0))
+    assert not np.allclose(first.states[-1], second.states[-1])  # the wind reached the plant
+
+
+def test_a_batch_of_wind_speeds_vmaps_and_equals_a_loop():
+    x0, steps = dj.hover_state(), 20
+    policy, speeds = _hover_replay(steps), jnp.linspace(0.0, 14.0, 8)
+
+    def final_state(speed):
+        wind = dj.ConstantWind(speed)
+        return dj.simulate(policy, x0, dj.Params(), steps=steps, dt=0.05, wind=wind).states[-1]
+
+    batched = jax.jit(jax.vmap(final_state))(speeds)
+    looped = np.stack([final_state(float(v)) for v in speeds])
+    np.testing.assert_allclose(batched, looped, rtol=1e-12, atol=1e-12)
+    assert len(np.unique(np.asarray(batched[:, 0]).round(9))) == 8
+
+
+def test_the_gradient_with_respect_to_a_wind_speed_matches_central_differences():
+    # A closed loop (the LQR law at hover) in a step wind: d/dV of the load's squared drift.
+    params, steps, x_eq = dj.Params(), 40, dj.hover_state()
+    u_eq = dj.hover_control(params)
+    controller = dj.lqr.design_lqr(dj.model_step(0.05), jnp.tile(x_eq, (steps + 1, 1)),
+                                   jnp.tile(u_eq, (steps, 1)), dj.paper_weights(), params, x_eq, u_eq)
+    policy = dj.lqr.lqr_policy(controller)
+
+    def drift(after):
+        wind = dj.StepWind(5.0, after, 0.5)
+        run = dj.simulate(policy, dj.hover_state(), params, steps=steps, dt=0.05, wind=wind)
+        return jnp.sum((run.states[:, 0] - dj.hover_state()[0]) ** 2)
+
+    gradient = jax.grad(drift)(10.0)
+    h = 1e-3
+    central = (drift(10.0 + h) - drift(10.0 - h)) / (2 * h)
+    assert abs(float(gradient)) > 1e-3
+    np.testing.assert_allclose(gradient, central, rtol=1e-6)
+
+
+def test_a_plain_function_is_refused_as_wind():
+    with pytest.raises(TypeError, match=r"is not a wind profile: use one of ConstantWind.*TabulatedWind"):
+        dj.simulate(_hover_replay(2), dj.hover_state(), dj.Params(), steps=2, dt=0.05,
+                    wind=lambda t: 5.0 + 0 * t)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -26,7 +25,7 @@ from .dynamics import (
     thrust_angle_curvature,
 )
 from .params import Params
-from .wind import WindProfile
+from .wind import WindyParams
 
 VectorField = Callable[..., jnp.ndarray]
 INTEGRATORS = ("rk4", "euler")
@@ -36,25 +35,29 @@ LINEARIZE_CHUNK = 1024  # default time steps linearised together (vmapped) in on
 
 @dataclasses.dataclass(frozen=True)
 class ModelVectorField:
-    """The DUH-SLS vector field, optionally in a wind profile V_air(t).
+    """The DUH-SLS vector field; its params are `Params`, or `WindyParams` to fly in a wind profile.
 
-    `wind=None` is Eq. (10) with no aerodynamic force at all. `form` picks the
-    implementation: "closed" (default, the fast path of the solver and the
-    simulator: hand-expanded M and h, Cholesky solve) or "autodiff" (the
-    reference model built from the geometry, as `state_derivative`). The two
-    agree to round-off (tests/test_fast_path.py).
+    With plain `Params` it is Eq. (10) with no aerodynamic force at all; with
+    `wind.with_wind(params, profile)` the drag of V_air(t) acts (the profile is
+    traced data: one compiled program serves every profile of its kind).
+    `form` picks the implementation: "closed" (default, the fast path of the
+    solver and the simulator: hand-expanded M and h, Cholesky solve) or
+    "autodiff" (the reference model built from the geometry, as
+    `state_derivative`). The two agree to round-off (tests/test_fast_path.py).
     """
 
-    wind: WindProfile | None = None
     form: str = "closed"
 
     def __post_init__(self):
         if self.form not in FORMS:
             raise ValueError(f"model form {self.form!r} is unknown: use one of {FORMS}")
 
-    def wind_and_params(self, t, params):
-        """(V_air at t or None, the model's `Params`) from the call's `params`."""
-        return (None if self.wind is None else self.wind(t)), params
+    @staticmethod
+    def wind_and_params(t, params):
+        """(V_air at t or None, the model's `Params`) from the call's `Params` or `WindyParams`."""
+        if isinstance(params, WindyParams):
+            return params.wind(t), params.params
+        return None, params
 
     def __call__(self, state, control, t, params: Params):
         wind_speed, params = self.wind_and_params(t, params)
@@ -81,32 +84,6 @@ class ModelVectorField:
         if control_jacobian is None:
             control_jacobian = self.jacobians(state, control, t, params)[2]
         return thrust_angle_curvature(control, control_jacobian, costate)
-
-
-class WindTable(NamedTuple):
-    """A design model's parameters with its wind as data: V_air(t) interpolated linearly in a table."""
-
-    params: Params  # the model's parameters
-    times: jnp.ndarray  # (M,) increasing sample times, s
-    speeds: jnp.ndarray  # (M,) V_air at those times, m/s
-
-
-def wind_table(params: Params, wind: WindProfile, steps: int, dt: float, dtype=None) -> WindTable:
-    """`wind` sampled at every RK4 stage time of a horizon (steps of dt, halves included): exact there."""
-    times = 0.5 * dt * jnp.arange(2 * steps + 1, dtype=dtype or jnp.result_type(float))
-    return WindTable(params, times, jnp.asarray(wind(times), times.dtype))
-
-
-@dataclasses.dataclass(frozen=True)
-class TabulatedWindField(ModelVectorField):
-    """The DUH-SLS vector field in a wind given as data: its `params` is a `WindTable`.
-
-    The wind is traced, not part of the compiled code: one compiled solve serves
-    every wind profile (a design model that knows the wind it will fly in).
-    """
-
-    def wind_and_params(self, t, table: WindTable):
-        return jnp.interp(t, table.times, table.speeds), table.params
 
 
 def _jacfwd_jacobians(vector_field, state, control, t, params):
@@ -259,9 +236,9 @@ def rk4(vector_field: VectorField, dt: float, substeps: int = 1) -> Discretisati
     return Discretisation(vector_field, dt, "rk4", substeps)
 
 
-def model_step(dt: float, method: str = "rk4", *, wind: WindProfile | None = None, substeps: int = 1):
-    """The DUH-SLS discretised with `method` at sampling time `dt` (s)."""
-    return Discretisation(ModelVectorField(wind), dt, method, substeps)
+def model_step(dt: float, method: str = "rk4", *, substeps: int = 1):
+    """The DUH-SLS discretised with `method` at sampling time `dt` (s); a wind comes with its params."""
+    return Discretisation(ModelVectorField(), dt, method, substeps)
 
 
 def rollout(step: Discretisation, initial_state, controls, params: Params, t0=0.0):

@@ -6,7 +6,10 @@ with `jax.tree_util.Partial(fn, *data)` so its gains are traced data, not
 constants baked into the compiled code: then changing gains does not
 recompile, and a batch of policies vmaps. The plant is the model integrated
 with RK4 (or Euler) with `substeps` integration steps per sampling interval,
-the control held over the interval (zero-order hold).
+the control held over the interval (zero-order hold). A wind profile
+(`wind`) is traced data like the policy: another speed of the same kind of
+profile runs the compiled program again, a batch of profiles vmaps, and a
+run is differentiable with respect to the profile's numbers.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from ..validation import (
 from .discretisation import model_step
 from .geometry import NUM_STATES
 from .params import Params, control_limits
-from .wind import WindProfile
+from .wind import WindProfile, check_wind, with_wind
 
 Policy = Callable[[jnp.ndarray, jnp.ndarray, jnp.ndarray], jnp.ndarray]
 
@@ -59,16 +62,17 @@ def _replay(controls, k, t, state):
     return controls[k]
 
 
-@functools.partial(jax.jit, static_argnames=("steps", "dt", "wind", "substeps", "method"))
+@functools.partial(jax.jit, static_argnames=("steps", "dt", "substeps", "method"))
 def simulate_unchecked(policy, initial_state, params, *, steps, dt, wind, substeps, method):
-    step = model_step(dt, method, wind=wind, substeps=substeps)
+    step = model_step(dt, method, substeps=substeps)
+    plant = with_wind(params, wind)
     dtype = initial_state.dtype
     times = dt * jnp.arange(steps + 1, dtype=dtype)
 
     def body(state, k):
         t = times[k]
         control = saturate(policy(k, t, state), params)
-        return step(state, control, t, params), (state, control)
+        return step(state, control, t, plant), (state, control)
 
     final, (states, controls) = jax.lax.scan(body, initial_state, jnp.arange(steps))
     wind_speed = jnp.zeros(steps, dtype) if wind is None else wind(times[:-1]).astype(dtype)
@@ -94,7 +98,8 @@ def simulate(
         params: the plant's parameters (may differ from the design model's).
         steps: number of sampling intervals N.
         dt: sampling time Ts, s.
-        wind: V_air(t) profile, or None for no aerodynamic force.
+        wind: a V_air(t) profile (`wind.ConstantWind`, ..., `wind.TabulatedWind`;
+            traced), or None for no aerodynamic force.
         substeps: plant integration steps per sampling interval.
         method: "rk4" (default) or "euler".
 
@@ -103,6 +108,7 @@ def simulate(
         then on (it never raises inside a batch); check `jnp.isfinite`.
 
     Raises:
+        TypeError: a wind that is not a wind profile (a plain function).
         ValueError: a wrong shape, a concrete non-finite initial state, a bad
             step count or Ts, a wind that is not finite on [0, steps * dt], a
             replayed control sequence shorter than `steps`, or arrays above
@@ -121,6 +127,7 @@ def simulate(
         if is_concrete(controls) and np.shape(controls)[0] < steps:
             raise ValueError(f"the replayed controls hold {np.shape(controls)[0]} steps, fewer than "
                              f"steps = {steps}")
+    check_wind(wind)
     if wind is not None:
         times = dt * jnp.arange(steps + 1, dtype=jnp.asarray(initial_state).dtype)
         check_finite(f"the wind speed on [0, {steps * dt:g}] s", wind(times))

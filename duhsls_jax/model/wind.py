@@ -7,19 +7,30 @@ drag direction with arctan instead of atan2 (model.md), which only agrees
 while v_x + V_air > 0; `paper_arctan_drag` keeps that literal form for
 comparison, the model uses `drag_force`.
 
-A wind profile is a function t (s) -> V_air (m/s) that works on scalars and
-arrays and under `jit`.
+A wind profile is data: a small frozen dataclass registered as a pytree,
+callable as t (s) -> V_air (m/s) on scalars and arrays. Its numbers are
+traced leaves, not constants of the compiled code, so a second profile of
+the same kind (another speed) reuses the compiled program, a batch of
+profiles vmaps, and a result can be differentiated with respect to a
+profile's numbers. Only the kind of profile (and the gust's reading) shapes
+the trace. `TabulatedWind` holds any profile as samples; `tabulate` samples
+one at the stage times of an RK4 horizon, exactly, so that a design model
+knows any wind with one compiled solve.
+
+The design model and the plant take a wind the same way: as part of the
+model's parameters, `with_wind(params, wind)` (`WindyParams`), which the
+vector field reads (`discretisation.ModelVectorField`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import dataclasses
+from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from ..validation import check_real_number, is_concrete
-
-WindProfile = Callable[[jnp.ndarray], jnp.ndarray]
 
 GUST_READINGS = ("literal", "smooth")
 
@@ -65,58 +76,183 @@ def _speed(name: str, value):
     return check_real_number(name, value) if is_concrete(value) else value
 
 
-def constant_wind(speed: float) -> WindProfile:
+def _profile(cls):
+    """A frozen dataclass registered as a pytree: `static` fields shape the trace, the rest are data."""
+    cls = dataclasses.dataclass(frozen=True)(cls)
+    return jax.tree_util.register_dataclass(cls)
+
+
+def _as(value, t):
+    return jnp.asarray(value, t.dtype)
+
+
+@_profile
+class ConstantWind:
     """V_air(t) = speed (the paper uses 5 and 10 m/s)."""
-    speed = _speed("constant_wind speed", speed)
-    return lambda t: jnp.full_like(_time(t), speed)
+
+    speed: jnp.ndarray  # m/s
+
+    @property
+    def onset(self):
+        """When the disturbance starts, s (a constant wind blows from the start)."""
+        return 0.0
+
+    def __call__(self, t):
+        t = _time(t)
+        return jnp.full_like(t, 1.0) * _as(self.speed, t)
 
 
-def sinusoidal_wind(mean: float = 5.0, amplitude: float = 3.0, frequency: float = 0.5) -> WindProfile:
-    """V_air(t) = 5 + 3 sin(0.5 t) (Eq. 40a)."""
-    mean, amplitude, frequency = (_speed(f"sinusoidal_wind {n}", v) for n, v in
-                                  (("mean", mean), ("amplitude", amplitude), ("frequency", frequency)))
-    return lambda t: mean + amplitude * jnp.sin(frequency * _time(t))
+@_profile
+class SineWind:
+    """V_air(t) = mean + amplitude sin(frequency t) (Eq. 40a: 5 + 3 sin(0.5 t))."""
+
+    mean: jnp.ndarray  # m/s
+    amplitude: jnp.ndarray  # m/s
+    frequency: jnp.ndarray  # rad/s
+
+    @property
+    def onset(self):
+        return 0.0
+
+    def __call__(self, t):
+        t = _time(t)
+        return _as(self.mean, t) + _as(self.amplitude, t) * jnp.sin(_as(self.frequency, t) * t)
 
 
-def step_wind(before: float = 5.0, after: float = 10.0, step_time: float = 25.0) -> WindProfile:
-    """V_air = 5 for t < 25 s, 10 from t = 25 s on (Eq. 40b)."""
-    before, after, step_time = (_speed(f"step_wind {n}", v) for n, v in
-                                (("before", before), ("after", after), ("step_time", step_time)))
-    return lambda t: jnp.where(_time(t) < step_time, before, after) + 0.0 * _time(t)
+@_profile
+class StepWind:
+    """V_air = before for t < step_time, after from step_time on (Eq. 40b: 5, then 10 m/s from 25 s)."""
+
+    before: jnp.ndarray  # m/s
+    after: jnp.ndarray  # m/s
+    step_time: jnp.ndarray  # s
+
+    @property
+    def onset(self):
+        return self.step_time
+
+    def __call__(self, t):
+        t = _time(t)
+        return jnp.where(t < _as(self.step_time, t), _as(self.before, t), _as(self.after, t))
 
 
-def gust_wind(reading: str = "literal", base: float = 3.0) -> WindProfile:
-    """The gust of Eq. (40c), 3 m/s outside 20 <= t <= 25 s.
+@_profile
+class GustWind:
+    """The gust of Eq. (40c): `base` outside start <= t <= start + 5 s, a gust of `amplitude` inside.
 
-    The printed formula lost its minus signs (model.md). Readings:
-      - "literal" (default): 3 + 8 exp(20 - t) - exp(10 - 0.5 t), a jump to
-        10 m/s at t = 20 s that decays to about 3 m/s by t = 25 s;
-      - "smooth": 3 + 8 (exp(10 - 0.5 t) - exp(20 - t)), which rises from 3 to a
-        5 m/s peak and ends at 3.6 m/s (dropping to 3 at t = 25 s).
+    The printed formula lost its minus signs (model.md). With s = t - start:
+      - reading "literal" (default): base + amplitude e^(-s) - e^(-s/2), a
+        jump to 10 m/s at t = 20 s that decays to about 3 m/s by t = 25 s;
+      - reading "smooth": base + amplitude (e^(-s/2) - e^(-s)), which rises
+        from 3 to a 5 m/s peak and ends at 3.6 m/s (dropping to 3 at 25 s).
+    At start = 20 s these are the paper's 3 + 8 exp(20 - t) - exp(10 - 0.5 t)
+    and 3 + 8 (exp(10 - 0.5 t) - exp(20 - t)).
+    """
+
+    base: jnp.ndarray = 3.0  # m/s
+    amplitude: jnp.ndarray = 8.0  # m/s
+    start: jnp.ndarray = 20.0  # s
+    reading: str = dataclasses.field(default="literal", metadata={"static": True})
+
+    DURATION = 5.0  # s, the gust window's length
+
+    def __post_init__(self):
+        if self.reading not in GUST_READINGS:
+            raise ValueError(f"gust reading {self.reading!r} is unknown: use one of {GUST_READINGS}")
+
+    @property
+    def onset(self):
+        return self.start
+
+    def __call__(self, t):
+        t = _time(t)
+        base, amplitude, start = _as(self.base, t), _as(self.amplitude, t), _as(self.start, t)
+        s = t - start
+        if self.reading == "literal":
+            gust = base + amplitude * jnp.exp(-s) - jnp.exp(-0.5 * s)
+        else:
+            gust = base + amplitude * (jnp.exp(-0.5 * s) - jnp.exp(-s))
+        return jnp.where((s >= 0.0) & (s <= self.DURATION), gust, base)
+
+
+@_profile
+class TabulatedWind:
+    """V_air(t) interpolated linearly in a table (held constant outside it): any profile as data."""
+
+    times: jnp.ndarray  # (M,) increasing sample times, s
+    speeds: jnp.ndarray  # (M,) V_air at those times, m/s
+
+    @property
+    def onset(self):
+        return self.times[0]
+
+    def __call__(self, t):
+        t = _time(t)
+        return jnp.interp(t, _as(self.times, t), _as(self.speeds, t))
+
+
+WindProfile = ConstantWind | SineWind | StepWind | GustWind | TabulatedWind
+WIND_PROFILE_KINDS = (ConstantWind, SineWind, StepWind, GustWind, TabulatedWind)
+
+
+def check_wind(wind) -> None:
+    """Raise TypeError unless `wind` is None or a wind profile (a plain function cannot be traced)."""
+    if wind is not None and not isinstance(wind, WIND_PROFILE_KINDS):
+        names = ", ".join(kind.__name__ for kind in WIND_PROFILE_KINDS)
+        raise TypeError(f"wind = {wind!r} is not a wind profile: use one of {names} (an arbitrary "
+                        "function of time as samples: TabulatedWind(times, speeds))")
+
+
+def tabulate(wind: WindProfile, steps: int, dt: float, dtype=None) -> TabulatedWind:
+    """`wind` sampled at every RK4 stage time of a horizon (steps of dt, halves included): exact there."""
+    times = 0.5 * dt * jnp.arange(2 * steps + 1, dtype=dtype or jnp.result_type(float))
+    return TabulatedWind(times, jnp.asarray(wind(times), times.dtype))
+
+
+class WindyParams(NamedTuple):
+    """A model's parameters with the wind it flies in: the vector field reads V_air(t) from `wind`."""
+
+    params: object  # the model's `Params`
+    wind: WindProfile
+
+
+def with_wind(params, wind: WindProfile | None):
+    """`params` with `wind` attached (`WindyParams`), or `params` itself when `wind` is None."""
+    check_wind(wind)
+    return params if wind is None else WindyParams(params, wind)
+
+
+def constant_wind(speed: float) -> ConstantWind:
+    """V_air(t) = speed (the paper uses 5 and 10 m/s); a concrete speed is checked finite."""
+    return ConstantWind(_speed("constant_wind speed", speed))
+
+
+def sinusoidal_wind(mean: float = 5.0, amplitude: float = 3.0, frequency: float = 0.5) -> SineWind:
+    """V_air(t) = 5 + 3 sin(0.5 t) (Eq. 40a); concrete settings are checked finite."""
+    return SineWind(*(_speed(f"sinusoidal_wind {n}", v) for n, v in
+                      (("mean", mean), ("amplitude", amplitude), ("frequency", frequency))))
+
+
+def step_wind(before: float = 5.0, after: float = 10.0, step_time: float = 25.0) -> StepWind:
+    """V_air = 5 for t < 25 s, 10 from t = 25 s on (Eq. 40b); concrete settings are checked finite."""
+    return StepWind(*(_speed(f"step_wind {n}", v) for n, v in
+                      (("before", before), ("after", after), ("step_time", step_time))))
+
+
+def gust_wind(reading: str = "literal", base: float = 3.0) -> GustWind:
+    """The gust of Eq. (40c), `base` = 3 m/s outside 20 <= t <= 25 s (`GustWind` has the readings).
 
     Raises:
         ValueError: for an unknown reading.
     """
-    if reading not in GUST_READINGS:
-        raise ValueError(f"gust reading {reading!r} is unknown: use one of {GUST_READINGS}")
+    return GustWind(_speed("gust_wind base", base), reading=reading)
 
-    def profile(t):
-        t = _time(t)
-        if reading == "literal":
-            gust = base + 8.0 * jnp.exp(20.0 - t) - jnp.exp(10.0 - 0.5 * t)
-        else:
-            gust = base + 8.0 * (jnp.exp(10.0 - 0.5 * t) - jnp.exp(20.0 - t))
-        return jnp.where((t >= 20.0) & (t <= 25.0), gust, base)
 
-    return profile
+PAPER_WIND_CASES = ("constant5", "constant10", "sine", "step", "gust")
 
 
 def paper_wind_profiles(gust_reading: str = "literal") -> dict[str, WindProfile]:
-    """The five wind cases of Section 4.1, keyed as in `results.json`."""
-    return {
-        "constant5": constant_wind(5.0),
-        "constant10": constant_wind(10.0),
-        "sine": sinusoidal_wind(),
-        "step": step_wind(),
-        "gust": gust_wind(gust_reading),
-    }
+    """The five wind cases of Section 4.1, keyed as in `results.json` (`PAPER_WIND_CASES`)."""
+    profiles = (constant_wind(5.0), constant_wind(10.0), sinusoidal_wind(), step_wind(),
+                gust_wind(gust_reading))
+    return dict(zip(PAPER_WIND_CASES, profiles))

@@ -22,11 +22,10 @@ from ...control import ilqr
 from ...control.cost import CostWeights, paper_weights
 from ...control.lqr import design_lqr, lqr_policy
 from ...control.lyapunov import LMCGains, lmc_policy
-from ...model.discretisation import Discretisation, TabulatedWindField, wind_table
 from ...model.dynamics import hover_control, hover_state
 from ...model.params import Params
 from ...model.simulation import simulate
-from ...model.wind import paper_wind_profiles
+from ...model.wind import paper_wind_profiles, tabulate, with_wind
 from .. import metrics, plotting, scenarios
 from ..files import write_json, write_text
 from ..montecarlo.permass import continuation_guess
@@ -298,18 +297,17 @@ def stage_wind(config, out, design):
 
     "ilqr" is the design without aerodynamic force (the paper's Eq. 10 model)
     flown in Appendix A's drag; "ilqr_wind_aware" solves again with that drag
-    under the same wind profile in the design model (`TabulatedWindField`:
-    one compiled solve for every profile), warm-started from the no-wind one.
+    under the same wind profile in the design model (the profile tabulated at
+    the horizon's RK4 stage times, `wind.tabulate`: exact there, and one
+    compiled solve for every profile), warm-started from the no-wind one.
     """
     problem, solution = design
-    base = config.ilqr_config()
-    windy_model = Discretisation(TabulatedWindField(), base.ts, base.integrator)
-    aware_config = dataclasses.replace(base, dynamics=windy_model)
+    aware_config = config.ilqr_config()
     runs, aware_runs, result = {}, {}, {}
     for name, profile in paper_wind_profiles(config.gust_reading).items():
         run = _run(ilqr.ilqr_policy(solution), problem.initial_state, problem.params, config, wind=profile)
-        table = wind_table(problem.params, profile, config.steps, config.ts, problem.initial_state.dtype)
-        aware = _warm_solve(problem._replace(params=table), solution, aware_config)
+        table = tabulate(profile, config.steps, config.ts, problem.initial_state.dtype)
+        aware = _warm_solve(problem._replace(params=with_wind(problem.params, table)), solution, aware_config)
         aware_run = _run(ilqr.ilqr_policy(aware), problem.initial_state, problem.params, config, wind=profile)
         runs[name] = (run["times"], run["states"])
         aware_runs[name] = (aware_run["times"], aware_run["states"])

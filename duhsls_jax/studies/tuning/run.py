@@ -143,18 +143,18 @@ def stack_trees(trees):
 
 _design_jit = jax.jit(design, static_argnames=("config", "gradient"))
 
-# When the paper's wind profiles (Eq. 40) change: the step to 10 m/s at 25 s, the gust from 20 s.
-WIND_EVENT_S = {"step": 25.0, "gust": 20.0}
-
-
 def skipped_wind_cases(config: TuningConfig) -> list[str]:
-    """The held-out wind cases left out because their disturbance starts at or after the horizon."""
+    """The held-out wind cases left out because their disturbance starts (`onset`) at or after the horizon.
+
+    A wind that blows from t = 0 (onset 0) is never left out.
+    """
     if not config.winds:
         return []
-    return [f"hover_wind_{name}" for name, t in WIND_EVENT_S.items() if t >= config.duration]
+    return [f"hover_wind_{name}" for name, wind in paper_wind_profiles().items()
+            if 0.0 < float(wind.onset) and float(wind.onset) >= config.duration]
 
 
-@functools.partial(jax.jit, static_argnames=("ts", "integrator", "wind"))
+@functools.partial(jax.jit, static_argnames=("ts", "integrator"))
 def _evaluate(design_, problem, plants, offsets, coefficients, *, ts, integrator, wind=None):
     """Closed-loop objectives of one design on a batch of (plant, initial offset) pairs."""
     def one(plant, offset):
