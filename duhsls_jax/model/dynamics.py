@@ -54,6 +54,44 @@ def _point_positions(q, params):
     return jnp.stack([p.uah1, p.uah2, p.load, p.hub1, p.hub2])  # (5, 2)
 
 
+def point_kinematics(q, qdot, params: Params):
+    """The model's five points (UAH1, UAH2 and load centroids, hubs 1 and 2): J_i, velocities, Jdot_i qdot.
+
+    Returns:
+        (J (5, 2, 7) = d r_i / d q, velocities (5, 2) in m/s, the bias
+        accelerations dJ_i/dt qdot (5, 2) in m/s^2: a point's acceleration
+        is J_i qddot plus its bias).
+    """
+    positions = lambda q_: _point_positions(q_, params)  # noqa: E731
+    jacobians = jax.jacfwd(positions)(q)
+    point_velocity = lambda q_: jax.jvp(positions, (q_,), (qdot,))[1]  # noqa: E731
+    velocities, bias_accelerations = jax.jvp(point_velocity, (q,), (qdot,))
+    return jacobians, velocities, bias_accelerations
+
+
+def point_forces(state, control, params: Params, wind_speed=None):
+    """The applied forces (5, 2), N, at the five points of `point_kinematics`.
+
+    Gravity and, with `wind_speed`, drag at the three centroids; thrust
+    (Eq. 7) at the two hubs.
+    """
+    q, qdot = state[:NUM_COORDINATES], state[NUM_COORDINATES:]
+    _, velocities, _ = point_kinematics(q, qdot, params)
+    masses = _masses(params)
+    weights = jnp.stack([jnp.zeros_like(masses), -params.g * masses], axis=1)  # (3, 2)
+    if wind_speed is not None:
+        weights = weights + _centroid_drag(velocities, params, wind_speed)
+    c = geometry.unpack(q)
+    return jnp.concatenate([weights, jnp.stack(thrust_vectors(control, c.eta1, c.eta2))])
+
+
+def _centroid_drag(velocities, params: Params, wind_speed):
+    """Drag (3, 2), N, on the UAH1, UAH2 and load centroids moving at `velocities` (first three rows)."""
+    areas = (params.S1, params.S2, params.S3)
+    return jnp.stack([drag_force(airspeed(velocities[i], wind_speed), params.Cd, params.rho, areas[i])
+                      for i in range(3)])
+
+
 def _masses(params):
     return jnp.stack([params.m1, params.m2, params.m3])
 
@@ -86,10 +124,7 @@ def mechanics(state, control, params: Params, wind_speed=None) -> Mechanics:
         Mechanics with M (7, 7) and the generalized force terms (7,).
     """
     q, qdot = state[:NUM_COORDINATES], state[NUM_COORDINATES:]
-    positions = lambda q_: _point_positions(q_, params)  # noqa: E731
-    jacobians = jax.jacfwd(positions)(q)  # (5, 2, 7)
-    point_velocity = lambda q_: jax.jvp(positions, (q_,), (qdot,))[1]  # noqa: E731
-    velocities, bias_accelerations = jax.jvp(point_velocity, (q,), (qdot,))  # (5, 2) each
+    jacobians, velocities, bias_accelerations = point_kinematics(q, qdot, params)
 
     masses = _masses(params)
     mass_jacobians = jacobians[:3]  # centroids of UAH1, UAH2, load
@@ -105,12 +140,7 @@ def mechanics(state, control, params: Params, wind_speed=None) -> Mechanics:
     if wind_speed is None:
         drag = jnp.zeros_like(q)
     else:
-        areas = (params.S1, params.S2, params.S3)
-        drag = sum(
-            mass_jacobians[i].T
-            @ drag_force(airspeed(velocities[i], wind_speed), params.Cd, params.rho, areas[i])
-            for i in range(3)
-        )
+        drag = jnp.einsum("iaj,ia->j", mass_jacobians, _centroid_drag(velocities, params, wind_speed))
     return Mechanics(mass_matrix, velocity_product, gravity, thrust_force, drag)
 
 
