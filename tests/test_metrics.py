@@ -141,3 +141,30 @@ def test_settling_time():
     assert metrics.settling_time(times, signal, 0.0, 0.5) == 3.0  # the band is closed
     assert metrics.settling_time(times, signal, 0.0, 10.0) == 0.0
     assert metrics.settling_time(times, signal, 0.0, 0.01) == math.inf
+
+
+@pytest.mark.parametrize("runs, bound", [(20, 0.139), (700, 0.0043)])
+def test_failure_bound_with_no_failures(runs, bound):
+    upper = metrics.failure_upper_bound(0, runs)
+    assert upper == pytest.approx(bound, abs=5e-4)
+    assert upper == pytest.approx(1.0 - 0.05 ** (1.0 / runs), rel=1e-9)  # the closed form at 0 failures
+
+
+@pytest.mark.parametrize("failures, runs", [(3, 20), (1, 700), (19, 20), (40, 20000)])
+def test_failure_bound_leaves_exactly_the_tail_probability(failures, runs):
+    # At the bound p the chance of seeing at most `failures` is 5 % (exact binomial sum, math.comb).
+    p = metrics.failure_upper_bound(failures, runs)
+    tail = sum(math.comb(runs, k) * p**k * (1 - p) ** (runs - k) for k in range(failures + 1))
+    assert tail == pytest.approx(0.05, rel=1e-6)
+    assert failures / runs < p < 1.0
+    assert metrics.failure_upper_bound(runs, runs) == 1.0
+
+
+@pytest.mark.parametrize("args, match", [
+    ((-1, 20), r"failures = -1 of runs = 20"), ((21, 20), r"failures = 21 of runs = 20"),
+    ((0, 0), r"need runs >= 1"), ((1.5, 20), r"failures = 1.5 must be a whole number"),
+    ((0, 20, 1.0), r"confidence = 1.0 must lie in \(0, 1\)"),
+])
+def test_failure_bound_refuses_bad_counts(args, match):
+    with pytest.raises(ValueError, match=match):
+        metrics.failure_upper_bound(*args)

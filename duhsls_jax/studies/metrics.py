@@ -337,3 +337,45 @@ def settling_time(times, signal, final, band) -> float:
     if outside[-1] == times.size - 1:
         return math.inf
     return float(times[outside[-1] + 1])
+
+
+def _binomial_cdf(failures: int, runs: int, probability: float) -> float:
+    """P(X <= failures) for X ~ Binomial(runs, probability), summed in logs (stable for large `runs`)."""
+    if probability <= 0.0:
+        return 1.0
+    if probability >= 1.0:
+        return 1.0 if failures >= runs else 0.0
+    log_p, log_q = math.log(probability), math.log1p(-probability)
+    terms = [math.lgamma(runs + 1) - math.lgamma(k + 1) - math.lgamma(runs - k + 1) + k * log_p
+             + (runs - k) * log_q for k in range(failures + 1)]
+    top = max(terms)
+    return min(1.0, math.exp(top) * math.fsum(math.exp(t - top) for t in terms))
+
+
+def failure_upper_bound(failures: int, runs: int, confidence: float = 0.95) -> float:
+    """The exact (Clopper-Pearson) one-sided upper confidence bound on a failure probability.
+
+    The largest p with P(X <= failures | runs, p) >= 1 - confidence: with 0
+    failures it is 1 - (1 - confidence)^(1 / runs), 0.139 for 20 runs and
+    0.0043 for 700 at 95 %. Found by bisection on the binomial distribution
+    function (to 1e-12).
+
+    Raises:
+        ValueError: counts that are not whole numbers with 0 <= failures <= runs and runs >= 1, or a
+            confidence outside (0, 1).
+    """
+    for name, value in (("failures", failures), ("runs", runs)):
+        if isinstance(value, bool) or int(value) != value:
+            raise ValueError(f"{name} = {value!r} must be a whole number")
+    failures, runs = int(failures), int(runs)
+    if runs < 1 or not 0 <= failures <= runs:
+        raise ValueError(f"failures = {failures} of runs = {runs}: need runs >= 1 and 0 <= failures <= runs")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence = {confidence!r} must lie in (0, 1)")
+    if failures == runs:
+        return 1.0
+    alpha, low, high = 1.0 - confidence, failures / runs, 1.0
+    while high - low > 1e-12:
+        middle = 0.5 * (low + high)
+        low, high = (middle, high) if _binomial_cdf(failures, runs, middle) > alpha else (low, middle)
+    return high
