@@ -44,7 +44,7 @@ class SimulationResult(NamedTuple):
 
     times: jnp.ndarray  # (N + 1,), s
     states: jnp.ndarray  # (N + 1, 14)
-    controls: jnp.ndarray  # (N, 4), applied (saturated) controls, N and rad
+    controls: jnp.ndarray  # (N, 4), applied (saturated, lagged) controls, N and rad
     wind_speed: jnp.ndarray  # (N,), V_air at each sampling instant, m/s (0 without wind)
 
 
@@ -62,19 +62,48 @@ def _replay(controls, k, t, state):
     return controls[k]
 
 
-@functools.partial(jax.jit, static_argnames=("steps", "dt", "substeps", "method"))
-def simulate_unchecked(policy, initial_state, params, *, steps, dt, wind, substeps, method):
+class SensorNoise(NamedTuple):
+    """White Gaussian noise on the measured state: sample k adds std * N(0, I) drawn from fold_in(key, k)."""
+
+    std: jnp.ndarray  # (14,) standard deviations, SI units
+    key: jnp.ndarray  # a JAX key
+
+    def __call__(self, k, dtype):
+        """The noise (14,) of sample k."""
+        draw = jax.random.normal(jax.random.fold_in(self.key, k), self.std.shape, dtype)
+        return self.std.astype(dtype) * draw
+
+
+def _lagged(applied, command, k, thrust_lag, dt):
+    """Thrusts after a first-order lag of time constant `thrust_lag` (s; 0: none), exact over a hold of dt."""
+    alpha = -jnp.expm1(-dt / jnp.where(thrust_lag > 0, thrust_lag, 1.0))
+    thrusts = jnp.where((k == 0) | (thrust_lag <= 0), command[:2], applied + alpha * (command[:2] - applied))
+    return command.at[:2].set(thrusts)
+
+
+@functools.partial(jax.jit, static_argnames=("steps", "dt", "substeps", "method", "delay"))
+def simulate_unchecked(policy, initial_state, params, *, steps, dt, wind, substeps, method, noise=None,
+                       thrust_lag=None, delay=0):
     step = model_step(dt, method, substeps=substeps)
     plant = with_wind(params, wind)
     dtype = initial_state.dtype
     times = dt * jnp.arange(steps + 1, dtype=dtype)
 
-    def body(state, k):
-        t = times[k]
-        control = saturate(policy(k, t, state), params)
-        return step(state, control, t, plant), (state, control)
+    def measure(state, k):
+        return state if noise is None else state + noise(k, dtype)
 
-    final, (states, controls) = jax.lax.scan(body, initial_state, jnp.arange(steps))
+    def body(carry, k):
+        state, applied, previous = carry
+        t = times[k]
+        measured = measure(state, k)
+        seen = previous if delay else measured
+        control = saturate(policy(k, t, seen), params)
+        if thrust_lag is not None:
+            control = _lagged(applied, control, k, thrust_lag, dt)
+        return (step(state, control, t, plant), control[:2], measured), (state, control)
+
+    start = (initial_state, jnp.zeros(2, dtype), measure(initial_state, 0))
+    (final, _, _), (states, controls) = jax.lax.scan(body, start, jnp.arange(steps))
     wind_speed = jnp.zeros(steps, dtype) if wind is None else wind(times[:-1]).astype(dtype)
     return SimulationResult(times, jnp.concatenate([states, final[None]]), controls, wind_speed)
 
@@ -89,6 +118,9 @@ def simulate(
     wind: WindProfile | None = None,
     substeps: int = 1,
     method: str = "rk4",
+    noise: SensorNoise | None = None,
+    thrust_lag=None,
+    delay: int = 0,
 ) -> SimulationResult:
     """Run `policy` in closed loop on the model for `steps` sampling intervals.
 
@@ -102,6 +134,12 @@ def simulate(
             traced), or None for no aerodynamic force.
         substeps: plant integration steps per sampling interval.
         method: "rk4" (default) or "euler".
+        noise: white noise on the state the policy sees (`SensorNoise`), or None.
+        thrust_lag: the time constant (s, traced; 0: none) of a first-order lag
+            between the commanded (saturated) and the applied thrusts, exact for
+            the zero-order hold; the first sample applies its command. None: no lag.
+        delay: 1: the policy sees the previous sample's measurement (the
+            first sample sees its own); 0 (default): the current one.
 
     Returns:
         SimulationResult. A run that blows up returns non-finite states from
@@ -128,10 +166,17 @@ def simulate(
             raise ValueError(f"the replayed controls hold {np.shape(controls)[0]} steps, fewer than "
                              f"steps = {steps}")
     check_wind(wind)
+    if delay not in (0, 1):
+        raise ValueError(f"delay = {delay!r} must be 0 or 1 (samples)")
+    if thrust_lag is not None and is_concrete(thrust_lag):
+        check_real_number("thrust_lag", thrust_lag)
+        if not thrust_lag >= 0:
+            raise ValueError(f"thrust_lag = {thrust_lag!r} s must be >= 0")
     if wind is not None:
         times = dt * jnp.arange(steps + 1, dtype=jnp.asarray(initial_state).dtype)
         check_finite(f"the wind speed on [0, {steps * dt:g}] s", wind(times))
     return simulate_unchecked(
         policy, jnp.asarray(initial_state), params,
-        steps=int(steps), dt=dt, wind=wind, substeps=int(substeps), method=method,
+        steps=int(steps), dt=dt, wind=wind, substeps=int(substeps), method=method, noise=noise,
+        thrust_lag=thrust_lag, delay=int(delay),
     )
