@@ -11,6 +11,7 @@ import io
 import json
 import math
 import os
+import secrets
 from pathlib import Path
 
 import numpy as np
@@ -31,10 +32,26 @@ def strict_json(value):
 
 
 def _replace_with(path: Path, data: bytes) -> None:
+    """Write `data` to a temporary file beside `path` named for this process, then rename it over `path`.
+
+    The temporary name (`<name>.<pid>.<random>.partial`) is this write's
+    alone, so two writers never write into one temporary file; a failed
+    write removes it.
+    """
     path = Path(path)
-    partial = path.with_name(path.name + ".partial")
-    partial.write_bytes(data)
-    os.replace(partial, path)
+    partial = path.with_name(f"{path.name}.{os.getpid()}.{secrets.token_hex(4)}.partial")
+    try:
+        with open(partial, "xb") as file:
+            file.write(data)
+        os.replace(partial, path)
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
+
+
+def write_bytes(path, data: bytes) -> None:
+    """Write `data` whole (temporary file, then rename)."""
+    _replace_with(Path(path), data)
 
 
 def write_text(path, text: str) -> None:
