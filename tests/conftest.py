@@ -74,6 +74,31 @@ def random_inputs(n: int, seed: int) -> RandomInputs:
     )
 
 
+class Crash(Exception):
+    """A writer ended between two result files (`crash_after`)."""
+
+
+@contextlib.contextmanager
+def crash_after(writes: int):
+    """Let the first `writes` result files be written whole (`studies.files`), then end the writer (raise
+    `Crash`) as it starts the next, as a kill between two writes would: `with ... as n: n()` counts them."""
+    from duhsls_jax.studies import files
+
+    real, written = files._replace_with, [0]
+
+    def replace_with(path, data):
+        if written[0] == writes:
+            raise Crash(path)
+        real(path, data)
+        written[0] += 1
+
+    files._replace_with = replace_with
+    try:
+        yield lambda: written[0]
+    finally:
+        files._replace_with = real
+
+
 @pytest.fixture(scope="session")
 def params() -> dj.Params:
     return dj.Params()

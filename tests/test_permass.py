@@ -9,12 +9,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import Crash, crash_after
 
 from duhsls_jax import cli
 from duhsls_jax.control import ilqr
 from duhsls_jax.model.params import Params, max_payload
 from duhsls_jax.model.simulation import simulate
 from duhsls_jax.studies import montecarlo as mc
+from duhsls_jax.studies import run_folder
 from duhsls_jax.studies.montecarlo import config as sweep_config
 
 # 2 s at Ts = 0.05 s (40 steps); 540 kg is above the 526.5 kg hover limit. A tight stopping tolerance
@@ -209,6 +211,30 @@ def test_interrupt_and_resume_give_the_same_report(config, sweep, tmp_path):
     assert resumed["timing_s"]["design"] == resumed["timing_s"]["design_compile"] == 0.0  # from designs.npz
     assert _strip(resumed) == _strip(report)
     assert json.loads((tmp_path / "montecarlo.json").read_text()) == resumed
+
+
+def test_a_sweep_killed_between_any_two_writes_resumes_to_the_same_report(config, sweep, tmp_path):
+    report, _ = sweep
+
+    def locked(chunk):  # the folder is the sweep's while it runs
+        with pytest.raises(ValueError, match="is in use by another run"):
+            run_folder.lock(out).__enter__()
+
+    writes = 0
+    while True:  # designs.npz, the chunks, then the report's files
+        out = tmp_path / f"crash_{writes}"
+        with crash_after(writes) as written:
+            try:
+                mc.run_sweep(config, out, after_chunk=locked)
+                break
+            except Crash:
+                assert written() == writes
+        resumed = mc.run_sweep(config, out)
+        assert _strip(resumed) == _strip(report)
+        assert json.loads((out / "montecarlo.json").read_text()) == resumed
+        assert not list(out.rglob("*.partial"))
+        writes += 1
+    assert writes == 7
 
 
 def _copy_chunks_and_designs(source, target):

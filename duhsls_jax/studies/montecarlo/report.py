@@ -9,6 +9,7 @@ finished sweep without rerunning it.
 
 from __future__ import annotations
 
+import io
 import math
 from pathlib import Path
 
@@ -16,7 +17,7 @@ import numpy as np
 
 from ...control import ilqr
 from .. import metrics
-from ..files import write_json, write_text
+from ..files import strict_json, write_bytes, write_json, write_text
 from .config import SweepConfig, run_masses
 
 VERDICTS = ("stable", "offset", "marginally stable", "unstable")  # in order of severity
@@ -124,18 +125,7 @@ def summarise(config: SweepConfig, runs: dict) -> dict:
             "converged": int(np.sum(runs["converged"][sel])),
             "saturated": int(np.sum(runs["saturated"][sel])),
         }
-    return json_safe(per_mass)
-
-
-def json_safe(value):
-    """`value` (nested dicts, lists, numbers) with non-finite floats as None (JSON null)."""
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
+    return strict_json(per_mass)
 
 
 _CSV_COLUMNS = ("run_index", "payload_mass_kg", "run", "position_error_m", "theta1_error_deg", "max_P1_N",
@@ -222,11 +212,11 @@ def figure12(report: dict, path) -> Path:
                  f"Ts = {s['ts']:g} s, offsets +-{s['position_disturbance_m']:g} m, "
                  f"+-{s['angle_disturbance_deg']:g} deg", fontsize=10)
     fig.tight_layout()
-    path = Path(path)
-    partial = path.with_name(path.name + ".partial")
-    fig.savefig(partial, dpi=110, format="png")
+    image = io.BytesIO()
+    fig.savefig(image, dpi=110, format="png")
     plt.close(fig)
-    partial.replace(path)
+    path = Path(path)
+    write_bytes(path, image.getvalue())
     return path
 
 

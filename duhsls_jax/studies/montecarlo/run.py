@@ -34,10 +34,9 @@ chunks that match and recomputes the rest), `design.npz` (robust mode) or
 """
 from __future__ import annotations
 
-import hashlib
+import contextlib
 import json
 import time
-import zipfile
 from pathlib import Path
 from typing import NamedTuple
 
@@ -47,16 +46,22 @@ import numpy as np
 from jax.sharding import Mesh
 
 from ...control import ilqr
-from ..files import load_json, save_npz, strict_json
+from .. import run_folder
+from ..files import strict_json
 from ..progress import ProgressCallback, notify
 from .batch import RunMetrics, evaluate_chunk
 from .config import SweepConfig, design_nominal, disturbance_half_widths, initial_states, run_masses
 from .permass import MassDesigns, design_summary, solve_designs
-from .report import json_safe, rule_descriptions, summarise, write_outputs
+from .report import rule_descriptions, summarise, write_outputs
 
 _VERDICT_ONLY = ("unstable_position_error_m", "unstable_angle_deg", "marginal_angle_deg",
                  "marginal_position_error_m", "marginal_saturation_fraction", "settled_position_error_m",
                  "settled_angle_error_deg")
+
+
+def _settings(config: SweepConfig) -> dict:
+    """The settings that shape the per-run results: the config without the verdict thresholds."""
+    return {k: v for k, v in config.to_dict().items() if k not in _VERDICT_ONLY}
 
 
 def settings_hash(config: SweepConfig, dtype) -> str:
@@ -66,48 +71,15 @@ def settings_hash(config: SweepConfig, dtype) -> str:
     thresholds (verdicts are made from the stored metrics, so changing a
     threshold re-classifies a finished sweep without rerunning it).
     """
-    from ... import __version__
-
-    settings = {k: v for k, v in config.to_dict().items() if k not in _VERDICT_ONLY}
-    text = json.dumps({"config": settings, "dtype": str(np.dtype(dtype)), "version": __version__},
-                      sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    return run_folder.settings_hash({"config": _settings(config), "dtype": str(np.dtype(dtype))})
 
 
-def _load_npz(path: Path, digest: str, names, recompute_corrupt: bool = False) -> dict | None:
-    """The arrays `names` of an npz file written with these settings; None if it is missing or not ours.
-
-    A file that cannot be read (truncated, damaged) raises ValueError naming
-    it, unless `recompute_corrupt`: then it is computed again like a missing
-    one. (Files are written whole, so a corrupt one was damaged afterwards.)
-    """
-    if not path.exists():
-        return None
-    try:
-        with np.load(path) as data:
-            if str(data["settings_hash"]) != digest or not set(names) <= set(data.files):
-                return None
-            return {name: data[name] for name in names}
-    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as error:
-        if recompute_corrupt:
-            return None
-        raise ValueError(f"the sweep file {path} is corrupt ({type(error).__name__}: {error}): rerun with "
-                         "--recompute-corrupt to compute it again") from None
+# The sweep's result files; montecarlo.json's settings say what differs from another sweep.
+_RESULT_FILES = ("montecarlo.json", "design.npz", "designs.npz", "chunks/chunk_*.npz")
 
 
-def _held_hashes(out: Path) -> dict:
-    """{file name: settings hash} of the result files already in `out` (unreadable ones left out)."""
-    held = {}
-    report = out / "montecarlo.json"
-    if report.exists():
-        held[report.name] = load_json(report, "the sweep report").get("settings", {}).get("settings_hash")
-    for path in [out / "design.npz", out / "designs.npz", *sorted((out / "chunks").glob("chunk_*.npz"))]:
-        try:
-            with np.load(path) as data:
-                held[str(path.relative_to(out))] = str(data["settings_hash"])
-        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
-            continue
-    return held
+def _folder(out: Path, config: SweepConfig, digest: str) -> run_folder.RunFolder:
+    return run_folder.RunFolder(Path(out), digest, _settings(config), "sweep")
 
 
 def claim_folder(out: Path, config: SweepConfig, digest: str, overwrite: bool = False) -> None:
@@ -117,21 +89,11 @@ def claim_folder(out: Path, config: SweepConfig, digest: str, overwrite: bool = 
     settings hash. With `overwrite` its files are replaced as the new sweep
     reaches them (never mixed in: every file carries its hash).
     """
-    others = {name: h for name, h in _held_hashes(out).items() if h != digest}
-    if not others or overwrite:
-        return
-    report = out / "montecarlo.json"
-    theirs = load_json(report, "the sweep report").get("settings", {}) if report.exists() else {}
-    ours = strict_json({k: v for k, v in config.to_dict().items() if k not in _VERDICT_ONLY})
-    changed = sorted(k for k in ours if k in theirs and theirs[k] != ours[k])
-    what = (f"differing: {', '.join(changed)}" if changed else
-            f"files of another sweep: {', '.join(sorted(others)[:3])}{', ...' if len(others) > 3 else ''}")
-    raise ValueError(f"{out} holds a sweep with other settings ({what}); choose another --out, or pass "
-                     "--overwrite to replace it")
+    _folder(out, config, digest).claim(_RESULT_FILES, overwrite)
 
 
-def _load_chunk(path: Path, digest: str, indices: np.ndarray, recompute_corrupt: bool = False):
-    loaded = _load_npz(path, digest, RunMetrics._fields + ("run_index",), recompute_corrupt)
+def _load_chunk(folder: run_folder.RunFolder, path: Path, indices: np.ndarray, recompute_corrupt=False):
+    loaded = folder.read_npz(path, RunMetrics._fields + ("run_index",), recompute_corrupt)
     if loaded is None or not np.array_equal(loaded.pop("run_index"), indices):
         return None
     return loaded
@@ -152,10 +114,10 @@ def _solution(arrays: dict, prefix: str = "") -> ilqr.ILQRSolution:
     return ilqr.ILQRSolution(**{name: jnp.asarray(arrays[prefix + name]) for name in fields})
 
 
-def _robust_design(config, out: Path, digest, dtype, writer, progress, recompute_corrupt=False) -> _Designs:
-    """The robust design, loaded from out/design.npz when it matches, else solved (and saved)."""
-    path = out / "design.npz"
-    stored = _load_npz(path, digest, ilqr.ILQRSolution._fields, recompute_corrupt)
+def _robust_design(config, folder, dtype, writer, progress, recompute_corrupt=False) -> _Designs:
+    """The robust design, loaded from design.npz in `folder` when it matches, else solved (and saved)."""
+    path = folder.path / "design.npz"
+    stored = folder.read_npz(path, ilqr.ILQRSolution._fields, recompute_corrupt)
     elapsed = 0.0
     if stored is not None:
         solution = _solution(stored)
@@ -166,7 +128,7 @@ def _robust_design(config, out: Path, digest, dtype, writer, progress, recompute
         solution = jax.block_until_ready(design_nominal(config, dtype))
         elapsed = time.perf_counter() - start
         if writer:
-            save_npz(path, settings_hash=digest, **{k: np.asarray(v) for k, v in solution._asdict().items()})
+            folder.save_npz(path, **{k: np.asarray(v) for k, v in solution._asdict().items()})
     summary = {"status": ilqr.status_name(solution.status), "iterations": int(solution.iterations),
                "cost": float(solution.cost), "payload_mass_kg": config.nominal_mass}
     return _Designs(solution, summary, {}, elapsed, 0.0)
@@ -175,15 +137,15 @@ def _robust_design(config, out: Path, digest, dtype, writer, progress, recompute
 _SOLUTION_KEYS = tuple("solution_" + name for name in ilqr.ILQRSolution._fields)
 
 
-def _mass_designs(config, out: Path, digest, dtype, writer, progress, recompute_corrupt=False) -> _Designs:
-    """The per-mass designs, loaded from out/designs.npz when it matches, else solved (and saved).
+def _mass_designs(config, folder, dtype, writer, progress, recompute_corrupt=False) -> _Designs:
+    """The per-mass designs, loaded from designs.npz in `folder` when it matches, else solved (and saved).
 
     Under `jax.distributed` every process solves them (or loads them) on its
     own devices and then takes process 0's, so every device flies the
     designs that process 0 writes.
     """
-    path = out / "designs.npz"
-    stored = _load_npz(path, digest, ("masses", "records") + _SOLUTION_KEYS, recompute_corrupt)
+    path = folder.path / "designs.npz"
+    stored = folder.read_npz(path, ("masses", "records") + _SOLUTION_KEYS, recompute_corrupt)
     if stored is not None:
         designs = MassDesigns(jnp.asarray(stored["masses"]), _solution(stored, "solution_"))
         records, compile_s = json.loads(str(stored["records"])), 0.0
@@ -193,9 +155,8 @@ def _mass_designs(config, out: Path, digest, dtype, writer, progress, recompute_
         designs, records, compile_s = solve_designs(config, dtype, progress)
         solve_s = time.perf_counter() - start - compile_s
         if writer:
-            save_npz(path, settings_hash=digest, masses=np.asarray(designs.masses),
-                     records=json.dumps(records),
-                     **{key: np.asarray(v) for key, v in zip(_SOLUTION_KEYS, designs.solutions)})
+            folder.save_npz(path, masses=np.asarray(designs.masses), records=json.dumps(records),
+                            **{key: np.asarray(v) for key, v in zip(_SOLUTION_KEYS, designs.solutions)})
     if jax.process_count() > 1:  # process 0's designs, bit for bit (an all-gather copies, a psum would not)
         from jax.experimental import multihost_utils
 
@@ -241,6 +202,9 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
         recompute_corrupt: compute a chunk or design file that cannot be
             read again (without it a corrupt file raises ValueError naming it).
 
+    The output folder is locked while the sweep runs (by the writing
+    process, `run_folder.lock`): a second sweep into it raises ValueError.
+
     Returns:
         {"settings", "verdict_rules" ({rule: meaning}), "design" (robust:
         the design's status, iterations, cost, payload; per-mass and
@@ -268,47 +232,45 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
     writer = jax.process_index() == 0
     out = Path(out_dir)
     (out / "chunks").mkdir(parents=True, exist_ok=True)
-    digest = settings_hash(config, dtype)
-    claim_folder(out, config, digest, overwrite)
-    states0, masses = initial_states(config).astype(dtype), run_masses(config).astype(dtype)
-    chunk = min(config.chunk_size, config.num_runs)
-    padded = -(-chunk // len(devices)) * len(devices)
-    n_chunks = -(-config.num_runs // chunk)
-    designs = _Designs(None, None, {}, 0.0, 0.0)
-    if config.mode == "robust":
-        designs = _robust_design(config, out, digest, dtype, writer, progress, recompute_corrupt)
-    else:
-        designs = _mass_designs(config, out, digest, dtype, writer, progress, recompute_corrupt)
-    timing = {"design": designs.solve_s, "compile": designs.compile_s, "simulate": 0.0}
-    if config.mode != "robust":
-        timing["design_compile"] = designs.compile_s
-    results = []
-    for c in range(n_chunks):
-        indices = np.arange(c * chunk, min((c + 1) * chunk, config.num_runs))
-        path = out / "chunks" / f"chunk_{c:04d}.npz"
-        loaded = _load_chunk(path, digest, indices, recompute_corrupt)
-        if loaded is not None:
-            results.append(loaded)
+    folder = _folder(out, config, settings_hash(config, dtype))
+    with folder.lock() if writer else contextlib.nullcontext():  # under jax.distributed, process 0 writes
+        folder.claim(_RESULT_FILES, overwrite)
+        states0, masses = initial_states(config).astype(dtype), run_masses(config).astype(dtype)
+        chunk = min(config.chunk_size, config.num_runs)
+        padded = -(-chunk // len(devices)) * len(devices)
+        n_chunks = -(-config.num_runs // chunk)
+        solve = _robust_design if config.mode == "robust" else _mass_designs
+        designs = solve(config, folder, dtype, writer, progress, recompute_corrupt)
+        timing = {"design": designs.solve_s, "compile": designs.compile_s, "simulate": 0.0}
+        if config.mode != "robust":
+            timing["design_compile"] = designs.compile_s
+        results = []
+        for c in range(n_chunks):
+            indices = np.arange(c * chunk, min((c + 1) * chunk, config.num_runs))
+            path = out / "chunks" / f"chunk_{c:04d}.npz"
+            loaded = _load_chunk(folder, path, indices, recompute_corrupt)
+            if loaded is not None:
+                results.append(loaded)
+                notify(progress, "montecarlo", c + 1, n_chunks, "chunk",
+                       f"runs {indices[0]}-{indices[-1]}: already done")
+                continue
+            values, compile_s, elapsed = evaluate_chunk(config, states0[indices], masses[indices],
+                                                        designs.design, mesh, padded)
+            timing["compile"] += compile_s
+            timing["simulate"] += elapsed
+            if writer:
+                folder.save_npz(path, run_index=indices, devices=len(devices), **values)
+            results.append(values)
             notify(progress, "montecarlo", c + 1, n_chunks, "chunk",
-                   f"runs {indices[0]}-{indices[-1]}: already done")
-            continue
-        values, compile_s, elapsed = evaluate_chunk(config, states0[indices], masses[indices], designs.design,
-                                                    mesh, padded)
-        timing["compile"] += compile_s
-        timing["simulate"] += elapsed
+                   f"runs {indices[0]}-{indices[-1]} ({masses[indices[0]]:g}-{masses[indices[-1]]:g} kg) on "
+                   f"{len(devices)} device(s): {elapsed:.1f} s, {int(values['diverged'].sum())} diverged")
+            if after_chunk is not None:
+                after_chunk(c)
+        runs = {k: np.concatenate([r[k] for r in results]) for k in RunMetrics._fields}
+        timing["total"] = time.perf_counter() - total_start
+        report = _report(config, runs, designs, folder.digest, dtype, devices, timing)
         if writer:
-            save_npz(path, settings_hash=digest, run_index=indices, devices=len(devices), **values)
-        results.append(values)
-        notify(progress, "montecarlo", c + 1, n_chunks, "chunk",
-               f"runs {indices[0]}-{indices[-1]} ({masses[indices[0]]:g}-{masses[indices[-1]]:g} kg) on "
-               f"{len(devices)} device(s): {elapsed:.1f} s, {int(values['diverged'].sum())} diverged")
-        if after_chunk is not None:
-            after_chunk(c)
-    runs = {k: np.concatenate([r[k] for r in results]) for k in RunMetrics._fields}
-    timing["total"] = time.perf_counter() - total_start
-    report = _report(config, runs, designs, digest, dtype, devices, timing)
-    if writer:
-        write_outputs(out, config, runs, states0, masses, report)
+            write_outputs(out, config, runs, states0, masses, report)
     return report
 
 
@@ -335,4 +297,4 @@ def _report(config, runs, designs: _Designs, digest, dtype, devices, timing) -> 
               "masses": per_mass, "timing_s": timing}
     if config.mode == "redesign":
         report["solves"] = solve_summary(runs)
-    return json_safe(report)
+    return strict_json(report)
