@@ -20,12 +20,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import count_traces
+from conftest import Crash, count_traces, crash_after
 
 from duhsls_jax.control import ilqr
 from duhsls_jax.control.cost import paper_weights
 from duhsls_jax.model.params import Params
-from duhsls_jax.studies import scenarios, tuning
+from duhsls_jax.studies import run_folder, scenarios, tuning
+from duhsls_jax.studies.tuning.step import TrainingState, training_step
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
@@ -253,6 +254,8 @@ def test_tuning_resumes_from_its_checkpoint_and_refuses_other_settings(tmp_path)
     def stop_after(steps):
         def progress(event):
             if event.unit == "step" and event.done == steps:
+                with pytest.raises(ValueError, match="is in use by another run"):  # locked for the run
+                    run_folder.lock(tmp_path / "cut").__enter__()
                 raise KeyboardInterrupt
         return progress
 
@@ -271,8 +274,9 @@ def test_tuning_resumes_from_its_checkpoint_and_refuses_other_settings(tmp_path)
     # before, its checkpoint holds the new settings.
     with pytest.raises(KeyboardInterrupt):
         tuning.run_tuning(other, tmp_path / "cut", overwrite=True, progress=stop_after(2))
-    held = json.loads((tmp_path / "cut" / "checkpoint.json").read_text())
-    assert held["step"] == 1 and held["settings"]["learning_rate"] == 0.2
+    with np.load(tmp_path / "cut" / "checkpoint.npz") as held:
+        assert json.loads(str(held["state"]))["step"] == 1
+        assert json.loads(str(held["settings"]))["learning_rate"] == 0.2
 
 
 @pytest.mark.slow
@@ -311,3 +315,115 @@ def test_the_summary_counts_the_exact_gradients():
 def test_config_rejects_an_unknown_reverse_pass_for_unverified_designs():
     with pytest.raises(ValueError, match="unverified 'zero' is unknown"):
         tuning.TuningConfig(unverified="zero")
+
+
+# The training step's policy, on a fake evaluation: (value, grads, status codes, KKT residuals, guess reached)
+# per call, the guess it was called with recorded.
+CONVERGED, CAP = int(ilqr.SolverStatus.CONVERGED), int(ilqr.SolverStatus.ITERATION_LIMIT)
+
+
+def _fake(*results):
+    calls = []
+
+    def evaluate(log_weights, guess):
+        calls.append(guess)
+        value, grad, status, residual, reached = results[len(calls) - 1]
+        grads = jax.tree.map(lambda w: jnp.full_like(w, grad), log_weights)
+        aux = {"status": jnp.asarray(status, float), "kkt_residual": jnp.asarray(residual),
+               "guess": (jnp.asarray(reached),)}
+        return value, aux, grads
+
+    return evaluate, calls
+
+
+def _step(evaluate, before, gradient="implicit", retries=1):
+    return training_step(evaluate, tuning.paper_log_weights(), before, names=("hover", "tracking1"),
+                         gradient=gradient, retries=retries)
+
+
+START = TrainingState(("start",), None, [])
+
+
+def test_a_step_without_gradient_is_solved_again_from_the_design_it_reached():
+    evaluate, calls = _fake((5.0, math.nan, [CONVERGED, CAP], [1e-12, 3.0], 1.0),
+                            (4.0, 0.5, [CONVERGED, CONVERGED], [1e-12, 1e-12], 2.0))
+    outcome = _step(evaluate, START)
+    assert calls[0] == ("start",) and float(calls[1][0]) == 1.0  # the retry starts where the first stopped
+    assert outcome.value == 4.0 and float(outcome.grads.log_q[0]) == 0.5
+    assert float(outcome.state.guess[0]) == 2.0 and outcome.state.status == ["converged", "converged"]
+    assert outcome.attempts == [["converged, KKT residual 1.0e-12", "iteration_limit, KKT residual 3.0e+00"],
+                                ["converged, KKT residual 1.0e-12", "converged, KKT residual 1.0e-12"]]
+    assert outcome.messages == [] and outcome.state.approximate == []
+
+
+def test_retries_run_out_and_the_step_says_why_it_has_no_gradient():
+    evaluate, calls = _fake(*[(5.0, math.nan, [CONVERGED, CAP], [1e-12, 3.0], 1.0)] * 3)
+    outcome = _step(evaluate, START, retries=2)
+    assert len(calls) == len(outcome.attempts) == 3 and math.isnan(float(outcome.grads.log_r[0]))
+    names, statuses = ("hover", "tracking1"), ["converged", "iteration_limit"]
+    assert outcome.messages == [tuning.no_gradient_reason(names, statuses, [1e-12, 3.0])]
+    assert outcome.state.approximate == ["tracking1"]
+
+
+def test_a_non_finite_value_or_design_keeps_the_warm_start_and_is_not_retried():
+    for value, reached in ((math.nan, 1.0), (5.0, math.inf)):
+        evaluate, calls = _fake((value, math.nan, [CONVERGED, CONVERGED], [1e-12, 1e-12], reached))
+        outcome = _step(evaluate, START)
+        assert len(calls) == 1 and outcome.state.guess == ("start",)
+        assert "no gradient although every design converged" in outcome.messages[0]
+
+
+def test_the_unrolled_path_never_retries_nor_warm_starts():
+    evaluate, calls = _fake((5.0, math.nan, [CONVERGED, CAP], [math.nan, math.nan], 1.0))
+    outcome = _step(evaluate, START, gradient="unrolled", retries=3)
+    assert len(calls) == 1 and outcome.state.guess == ("start",)
+    assert "tracking1 (iteration_limit): not a verified" in outcome.messages[0]  # no residual to name
+    evaluate, _ = _fake((5.0, 0.5, [CONVERGED, CAP], [math.nan, math.nan], 1.0))
+    outcome = _step(evaluate, START, gradient="unrolled")
+    assert outcome.state.guess == ("start",) and outcome.messages == []  # no Gauss-Newton notice either
+
+
+def test_the_gauss_newton_notice_is_given_when_the_approximate_designs_change():
+    approximate = (5.0, 0.5, [CONVERGED, CAP], [1e-12, 3.0], 1.0)
+    evaluate, _ = _fake(approximate, approximate, (5.0, 0.5, [CAP, CAP], [2.0, 3.0], 1.0))
+    first = _step(evaluate, START)
+    assert first.messages == ["Gauss-Newton (approximate) gradient from the design of tracking1 "
+                              "(iteration_limit, KKT residual 3.0e+00): not a verified optimum"]
+    assert len(first.attempts) == 1  # a (Gauss-Newton) gradient: no retry
+    second = _step(evaluate, first.state)
+    assert second.messages == []  # the same design as before
+    third = _step(evaluate, second.state)
+    assert third.state.approximate == ["hover", "tracking1"] and "hover" in third.messages[0]
+
+
+def test_a_tuning_killed_between_any_two_writes_resumes_from_its_last_checkpoint(tmp_path):
+    import optax
+
+    start = tuning.paper_log_weights()
+    target = jax.tree.map(lambda v: v + 0.5, start)
+    settings = {"learning_rate": 0.02}
+    folder = run_folder.RunFolder(tmp_path, run_folder.settings_hash(settings), settings, "tuning")
+    guess = ilqr.InitialGuess(jnp.ones((1, 3, 4)), jnp.ones((1, 4, 14)), jnp.zeros((1, 3, 4, 14)))
+    carried = TrainingState(guess, ["converged"], [])
+    template = tuning.OptimiserState(0, start, optax.adam(0.02).init(start), start, math.inf, 0, (), False)
+
+    def run(resume=None):
+        return tuning.optimise(_quadratic(target), start, steps=6, learning_rate=0.02, patience=5,
+                               checkpoint=lambda state: tuning.run._save_checkpoint(folder, state, carried),
+                               checkpoint_every=1, resume=resume)
+
+    best, history = run()
+    for writes in range(6):  # a checkpoint per step and one at the end
+        (tmp_path / tuning.run.CHECKPOINT).unlink(missing_ok=True)  # each crash starts afresh
+        with crash_after(writes), pytest.raises(Crash):
+            run()
+        loaded = tuning.run._load_checkpoint(folder, template)
+        if writes == 0:
+            assert loaded is None
+            continue
+        state, saved_guess, status = loaded
+        assert state.step == writes and status == ["converged"]
+        jax.tree.map(np.testing.assert_array_equal, saved_guess, guess)
+        resumed_best, resumed = run(resume=state)
+        assert resumed == history
+        jax.tree.map(np.testing.assert_array_equal, resumed_best, best)

@@ -27,6 +27,8 @@ def add_parser(sub) -> None:
     parser.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace a tuning of other settings in --out (default: refuse)")
+    parser.add_argument("--recompute-corrupt", action="store_true",
+                        help="start afresh when the checkpoint in --out cannot be read (else refused)")
     parser.set_defaults(func=run)
 
 
@@ -57,7 +59,8 @@ def run(args, progress) -> int:
     if args.steady_tracking is not None:
         config = dataclasses.replace(config, coefficients=config.coefficients._replace(
             steady_tracking=args.steady_tracking))
-    result = run_tuning(config, args.out, progress=progress, overwrite=args.overwrite)
+    result = run_tuning(config, args.out, progress=progress, overwrite=args.overwrite,
+                        recompute_corrupt=args.recompute_corrupt)
     total = result["heldout"]["total"]
     say(f"tune: held-out total objective: paper {total['paper']:.6g}, tuned {total['tuned']:.6g}; "
         f"wrote {args.out}/tuning.json, objective.png, summary.md")

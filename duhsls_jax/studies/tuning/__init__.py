@@ -18,11 +18,11 @@ from .run import QUICK as QUICK
 from .run import HeldOut as HeldOut
 from .run import TuningConfig as TuningConfig
 from .run import heldout_evaluation as heldout_evaluation
-from .run import no_gradient_reason as no_gradient_reason
 from .run import run_tuning as run_tuning
 from .run import skipped_wind_cases as skipped_wind_cases
 from .run import stack_trees as stack_trees
-from .run import unverified_designs as unverified_designs
+from .step import no_gradient_reason as no_gradient_reason
+from .step import unverified_designs as unverified_designs
 
 __all__ = [
     "QUICK",

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import json
 import math
 import time
@@ -27,11 +26,11 @@ import numpy as np
 
 from ...control import ilqr
 from ...control.ilqr.gradient import GRADIENTS, design
-from ...control.ilqr.kkt import KKT_TOLERANCE, UNVERIFIED
+from ...control.ilqr.kkt import UNVERIFIED
 from ...model.params import DEG, Params
 from ...model.wind import paper_wind_profiles
-from .. import scenarios
-from ..files import load_json, save_npz, strict_json, write_json, write_text
+from .. import run_folder, scenarios
+from ..files import strict_json, write_json, write_text
 from ..progress import ProgressCallback, notify
 from .objective import (
     LogWeights,
@@ -43,6 +42,7 @@ from .objective import (
     optimise,
     paper_log_weights,
 )
+from .step import TrainingState, training_step, unverified_designs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -313,63 +313,43 @@ def settings_dict(config: TuningConfig, dtype) -> dict:
     return settings | {"coefficients": config.coefficients._asdict(), "dtype": str(np.dtype(dtype))}
 
 
-def _settings_hash(settings: dict) -> str:
-    from ... import __version__
-
-    text = json.dumps({"settings": settings, "version": __version__}, sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+CHECKPOINT = "checkpoint.npz"
+# The tuning's result files; their settings say what differs from another tuning.
+_RESULT_FILES = (CHECKPOINT, "tuning.json")
 
 
-def _claim_folder(out: Path, settings: dict, digest: str, overwrite: bool) -> None:
-    """Refuse a folder holding another tuning's files unless `overwrite` (the message says what differs)."""
-    for name in ("checkpoint.json", "tuning.json"):
-        path = out / name
-        if not path.exists():
-            continue
-        held = load_json(path, f"the tuning file {name}")
-        if held.get("settings_hash") == digest or overwrite:
-            continue
-        theirs = held.get("settings", {})
-        ours = strict_json(settings)
-        changed = sorted(k for k in set(ours) | set(theirs) if theirs.get(k) != ours.get(k))
-        raise ValueError(f"{out} holds a tuning with other settings (differing: {', '.join(changed) or 'the '
-                         'version'}); choose another --out, or pass --overwrite to replace it")
-
-
-def _save_checkpoint(out: Path, digest: str, settings: dict, state: OptimiserState, guess, status) -> None:
-    """checkpoint.npz (the arrays: weights, best, optax state, the warm start), then checkpoint.json."""
+def _save_checkpoint(folder: run_folder.RunFolder, state: OptimiserState, carried: TrainingState) -> None:
+    """checkpoint.npz, one file written whole: the optimiser's state, the warm start, and as JSON strings
+    the settings and the rest (step, best value, history, solver status)."""
     leaves = jax.tree_util.tree_leaves(state.optimizer_state)
-    save_npz(out / "checkpoint.npz", step=state.step, **{f"guess_{k}": np.asarray(v) for k, v in
-                                                          guess._asdict().items()},
-             **{f"weights_{i}": np.asarray(v) for i, v in enumerate(state.weights)},
-             **{f"best_{i}": np.asarray(v) for i, v in enumerate(state.best)},
-             **{f"optimizer_{i}": np.asarray(v) for i, v in enumerate(leaves)})
-    write_json(out / "checkpoint.json", {
-        "settings_hash": digest, "settings": settings, "step": state.step, "best_value": state.best_value,
-        "since_best": state.since_best, "stopped": state.stopped, "solver_status": status,
-        "history": [r._asdict() for r in state.history], "best_weights": state.best.to_dict()})
+    record = {"step": state.step, "best_value": state.best_value, "since_best": state.since_best,
+              "stopped": state.stopped, "solver_status": carried.status,
+              "history": [r._asdict() for r in state.history], "best_weights": state.best.to_dict()}
+    folder.save_npz(folder.path / CHECKPOINT, settings=_json_text(folder.settings), state=_json_text(record),
+                    **{f"guess_{k}": np.asarray(v) for k, v in carried.guess._asdict().items()},
+                    **{f"weights_{i}": np.asarray(v) for i, v in enumerate(state.weights)},
+                    **{f"best_{i}": np.asarray(v) for i, v in enumerate(state.best)},
+                    **{f"optimizer_{i}": np.asarray(v) for i, v in enumerate(leaves)})
 
 
-def _load_checkpoint(out: Path, digest: str, template: OptimiserState):
-    """(OptimiserState, warm start, solver status) from out/checkpoint.*; None when it holds no such run."""
-    path = out / "checkpoint.json"
-    if not path.exists():
+def _json_text(data) -> str:
+    return json.dumps(strict_json(data), allow_nan=False)
+
+
+def _load_checkpoint(folder: run_folder.RunFolder, template: OptimiserState, recompute_corrupt: bool = False):
+    """(OptimiserState, warm start, solver status) from checkpoint.npz; None when it holds no such run."""
+    treedef = jax.tree_util.tree_structure(template.optimizer_state)
+    names = ("state", *(f"guess_{k}" for k in ilqr.InitialGuess._fields),
+             *(f"{part}_{i}" for part in ("weights", "best") for i in range(3)),
+             *(f"optimizer_{i}" for i in range(treedef.num_leaves)))
+    arrays = folder.read_npz(folder.path / CHECKPOINT, names, recompute_corrupt)
+    if arrays is None:
         return None
-    data = load_json(path, "the tuning checkpoint")
-    if data.get("settings_hash") != digest:
-        return None
-    try:
-        with np.load(out / "checkpoint.npz") as arrays:
-            if int(arrays["step"]) != data["step"]:
-                raise ValueError("its two files are from different steps")
-            weights = LogWeights(*(jnp.asarray(arrays[f"weights_{i}"]) for i in range(3)))
-            best = LogWeights(*(jnp.asarray(arrays[f"best_{i}"]) for i in range(3)))
-            treedef = jax.tree_util.tree_structure(template.optimizer_state)
-            leaves = [jnp.asarray(arrays[f"optimizer_{i}"]) for i in range(treedef.num_leaves)]
-            guess = ilqr.InitialGuess(*(jnp.asarray(arrays[f"guess_{k}"]) for k in ilqr.InitialGuess._fields))
-    except (OSError, KeyError, ValueError) as error:
-        raise ValueError(f"the tuning checkpoint in {out} is corrupt ({error}): delete checkpoint.json and "
-                         "checkpoint.npz to start again, or rerun with --overwrite") from None
+    data = json.loads(str(arrays["state"]))
+    weights, best = (LogWeights(*(jnp.asarray(arrays[f"{part}_{i}"]) for i in range(3)))
+                     for part in ("weights", "best"))
+    leaves = [jnp.asarray(arrays[f"optimizer_{i}"]) for i in range(treedef.num_leaves)]
+    guess = ilqr.InitialGuess(*(jnp.asarray(arrays[f"guess_{k}"]) for k in ilqr.InitialGuess._fields))
     history = tuple(StepRecord(**{k: (math.nan if v is None else v) for k, v in r.items()})
                     for r in data["history"])
     best_value = math.inf if data["best_value"] is None else data["best_value"]
@@ -378,48 +358,68 @@ def _load_checkpoint(out: Path, digest: str, template: OptimiserState):
     return state, guess, data["solver_status"]
 
 
-def unverified_designs(names, statuses, residuals=None) -> dict[str, str]:
-    """The designs that are not verified optima: {name: "(status, KKT residual r)"}.
+def _training_objective(log_weights, guess, *, config: TuningConfig, solver, params, problems, payloads):
+    """(objective, aux, gradient) summed over the training scenarios, one call each (one program).
 
-    A design is a verified optimum when its solve ended converged and, on
-    the implicit path (`residuals` given), its polished KKT residual is at
-    most `kkt.KKT_TOLERANCE` (`ilqr.design`): only there is its gradient exact.
+    Scenario i is solved from its own warm start `guess[i]`; aux's arrays
+    are concatenated over the scenarios (`objective_and_grad`).
     """
-    checked = residuals is not None
-    residuals = [float(r) for r in residuals] if checked else [math.nan] * len(names)
-    return {name: f"({status}" + (f", KKT residual {residual:.1e})" if checked else ")")
-            for name, status, residual in zip(names, statuses, residuals)
-            if status != "converged" or (checked and not residual <= KKT_TOLERANCE)}
+    def one_scenario(i):
+        def pick(tree):
+            return jax.tree.map(lambda a: a[i:i + 1], tree)
+
+        return objective_and_grad(log_weights, params, pick(problems), pick(guess), payloads,
+                                  config.coefficients, config=solver, gradient=config.gradient,
+                                  unverified=config.unverified if config.gradient == "implicit" else "nan")
+
+    parts = [one_scenario(i) for i in range(len(config.scenarios))]
+    value = sum(float(value) for (value, _), _ in parts)
+    aux = jax.tree.map(lambda *a: jnp.concatenate(a), *(aux for (_, aux), _ in parts))
+    grads = jax.tree.map(lambda *g: sum(g), *(grads[0] for _, grads in parts))
+    return value, aux, grads
 
 
-def _named(designs: dict[str, str]) -> str:
-    return ", ".join(f"{name} {why}" for name, why in designs.items())
+class _Steps:
+    """`optimise`'s value_and_grad: a `training_step` per call, what it hands the next kept here.
 
-
-def no_gradient_reason(names, statuses, residuals=None) -> str:
-    """Why a training step has no gradient: the designs that are not verified optima, by name.
-
-    When every design passed (`unverified_designs`), what is left is named.
+    Attributes:
+        state: the last step's `TrainingState` (the warm start, statuses).
+        attempts: per step this run made, `StepOutcome.attempts`.
+        seconds: per step this run made, its wall clock (s).
     """
-    checked = residuals is not None
-    failed = unverified_designs(names, statuses, residuals)
-    if failed:
-        return (f"no gradient from the design of {_named(failed)}: not a verified optimum (a gradient "
-                f"needs a converged solve and a KKT residual <= {KKT_TOLERANCE:g})")
-    kkt = "a KKT LQR found a Q_uu that is not positive definite (not a strict local minimum), or "
-    return (f"no gradient although every design converged: {kkt if checked else ''}a closed loop or its "
-            "reverse pass is not finite")
+
+    def __init__(self, evaluate, state: TrainingState, config: TuningConfig, progress):
+        self.evaluate, self.state, self.config, self.progress = evaluate, state, config, progress
+        self.attempts, self.seconds = [], []
+
+    def __call__(self, log_weights):
+        t0 = time.perf_counter()
+        outcome = training_step(self.evaluate, log_weights, self.state, names=self.config.scenarios,
+                                gradient=self.config.gradient, retries=self.config.retries)
+        for message in outcome.messages:  # total 0: a line of its own, not a bar's text
+            notify(self.progress, "tune", 0, 0, "step", message)
+        self.state = outcome.state
+        self.attempts.append(outcome.attempts)
+        self.seconds.append(time.perf_counter() - t0)
+        return outcome.value, outcome.grads
+
+    def checkpoint(self, folder: run_folder.RunFolder):
+        """`optimise`'s checkpoint: the optimiser's state with this run's warm start and statuses."""
+        return lambda state: _save_checkpoint(folder, state, self.state)
 
 
 def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | None = None,
-               overwrite: bool = False) -> dict:
+               overwrite: bool = False, recompute_corrupt: bool = False) -> dict:
     """Tune the weights, evaluate them held out, write DIR/tuning.json, objective.png, summary.md.
 
-    A checkpoint (checkpoint.json and .npz: the optimiser's whole state) is
-    written every `checkpoint_every` steps; a rerun with the same settings
-    into the same folder resumes from it and ends with the result of an
-    uninterrupted run. A folder that holds another tuning is refused unless
-    `overwrite`.
+    A checkpoint (checkpoint.npz: the optimiser's whole state, one file
+    written whole) is written every `checkpoint_every` steps; a rerun with
+    the same settings into the same folder resumes from it and ends with
+    the result of an uninterrupted run. A folder that holds another tuning
+    is refused unless `overwrite`; a checkpoint that cannot be read raises
+    ValueError unless `recompute_corrupt` (then the tuning starts afresh).
+    The folder is locked for the run (`run_folder.lock`): a second run
+    into it is refused while this one lasts.
 
     Returns the dict written to tuning.json: `weights` (Q, R, F diagonals,
     the best found), `history`, `heldout.<case>.<paper|tuned>` and
@@ -428,6 +428,11 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    with run_folder.lock(out):
+        return _tune(config, out, progress, overwrite, recompute_corrupt)
+
+
+def _tune(config: TuningConfig, out: Path, progress, overwrite: bool, recompute_corrupt: bool) -> dict:
     start = time.perf_counter()
     params = Params()
     solver = config.solver()
@@ -435,75 +440,25 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
                 for n in config.scenarios]
     guess_solver = dataclasses.replace(solver, differentiable=False)
     guess = stack_trees([ilqr.initial_guess(p, "lqr", guess_solver) for p in problems])
-    problems = stack_trees(problems)
-    payloads = jnp.asarray(config.plant_payloads)
     settings = settings_dict(config, guess.controls.dtype)
-    digest = _settings_hash(settings)
-    _claim_folder(out, settings, digest, overwrite)
+    folder = run_folder.RunFolder(out, run_folder.settings_hash({"settings": settings}), settings, "tuning")
+    folder.claim(_RESULT_FILES, overwrite)
     initial = paper_log_weights()
     import optax
 
     optimizer_state = optax.adam(config.learning_rate).init(initial)
     template = OptimiserState(0, initial, optimizer_state, initial, math.inf, 0, (), False)
-    loaded = None if overwrite else _load_checkpoint(out, digest, template)
-    resume, state = None, {"guess": guess, "status": None, "step_s": [], "attempts": [], "approximate": []}
+    loaded = None if overwrite else _load_checkpoint(folder, template, recompute_corrupt)
+    resume, carried = None, TrainingState(guess, None, [])
     if loaded is not None:
-        resume, state["guess"], state["status"] = loaded
+        resume, guess, status = loaded
+        carried = TrainingState(guess, status, [])
         notify(progress, "tune", resume.step, config.steps, "step", f"resumed after step {resume.step}")
-
-    def one_scenario(i, log_weights):
-        """((objective, aux), gradient) of training scenario i, from its warm start."""
-        def pick(tree):
-            return jax.tree.map(lambda a: a[i:i + 1], tree)
-
-        return objective_and_grad(log_weights, params, pick(problems), pick(state["guess"]), payloads,
-                                  config.coefficients, config=solver, gradient=config.gradient,
-                                  unverified=config.unverified if config.gradient == "implicit" else "nan")
-
-    def evaluate(log_weights):
-        """(objective, aux, gradient) summed over the training scenarios, one call each (one program)."""
-        parts = [one_scenario(i, log_weights) for i in range(len(config.scenarios))]
-        value = sum(float(value) for (value, _), _ in parts)
-        aux = jax.tree.map(lambda *a: jnp.concatenate(a), *(aux for (_, aux), _ in parts))
-        grads = jax.tree.map(lambda *g: sum(g), *(grads[0] for _, grads in parts))
-        return value, aux, grads
-
-    def value_and_grad(log_weights):
-        t0 = time.perf_counter()
-        attempts = []
-        for _ in range(1 + (config.retries if config.gradient == "implicit" else 0)):
-            value, aux, grads = evaluate(log_weights)
-            state["status"] = [ilqr.status_name(s) for s in np.asarray(aux["status"]).round().astype(int)]
-            residuals = np.asarray(aux["kkt_residual"]) if config.gradient == "implicit" else None
-            attempts.append([f"{s}, KKT residual {r:.1e}" for s, r in zip(state["status"],
-                                                                          np.asarray(aux["kkt_residual"]))])
-            # Warm start the next solve, implicit path only: an unrolled solve started at its optimum stops
-            # after one Gauss-Newton step, and its derivative is then that step's, not the optimum's.
-            finite = math.isfinite(value) and all(bool(jnp.all(jnp.isfinite(a))) for a in aux["guess"])
-            if config.gradient == "implicit" and finite:
-                state["guess"] = aux["guess"]
-            has_gradient = all(bool(jnp.all(jnp.isfinite(g))) for g in grads)
-            if not finite or has_gradient:
-                break  # a gradient, or nothing to retry from
-        approximate = unverified_designs(config.scenarios, state["status"], residuals)
-        if not has_gradient:
-            notify(progress, "tune", 0, 0, "step", no_gradient_reason(config.scenarios, state["status"],
-                                                                      residuals))
-        elif approximate and config.gradient == "implicit" and list(approximate) != state["approximate"]:
-            # total 0: a line of its own, not a bar's text; said again only when the set of designs changes
-            notify(progress, "tune", 0, 0, "step", f"Gauss-Newton (approximate) gradient from the design of "
-                   f"{_named(approximate)}: not a verified optimum")
-        state["approximate"] = list(approximate)
-        state["step_s"].append(time.perf_counter() - t0)
-        state["attempts"].append(attempts)
-        return value, grads
-
-    def checkpoint(optimiser_state):
-        _save_checkpoint(out, digest, settings, optimiser_state, state["guess"], state["status"])
-
-    initial = paper_log_weights()
-    best, history = optimise(value_and_grad, initial, steps=config.steps, learning_rate=config.learning_rate,
-                             patience=config.patience, checkpoint=checkpoint,
+    evaluate = functools.partial(_training_objective, config=config, solver=solver, params=params,
+                                 problems=stack_trees(problems), payloads=jnp.asarray(config.plant_payloads))
+    steps = _Steps(evaluate, carried, config, progress)
+    best, history = optimise(steps, initial, steps=config.steps, learning_rate=config.learning_rate,
+                             patience=config.patience, checkpoint=steps.checkpoint(folder),
                              checkpoint_every=config.checkpoint_every, progress=progress, resume=resume)
     tuning_s = time.perf_counter() - start
     notify(progress, "tune", config.steps, config.steps, "step", "held-out evaluation")
@@ -519,14 +474,14 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
         "heldout": heldout,
         "heldout_skipped": skipped_wind_cases(config),
         "heldout_design_status": {"paper": paper.design_status, "tuned": tuned.design_status},
-        "design_status_per_step": state["attempts"],
-        "solver_status": state["status"],
+        "design_status_per_step": steps.attempts,
+        "solver_status": steps.state.status,
         "settings": settings | {"device": jax.devices()[0].device_kind},
-        "settings_hash": digest,
+        "settings_hash": folder.digest,
         "resumed_from_step": None if resume is None else resume.step,
         "timing_s": {
-            "first_step_with_compile": state["step_s"][0] if state["step_s"] else None,
-            "per_step_after_first": float(np.mean(state["step_s"][1:])) if len(state["step_s"]) > 1 else None,
+            "first_step_with_compile": steps.seconds[0] if steps.seconds else None,
+            "per_step_after_first": float(np.mean(steps.seconds[1:])) if len(steps.seconds) > 1 else None,
             "tuning": tuning_s,
             "heldout": heldout_s,
             "total": time.perf_counter() - start,
