@@ -30,7 +30,8 @@ written as each chunk finishes, with a settings hash; a rerun skips the
 chunks that match and recomputes the rest), `design.npz` (robust mode) or
 `designs.npz` (per-mass and redesign modes), with the settings hash, `montecarlo.json` (see
 `run_sweep`), `montecarlo_runs.csv`, `figure12.png` and `table6.md`
-(`report`: verdicts, statistics, Table 6, Figure 12).
+(`report`: verdicts, statistics, Table 6, Figure 12), and `.lock`, held by
+the sweep that writes into the folder (`run_folder`).
 """
 from __future__ import annotations
 
