@@ -1,8 +1,9 @@
 """Run the benchmark suite: `python -m benchmarks [--quick] [--sections iteration,solve] [--repeats 5] ...`.
 
-Writes one file per section, `<output-dir>/<section>.json` (every figure,
-with the machine, the library versions, the command, dtype, horizon and batch
-size), each as soon as its section finishes, and `iteration.png` (iteration
+Writes one file per section, `<output-dir>/<section>.json` (every figure
+with its dtype, horizon and batch size, and the run's `provenance`: commit,
+versions, machine, load average at the run's start and the section's end,
+date, command), each as soon as its section finishes, and `iteration.png` (iteration
 time against horizon). The default output folder is `benchmarks/results`
 (the committed, current figures); `--quick` writes to
 `benchmarks/results/quick` (not committed). Enables float64 itself; float32
@@ -13,15 +14,15 @@ says which section backs which figure of the README and docs.
 from __future__ import annotations
 
 import argparse
-import sys
+import shlex
 import time
-from datetime import UTC, datetime
 from pathlib import Path
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 
+from duhsls_jax import provenance  # noqa: E402
 from duhsls_jax.studies import scenarios  # noqa: E402
 
 from . import bench_batch, bench_ilqr, bench_limits, bench_peers, bench_sweeps  # noqa: E402
@@ -156,10 +157,13 @@ def main(argv=None) -> dict:
         # Before anything builds an array: the CPU backend reads it once, when it starts.
         jax.config.update("jax_num_cpu_devices", args.devices)
     log = lambda text: print(text, flush=True)  # noqa: E731
+    run_started = provenance.start()
+    command = (provenance.command_line(output_dir=args.output_dir) if argv is None
+               else shlex.join(["python", "-m", "benchmarks", *argv]))
     header = {
         "suite": "duhsls_jax benchmarks",
-        "command": "python -m benchmarks " + " ".join(sys.argv[1:] if argv is None else argv),
-        "date_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "command": command,
+        "date_utc": run_started.date_utc,
         "machine": {**machine_info(), "jax_num_cpu_devices_requested": args.devices},
         "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
         "notes": "times in s: median/min/max over `repeats` calls after one warm-up call, "
@@ -169,16 +173,17 @@ def main(argv=None) -> dict:
         f"{header['machine']['device_kind']}; jax {header['machine']['jax_version']}")
     results, solutions = {}, {}
 
-    def finish(section: str, data, started: float, **extra) -> None:
+    def finish(section: str, data, started: provenance.Started, **extra) -> None:
         """Keep a section's figures and write its file at once: an interrupted run keeps what it measured."""
         results[section] = data
         out = args.output_dir / f"{section}.json"
-        write_json(out, header | {"section": section, "wall_s": time.perf_counter() - started,
-                                  section: data, **extra})
+        write_json(out, header | {"section": section, "wall_s": time.perf_counter() - started.clock,
+                                  section: data, **extra}, started, command=command)
         log(f"wrote {out}")
 
-    def start() -> float:
-        return time.perf_counter()
+    def start() -> provenance.Started:
+        # The checkout's state at the run's start: later sections must not see the files earlier ones wrote.
+        return provenance.start(git=run_started.git)
 
     if "iteration" in args.sections:
         t = start()

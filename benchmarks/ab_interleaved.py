@@ -27,7 +27,9 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from .common import base_comparison_args, machine_info
+from duhsls_jax import provenance
+
+from .common import base_comparison_args, machine_info, write_json
 
 SOLVE_ROUNDS = 5  # whole solves take seconds: fewer rounds
 
@@ -64,7 +66,8 @@ def main(argv=None) -> None:
     copy = Path(tempfile.mkdtemp()) / "duhsls_base"
     shutil.copytree(args.base / "duhsls_jax", copy)
     sys.path.insert(0, str(copy.parent))
-    results = {"machine": machine_info(), "base": str(args.base), "rounds": args.rounds, "horizons": {}}
+    started = provenance.start()
+    results = {"machine": machine_info(), "base": Path(args.base).name, "rounds": args.rounds, "horizons": {}}
     for n in (int(v) for v in args.horizons.split(",")):
         records, calls = {}, {}
         for tag, package in (("base", "duhsls_base"), ("new", "duhsls_jax")):
@@ -89,7 +92,7 @@ def main(argv=None) -> None:
         print(n, json.dumps(records, indent=1), flush=True)
     args.output_dir.mkdir(parents=True, exist_ok=True)
     path = args.output_dir / f"{args.name}.json"
-    path.write_text(json.dumps(results, indent=1))
+    write_json(path, results, started)
     print(f"wrote {path}")
 
 

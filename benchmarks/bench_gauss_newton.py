@@ -30,6 +30,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from duhsls_jax import provenance  # noqa: E402
 from duhsls_jax.control import ilqr  # noqa: E402
 from duhsls_jax.control.ilqr import kkt  # noqa: E402
 from duhsls_jax.model.params import Params  # noqa: E402
@@ -106,9 +107,10 @@ def main(argv=None) -> int:
     parser.add_argument("--output", type=Path, default=RESULTS_DIR / "gauss_newton.json")
     args = parser.parse_args(argv)
     steps = [float(h) for h in args.steps.split(",")]
+    started = provenance.start()
     results = {"machine": machine_info(), "settings": "tuning.TuningConfig() defaults, paper's weights",
                "scenarios": {name: bench_scenario(name, steps) for name in args.scenarios.split(",")}}
-    write_json(args.output, results)
+    write_json(args.output, results, started)
     print(f"wrote {args.output}")
     return 0
 

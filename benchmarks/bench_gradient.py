@@ -37,7 +37,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import sys
+import shlex
 import time
 from pathlib import Path
 
@@ -48,6 +48,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from duhsls_jax import provenance  # noqa: E402
 from duhsls_jax.control import ilqr  # noqa: E402
 from duhsls_jax.control.ilqr.kkt import free_controls  # noqa: E402
 from duhsls_jax.model.simulation import simulate  # noqa: E402
@@ -286,16 +287,18 @@ def main(argv=None) -> int:
     if args.quick:
         args.duration, args.ts, args.repeats = 4.0, 0.04, 2
     output = args.output or (RESULTS_DIR / "quick" if args.quick else RESULTS_DIR) / "gradient.json"
-    command = " ".join(["python -m benchmarks.bench_gradient", *(sys.argv[1:] if argv is None else argv)])
+    started = provenance.start()
+    command = (provenance.command_line(output_dir=output.parent) if argv is None
+               else shlex.join(["python", "-m", "benchmarks.bench_gradient", *argv]))
     payload = {"command": command,
                "machine": machine_info(), "step_scales": STEP_SCALES, "records": []}
-    start = time.perf_counter()
+
     def save(record):
         records = [r for r in payload["records"] if r is not record]
         payload["records"] = [*records, record]
-        payload["total_s"] = time.perf_counter() - start
+        payload["total_s"] = time.perf_counter() - started.clock
         payload["peak_rss_mb"] = peak_rss_mb()
-        write_json(output, payload)
+        write_json(output, payload, started, command=command)
 
     weights = None if args.weights is None else json.loads(args.weights.read_text())["weights"]
     for name in args.scenarios.split(","):

@@ -29,15 +29,16 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import sys
+import shlex
 import tempfile
 import time
-from datetime import UTC, datetime
 from pathlib import Path
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
+
+from duhsls_jax import provenance  # noqa: E402
 
 from .common import RESULTS_DIR, machine_info, write_json  # noqa: E402
 
@@ -148,10 +149,13 @@ def main(argv=None) -> dict:
         jax.config.update("jax_compilation_cache_dir", args.cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     log = lambda text: print(text, flush=True)  # noqa: E731
+    started = provenance.start()
+    command = (provenance.command_line(output_dir=args.output.parent) if argv is None
+               else shlex.join(["python", "-m", "benchmarks.bench_sweeps", *argv]))
     header = {
         "suite": "duhsls_jax benchmarks", "section": "sweeps",
-        "command": "python -m benchmarks.bench_sweeps " + " ".join(sys.argv[1:] if argv is None else argv),
-        "date_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "command": command,
+        "date_utc": started.date_utc,
         "machine": {**machine_info(), "jax_num_cpu_devices_requested": args.devices},
         "notes": "wall_s: one run_sweep call into a fresh folder; timing_s as in montecarlo.json (compile "
                  "apart); iterations over the solved designs and runs; the machine is shared: compare "
@@ -160,7 +164,7 @@ def main(argv=None) -> dict:
     start = time.perf_counter()
     payload = header | {"sweeps": run(args, log)}
     payload["wall_s"] = time.perf_counter() - start
-    write_json(args.output, payload)
+    write_json(args.output, payload, started, command=command)
     log(f"wrote {args.output}")
     return payload
 

@@ -18,7 +18,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from .common import base_comparison_args, machine_info
+from duhsls_jax import provenance
+
+from .common import base_comparison_args, machine_info, write_json
 
 _CHILD = """
 import json, sys, time
@@ -48,7 +50,8 @@ def main(argv=None) -> None:
     args = base_comparison_args(argv, __doc__.split("\n")[0], 3, "cold_compile",
                                 "a checkout of the base version")
     trees = {"base": args.base.resolve(), "new": Path(__file__).resolve().parents[1]}
-    results = {"machine": machine_info(), "base": str(trees["base"]), "rounds": args.rounds, "runs": []}
+    started = provenance.start()
+    results = {"machine": machine_info(), "base": trees["base"].name, "rounds": args.rounds, "runs": []}
     for n in (int(v) for v in args.horizons.split(",")):
         for r in range(args.rounds):
             for tag in (("base", "new") if r % 2 == 0 else ("new", "base")):
@@ -57,7 +60,7 @@ def main(argv=None) -> None:
                 print(json.dumps(record), flush=True)
     args.output_dir.mkdir(parents=True, exist_ok=True)
     path = args.output_dir / f"{args.name}.json"
-    path.write_text(json.dumps(results, indent=1))
+    write_json(path, results, started)
     print(f"wrote {path}")
 
 

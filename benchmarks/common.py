@@ -1,4 +1,4 @@
-"""Shared benchmark machinery: timing with compile time apart, machine description, JSON and plot output.
+"""Shared benchmark machinery: timing with compile time apart, JSON with provenance, plot output.
 
 Every timed function is jitted, lowered and compiled explicitly (the compile
 time is one figure), called once to warm up, then called `repeats` times with
@@ -22,7 +22,12 @@ from typing import Any
 import jax
 import numpy as np
 
+from duhsls_jax import provenance
+from duhsls_jax.studies.files import strict_json
+
 RESULTS_DIR = Path(__file__).parent / "results"
+# The baselines' versions go into every benchmark file's provenance (None where not installed).
+BASELINE_PACKAGES = ("diffilqrax", "casadi")
 
 
 def summary(samples: list[float]) -> dict[str, Any]:
@@ -76,7 +81,11 @@ def cpu_model() -> str:
 
 
 def machine_info() -> dict[str, Any]:
-    """What the figures were measured on: CPU, cores, devices, library versions."""
+    """What the figures were measured on: CPU, cores, devices, library versions.
+
+    The flat form older files and the quick-run test read; `write_json(...,
+    started)` adds the full `provenance` block beside it.
+    """
     import jaxlib
 
     devices = jax.devices()
@@ -101,20 +110,38 @@ def machine_info() -> dict[str, Any]:
     }
 
 
-def write_json(path: Path, payload: dict[str, Any]) -> None:
-    """Write whole: a temporary file beside `path`, then renamed over it."""
+def write_json(path: Path, payload: dict[str, Any], started: provenance.Started | None = None, *,
+               command: str | None = None) -> None:
+    """Write whole (a temporary file beside `path`, then renamed over it), strict, without absolute paths.
+
+    With `started` (`provenance.start()`), the payload gets its `provenance`
+    block (`duhsls_jax.provenance.finish`), `command` in it if given, else
+    this process's. Non-finite numbers are written as null; every string
+    that is an absolute path is made relative to `path`'s folder or the
+    repository root.
+    """
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    if started is not None:
+        payload = payload | {"provenance": provenance.finish(started, command=command, output_dir=path.parent,
+                                                             packages=BASELINE_PACKAGES)}
+    data = provenance.relative_paths(strict_json(_plain(payload)), path.parent)
     partial = path.with_name(path.name + ".partial")
-    partial.write_text(json.dumps(payload, indent=2, default=_jsonable) + "\n")
+    partial.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
     os.replace(partial, path)
 
 
-def _jsonable(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    return str(value)
+def _plain(value):
+    """Paths and other objects JSON has no type for, as strings; containers walked."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    if value is None or isinstance(value, bool | int | float | str | np.generic | np.ndarray):
+        return value
+    return value if hasattr(value, "__array__") else str(value)
 
 
 def plot_iteration_times(path: Path, records: list[dict[str, Any]], baseline: list[dict[str, Any]]) -> None:
