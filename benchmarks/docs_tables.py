@@ -1,0 +1,921 @@
+"""Write the tables of README.md and docs/ from the committed results files.
+
+Each table sits between `<!-- generated:NAME -->` and `<!-- end:NAME -->` in
+its Markdown file and ends with a line naming the file(s) and key(s) it was
+read from, with the command, machine and date recorded in them. Timings are
+the median with [min, max] and the number of repeats; every ratio is of
+figures of one run on one machine, and the source line says which.
+
+    python -m benchmarks.docs_tables            # rewrite every table whose files exist
+    python -m benchmarks.docs_tables --check    # exit 1 if a committed table differs
+
+A table whose files are absent (the committed `duhsls reproduce` run,
+`benchmarks/results/reproduce/`) is left as it is, with a message.
+tests/test_docs_tables.py runs the check.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, NamedTuple
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+REPRODUCE = RESULTS / "reproduce"
+
+
+class Missing(Exception):
+    """A table's results file is absent: the table is left as it is."""
+
+
+def load(relative: str) -> dict[str, Any]:
+    path = ROOT / relative
+    if not path.exists():
+        raise Missing(f"{relative} is absent")
+    return json.loads(path.read_text())
+
+
+# --- formatting ------------------------------------------------------------------------------------
+
+
+def sig(value: float, digits: int = 3) -> str:
+    """`value` to `digits` significant digits, without exponent where it reads well."""
+    if value is None or not math.isfinite(value):
+        return "-"
+    if value == 0:
+        return "0"
+    magnitude = math.floor(math.log10(abs(value)))
+    if -3 <= magnitude < 6:
+        return f"{value:.{max(digits - 1 - magnitude, 0)}f}"
+    return f"{value:.{digits - 1}e}"
+
+
+def ms(figure: dict[str, Any], digits: int = 3) -> str:
+    """A timing record in ms: median [min, max] (repeats)."""
+    return (
+        f"{sig(1e3 * figure['median_s'], digits)} [{sig(1e3 * figure['min_s'], digits)}, "
+        f"{sig(1e3 * figure['max_s'], digits)}] ({figure['repeats']})"
+    )
+
+
+def seconds(figure: dict[str, Any], digits: int = 3) -> str:
+    """A timing record in s: median [min, max] (repeats)."""
+    return (
+        f"{sig(figure['median_s'], digits)} [{sig(figure['min_s'], digits)}, "
+        f"{sig(figure['max_s'], digits)}] s ({figure['repeats']})"
+    )
+
+
+def ratio(value: float) -> str:
+    return f"{value:.1f}x" if value < 10 else f"{value:.0f}x"
+
+
+def machine_of(data: dict[str, Any]) -> str:
+    """'<cores>-core <CPU>, <device kind> x <count>' from a file's provenance (or its older `machine`)."""
+    block = data.get("provenance")
+    if block:
+        m, j = block["machine"], block["jax"]
+        return f"{m['logical_cores']}-core {m['cpu_model']}, {j['device_kind']} x {j['device_count']}"
+    m = data.get("machine", {})
+    return (
+        f"{m.get('cpu_count', '?')}-core {m.get('cpu_model', '?')}, {m.get('device_kind', '?')} x "
+        f"{m.get('num_devices', '?')}"
+    )
+
+
+def load_of(data: dict[str, Any]) -> str:
+    block = data.get("provenance")
+    if block:
+        start, finish = block["load_average"]["start"], block["load_average"]["finish"]
+        return f"load average {_load(start)} at the start, {_load(finish)} at the end"
+    load = data.get("machine", {}).get("load_average_at_start")
+    return f"load average {_load(load)} at the start" if load else "no load average recorded"
+
+
+def _load(values) -> str:
+    return " / ".join(f"{v:.1f}" for v in values) if values else "-"
+
+
+def run_of(data: dict[str, Any]) -> str:
+    """The run a file records: command, date and commit where recorded, machine, load."""
+    block = data.get("provenance") or {}
+    if not block and not data.get("command") and not data.get("machine"):
+        return "the file records no command, date, commit or machine"
+    command = (block.get("command") or data.get("command") or "command not recorded").strip()
+    date = block.get("date_utc") or data.get("date_utc")
+    commit = (block.get("git") or {}).get("commit")
+    parts = [
+        f"`{command}`",
+        f"{date[:16].replace('T', ' ')} UTC" if date else "date not recorded",
+        f"commit {commit[:10]}" if commit else "commit not recorded",
+        machine_of(data),
+        load_of(data),
+    ]
+    return ", ".join(parts)
+
+
+def source(files: list[tuple[str, str]], run: dict[str, Any], note: str = "") -> str:
+    """The line under a table: files and keys, then the run they come from."""
+    named = "; ".join(f"`{f}` ({k})" for f, k in files)
+    return f"Source: {named}. Run: {run_of(run)}.{(' ' + note) if note else ''}"
+
+
+def table(header: list[str], rows: list[list[str]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return lines + ["| " + " | ".join(row) + " |" for row in rows]
+
+
+# --- the speed tables ------------------------------------------------------------------------------
+
+ITERATION = "benchmarks/results/iteration.json"
+BASELINES = "benchmarks/results/baselines.json"
+LIMITS = "benchmarks/results/limits.json"
+PARTS = "benchmarks/results/limits_parts/limits.json"
+MONTE_CARLO = "benchmarks/results/monte_carlo.json"
+PEERS = "benchmarks/results/peers.json"
+SWEEPS = "benchmarks/results/sweeps.json"
+TUNING = "benchmarks/results/tuning/tuning.json"
+GRADIENT = "benchmarks/results/gradient.json"
+
+
+def _same_run(*files: dict[str, Any]) -> bool:
+    return len({(f.get("command"), f.get("date_utc")) for f in files}) == 1
+
+
+def _iteration_records(data) -> dict[tuple, dict]:
+    return {(r["dtype"], r["integrator"], r["horizon"]): r for r in data["iteration"]}
+
+
+def _parts_sum(record) -> float:
+    return sum(record[p]["median_s"] for p in ("jacobians", "backward", "feedback_rollout"))
+
+
+def numpy_ratio(iteration, baselines) -> tuple[dict, dict, float, float]:
+    """The NumPy baseline's iteration over ours at its horizon: against our iteration and our parts' sum."""
+    numpy = next(b for b in baselines["baselines"] if b.get("name") == "numpy_ilqr" and "iteration" in b)
+    ours = _iteration_records(iteration)[("float64", "rk4", numpy["horizon"])]
+    return (
+        numpy,
+        ours,
+        numpy["iteration"]["median_s"] / ours["iteration"]["median_s"],
+        numpy["iteration"]["median_s"] / _parts_sum(ours),
+    )
+
+
+def performance_iteration() -> str:
+    data = load(ITERATION)
+    rows = []
+    for (dtype, integrator, n), r in sorted(
+        _iteration_records(data).items(), key=lambda kv: (kv[0][0] != "float64", kv[0][1] != "rk4", kv[0][2])
+    ):
+        derived = r["iteration"]["median_s"] - _parts_sum(r)
+        rows.append(
+            [
+                f"{dtype}, {integrator}, {n}",
+                ms(r["iteration"]),
+                sig(r["iteration"]["compile_s"], 2),
+                ms(r["jacobians"]),
+                ms(r["backward"]),
+                ms(r["feedback_rollout"]),
+                sig(1e3 * derived, 2) + (" (negative)" if derived < 0 else ""),
+            ]
+        )
+    negative = sum(r["line_search_median_s_derived"] < 0 for r in data["iteration"])
+    lines = table(
+        [
+            "dtype, integrator, N",
+            "one iteration, ms",
+            "its compile, s",
+            "linearisation, ms",
+            "backward pass, ms",
+            "one rollout, ms",
+            "iteration minus the three parts, ms",
+        ],
+        rows,
+    )
+    lines += [
+        "",
+        f"Each part is a program of its own, timed apart: in {negative} of {len(rows)} rows the "
+        "whole iteration took less than its parts' sum (`line_search_median_s_derived` < 0), so "
+        "the last column is no line-search time.",
+        "",
+        source(
+            [
+                (
+                    ITERATION,
+                    "`iteration[]`: `iteration`, `jacobians`, `backward`, "
+                    "`feedback_rollout`, `line_search_median_s_derived`",
+                )
+            ],
+            data,
+        ),
+    ]
+    return "\n".join(lines)
+
+
+def performance_baselines() -> str:
+    iteration, baselines = load(ITERATION), load(BASELINES)
+    numpy, ours, over_iteration, over_parts = numpy_ratio(iteration, baselines)
+    rows = [["one iteration", ms(numpy["iteration"], 4), ms(ours["iteration"]), ratio(over_iteration)]]
+    for theirs, mine, label in (
+        ("jacobians", "jacobians", "Jacobians (linearisation)"),
+        ("backward", "backward", "backward pass"),
+        ("forward", "feedback_rollout", "one forward rollout"),
+    ):
+        rows.append(
+            [
+                label,
+                ms(numpy[theirs], 4),
+                ms(ours[mine]),
+                ratio(numpy[theirs]["median_s"] / ours[mine]["median_s"]),
+            ]
+        )
+    rows.append(
+        [
+            "one iteration against the sum of our three parts",
+            ms(numpy["iteration"], 4),
+            sig(1e3 * _parts_sum(ours)) + " (sum of medians)",
+            ratio(over_parts),
+        ]
+    )
+    same = "one run" if _same_run(iteration, baselines) else "two runs"
+    lines = table(
+        [f"hover, N = {numpy['horizon']}, float64, RK4", "NumPy iLQR, ms", "ours, ms", "NumPy / ours"], rows
+    )
+    lines += [
+        "",
+        f"Both files are sections of {same} (same command and date). Our whole iteration at this "
+        f"N ({sig(1e3 * ours['iteration']['median_s'])} ms) is shorter than the sum of its parts "
+        f"timed apart ({sig(1e3 * _parts_sum(ours))} ms), so the ratio is given both ways: "
+        f"{ratio(over_iteration)} against the iteration (`baseline_ratios`), {ratio(over_parts)} "
+        "against the parts.",
+        "",
+        source(
+            [
+                (BASELINES, f"`baselines[{numpy['name']}]`, `baseline_ratios`"),
+                (ITERATION, f"`iteration[float64, rk4, {numpy['horizon']}]`"),
+            ],
+            baselines,
+        ),
+    ]
+    return "\n".join(lines)
+
+
+def _limit_rows(limits) -> list[list[str]]:
+    probes = limits["limits"]["probes"]
+    rows = []
+    for key, label in (("one_core", "one core"), ("all_cores", f"{probes['all_cores']['cores']} cores")):
+        p = probes[key]
+        rows.append(
+            [
+                f"matmul, {label} (n = {p['matmul']['n']})",
+                f"{p['matmul']['flop_per_s'] / 1e9:.1f} GFLOP/s",
+                seconds(p["matmul"]),
+            ]
+        )
+        rows.append(
+            [
+                f"copy, {label} ({p['copy']['bytes_moved'] / 1e6:.0f} MB moved)",
+                f"{p['copy']['bytes_per_s'] / 1e9:.1f} GB/s",
+                seconds(p["copy"]),
+            ]
+        )
+    return rows
+
+
+def performance_limits() -> str:
+    data = load(LIMITS)
+    lines = table(["probe, float64", "rate (median)", "time"], _limit_rows(data))
+    rows = []
+    for it in data["limits"]["iterations"]:
+        one = it["multiples"]["one_core"]
+        rows.append(
+            [
+                str(it["horizon"]),
+                ms(it["iteration"]),
+                f"{it['flops'] / 1e6:.1f}",
+                f"{it['bytes_accessed'] / 1e6:.0f}",
+                f"{one['time_over_arithmetic_limit']:.1f}",
+                f"{one['time_over_memory_limit']:.2f}",
+            ]
+        )
+    lines += [""] + table(
+        [
+            "one iteration, N",
+            "time, ms",
+            "MFLOP",
+            "MB accessed",
+            "x one-core arithmetic limit",
+            "x one-core memory limit",
+        ],
+        rows,
+    )
+    lines += [
+        "",
+        "FLOP and bytes are XLA's cost analysis with loop trip counts; the limits are the probes' "
+        "rates of the same run, so each multiple is of one run on one machine.",
+        "",
+        source(
+            [
+                (
+                    LIMITS,
+                    "`limits.probes`, `limits.iterations[].iteration`, `.flops`, "
+                    "`.bytes_accessed`, `.multiples.one_core`",
+                )
+            ],
+            data,
+        ),
+    ]
+    return "\n".join(lines)
+
+
+def performance_parts() -> str:
+    data = load(PARTS)
+    it = next(i for i in data["limits"]["iterations"] if i["horizon"] == 5000)
+    one = it["multiples"]["one_core"]
+    rows = [
+        [
+            "whole iteration",
+            ms(it["iteration"]),
+            f"{it['flops'] / 1e6:.1f}",
+            f"{one['time_over_arithmetic_limit']:.1f}",
+            f"{it['bytes_accessed'] / 1e6:.0f}",
+            f"{one['time_over_memory_limit']:.1f}",
+        ]
+    ]
+    for key, label in (
+        ("linearisation", "linearisation, alone"),
+        ("backward_pass", "backward pass"),
+        ("feedback_rollout", "one feedback rollout with its cost"),
+    ):
+        p = it["parts"][key]
+        m = p["one_core_multiples"]
+        rows.append(
+            [
+                label,
+                ms(p["time"]),
+                f"{p['flops'] / 1e6:.1f}",
+                f"{m['time_over_arithmetic_limit']:.1f}",
+                f"{p['bytes_accessed'] / 1e6:.0f}",
+                f"{m['time_over_memory_limit']:.1f}",
+            ]
+        )
+    probes = data["limits"]["probes"]["one_core"]
+    lines = table(
+        ["N = 5000", "time, ms", "MFLOP", "x arithmetic limit", "MB accessed", "x memory limit"], rows
+    )
+    lines += [
+        "",
+        f"One-core limits of the same run: matmul {probes['matmul']['flop_per_s'] / 1e9:.1f} GFLOP/s, "
+        f"copy {probes['copy']['bytes_per_s'] / 1e9:.1f} GB/s.",
+        "",
+        source(
+            [(PARTS, "`limits.iterations[N = 5000].parts`, `.multiples.one_core`, `limits.probes.one_core`")],
+            data,
+        ),
+    ]
+    return "\n".join(lines)
+
+
+def performance_monte_carlo() -> str:
+    data = load(MONTE_CARLO)
+    rows = [
+        [
+            r["mode"],
+            str(r["batch_size"]),
+            str(r["num_devices"]),
+            seconds(r["evaluate"]),
+            f"{r['runs_per_s']:.3g}",
+            sig(r["compile_s_estimate"], 2),
+        ]
+        for r in data["monte_carlo"]
+    ]
+    n = data["monte_carlo"][0]["horizon"]
+    lines = table(
+        [
+            "mode",
+            "runs",
+            "devices",
+            f"closed loops of {n} steps (redesign: solves too)",
+            "runs/s (median)",
+            "compile, s (estimate)",
+        ],
+        rows,
+    )
+    lines += [
+        "",
+        source([(MONTE_CARLO, "`monte_carlo[]`: `evaluate`, `runs_per_s`, `compile_s_estimate`")], data),
+    ]
+    return "\n".join(lines)
+
+
+def _first_at_or_below(costs, level) -> int | None:
+    return next((i for i, c in enumerate(costs) if c <= level), None)
+
+
+def equal_cost(record) -> dict[str, Any]:
+    """Each solver's time to the worse of the two final costs (ours, diffilqrax), estimated from one file.
+
+    The iterations each needs to reach that cost (its cost history) times its
+    time per iteration inside its whole solve (its solve's median over its
+    iterations).
+    """
+    histories = record["stationarity"]["histories"]
+    ours_costs, theirs_costs = histories["ours"]["cost"], histories["diffilqrax"]["cost"]
+    level = max(ours_costs[-1], theirs_costs[-1])
+    k_ours, k_theirs = _first_at_or_below(ours_costs, level), _first_at_or_below(theirs_costs, level)
+    ours_per_iteration = record["ours"]["solve"]["median_s"] / record["ours"]["iterations"]
+    theirs_per_iteration = record["diffilqrax"]["time_per_iteration_in_solve_s"]
+    return {
+        "level": level,
+        "ours_iterations": k_ours,
+        "theirs_iterations": k_theirs,
+        "ours_s": k_ours * ours_per_iteration,
+        "theirs_s": k_theirs * theirs_per_iteration,
+    }
+
+
+def _name(record) -> str:
+    return f"{record['scenario'].replace('tracking1', 'tracking 1')}, {record['horizon']}"
+
+
+def performance_peers() -> str:
+    data = load(PEERS)
+    rows = []
+    for r in data["peers"]["comparison"]:
+        ours, theirs = r["ours"], r["diffilqrax"]
+        it_ratio = theirs["iteration_derived_median_s"] / ours["iteration"]["median_s"]
+        eq = equal_cost(r)
+        rows.append(
+            [
+                _name(r),
+                f"{ms(ours['iteration'])} / {sig(1e3 * theirs['iteration_derived_median_s'])}: "
+                f"**{ratio(it_ratio)}**",
+                f"{seconds(ours['solve'])} ({ours['iterations']} it.) / {seconds(theirs['solve'])} "
+                f"({theirs['iterations']} it., cap): "
+                f"{ratio(theirs['solve']['median_s'] / ours['solve']['median_s'])}",
+                f"{eq['ours_s']:.2f} s ({eq['ours_iterations']} it.) / {eq['theirs_s']:.1f} s "
+                f"({eq['theirs_iterations']} it.): {ratio(eq['theirs_s'] / eq['ours_s'])}",
+            ]
+        )
+    lines = table(
+        [
+            "problem, N",
+            "one iteration, ms: ours / diffilqrax",
+            "whole solve: ours / diffilqrax",
+            "to the worse final cost: ours / diffilqrax (estimate)",
+        ],
+        rows,
+    )
+    lines += [
+        "",
+        "diffilqrax's iteration is the median of its solve capped at 2 iterations minus capped at 1 "
+        "(`iteration_derived_median_s`: one median, no spread). The whole-solve ratio sets our converged "
+        "solve against its 200 iterations at its cap, which end at a lower cost than ours on tracking 1; "
+        "the last column is each solver's time to the worse of the two final costs: the iterations its "
+        "cost history needs to reach it times its time per iteration within its solve.",
+        "",
+        source(
+            [
+                (
+                    PEERS,
+                    "`peers.comparison[]`: `ours.iteration`, `ours.solve`, "
+                    "`diffilqrax.iteration_derived_median_s`, `diffilqrax.solve`, "
+                    "`diffilqrax.time_per_iteration_in_solve_s`, `stationarity.histories`",
+                )
+            ],
+            data,
+        ),
+    ]
+    return "\n".join(lines)
+
+
+def performance_peer_minima() -> str:
+    data = load(PEERS)
+    rows = []
+    for r in data["peers"]["comparison"]:
+        m = r["minima"]
+        hu = m["final_hu_max"]
+        angles = m["thrust_angles"]
+        rows.append(
+            [
+                _name(r),
+                f"{m['ours']:.7g} ({r['ours']['iterations']}) / {m['ours_gauss_newton']:.7g} "
+                f"({r['ours_gauss_newton']['iterations']}) / {m['diffilqrax']:.7g} "
+                f"({r['diffilqrax']['iterations']})",
+                f"{hu['ours']:.2g} / {hu['ours_gauss_newton']:.2g} / {hu['diffilqrax']:.2g}",
+                " / ".join(
+                    f"{max(angles[k]['max_abs_rad']):.3g}"
+                    for k in ("ours", "ours_gauss_newton", "diffilqrax")
+                ),
+                f"{r['ours']['compile_s']['solve']:.1f} / {r['diffilqrax']['compile_s']['solve']:.1f} "
+                f"(+ {r['diffilqrax']['compile_s']['iteration1']:.0f} + "
+                f"{r['diffilqrax']['compile_s']['iteration2']:.0f} for its capped solves)",
+            ]
+        )
+    lines = table(
+        [
+            "problem, N",
+            "J (iterations): our default / our Gauss-Newton / diffilqrax",
+            "final max_t abs(hu_t)",
+            "max abs(thrust angle), rad",
+            "compile of the solve, s: ours / diffilqrax",
+        ],
+        rows,
+    )
+    lines += [
+        "",
+        "max_t abs(hu_t) is diffilqrax's stationarity measure, its unregularised Gauss-Newton backward "
+        "pass, applied to each final solution (0 at a stationary point of the Gauss-Newton model). "
+        "Without control limits (`control_limits`) the hover's thrust angles wander to tens of radians "
+        "(the limits are +-0.44 rad); the comparison is of unconstrained problems only, as diffilqrax "
+        "takes no bounds.",
+        "",
+        source(
+            [
+                (
+                    PEERS,
+                    "`peers.comparison[]`: `minima`, `minima.final_hu_max`, "
+                    "`minima.thrust_angles.*.max_abs_rad`, `*.iterations`, `ours.compile_s.solve`, "
+                    "`diffilqrax.compile_s`",
+                )
+            ],
+            data,
+        ),
+    ]
+    return "\n".join(lines)
+
+
+def performance_peer_gradients() -> str:
+    data = load(PEERS)
+    rows = []
+    groups = ("Q", "R", "F", "x0")
+    for g in data["peers"]["gradients"]:
+        n = g["horizon"]
+        ours = g["ours"]["agreement"]
+        rows.append(
+            [f"ours, implicit (KKT), N = {n}"]
+            + [f"{ours[k]['relative_error']:.2g} ({ours[k]['fd_steps_relative_spread']:.2g})" for k in groups]
+        )
+        for key, label in (
+            ("exact_hessian", "exact Hessian"),
+            ("gauss_newton_hessian", "Gauss-Newton Hessian"),
+        ):
+            theirs = g["diffilqrax"][key]["agreement"]
+            rows.append(
+                [f"diffilqrax, {label}, N = {n}"]
+                + [
+                    f"{theirs[k]['relative_error']:.2g} ({theirs[k]['fd_steps_relative_spread']:.2g})"
+                    for k in groups
+                ]
+            )
+    lines = table(
+        ["gradient (relative error against its own central differences; their step spread)"] + list(groups),
+        rows,
+    )
+    lines += [
+        "",
+        source(
+            [
+                (
+                    PEERS,
+                    "`peers.gradients[]`: `ours.agreement.*`, "
+                    "`diffilqrax.{exact_hessian,gauss_newton_hessian}.agreement.*`: `relative_error`, "
+                    "`fd_steps_relative_spread`",
+                )
+            ],
+            data,
+        ),
+    ]
+    return "\n".join(lines)
+
+
+def readme_speed() -> str:
+    iteration, baselines, peers, limits, mc = (
+        load(f) for f in (ITERATION, BASELINES, PEERS, LIMITS, MONTE_CARLO)
+    )
+    _, ours, over_iteration, over_parts = numpy_ratio(iteration, baselines)
+    by = {(r["scenario"], r["horizon"]): r for r in peers["peers"]["comparison"]}
+    it = {
+        s: by[(s, 5000)]["diffilqrax"]["iteration_derived_median_s"]
+        / by[(s, 5000)]["ours"]["iteration"]["median_s"]
+        for s in ("hover", "tracking1")
+    }
+    eq = {s: equal_cost(by[(s, 5000)]) for s in ("hover", "tracking1")}
+    lim = next(i for i in limits["limits"]["iterations"] if i["horizon"] == 5000)
+    robust = max((r for r in mc["monte_carlo"] if r["mode"] == "robust"), key=lambda r: r["batch_size"])
+
+    rows = [
+        [
+            f"a plain NumPy iLQR's iteration over ours, N = {ours['horizon']}",
+            f"{ratio(over_iteration)} ({ratio(over_parts)} against our parts' sum)",
+        ],
+        [
+            "diffilqrax's iteration over ours, N = 5000, hover / tracking 1",
+            f"{ratio(it['hover'])} / {ratio(it['tracking1'])}",
+        ],
+        [
+            "diffilqrax's time to the worse final cost over ours, same (estimate)",
+            f"{ratio(eq['hover']['theirs_s'] / eq['hover']['ours_s'])} / "
+            f"{ratio(eq['tracking1']['theirs_s'] / eq['tracking1']['ours_s'])}",
+        ],
+        [
+            "one iteration, N = 5000, over the one-core arithmetic / memory limit",
+            f"{lim['multiples']['one_core']['time_over_arithmetic_limit']:.1f}x / "
+            f"{lim['multiples']['one_core']['time_over_memory_limit']:.1f}x",
+        ],
+        [
+            f"robust Monte Carlo, {robust['batch_size']} closed loops of {robust['horizon']} steps, "
+            f"{robust['num_devices']} devices",
+            seconds(robust["evaluate"]),
+        ],
+    ]
+    m = iteration["machine"]
+
+    def when(d):
+        return d["date_utc"][:16].replace("T", " ")
+
+    lines = table(["float64, RK4", "figure"], rows)
+    lines += [
+        "",
+        f"Source, in `benchmarks/results/`: rows 1 and 5 `baselines.json`, `iteration.json`, "
+        f"`monte_carlo.json` (one run, {when(iteration)} UTC), rows 2-4 `peers.json`, `limits.json` "
+        f"(one run, {when(peers)} UTC), each on a {m['cpu_count']}-core {m['cpu_model']}; every ratio "
+        "is of figures of one run. Keys, spreads and caveats: `docs/performance.md`.",
+    ]
+    return "\n".join(lines)
+
+
+GRADIENT_TUNED = "benchmarks/results/gradient_tracking_tuned.json"
+
+
+def _gradient_summary(relative: str) -> tuple[dict, str, int, int, float, list[str]]:
+    """(file, scenario, entries, entries within the bound, the bound, the others described)."""
+    data = load(relative)
+    record = data["records"][0]
+    errors = {k: v["best_relative_error"] for k, v in record["finite_differences"].items()}
+    outliers = [k for k, e in errors.items() if e > 1e-6]
+    bound = max(e for k, e in errors.items() if k not in outliers)
+    described = []
+    for k in outliers:
+        v = record["finite_differences"][k]
+        fds = [abs(f["fd"]) for f in v["fd"]]
+        if abs(v["kkt"]) < 1e-20 and max(fds) < 1e-8:
+            described.append(
+                f"{k} a zero derivative ({v['kkt']:.0e}; relative error 1.0, `fd_best_relative_error_max`)"
+            )
+        else:
+            described.append(f"{k} at {errors[k]:.1e}")
+    return data, record["scenario"], len(errors), len(errors) - len(outliers), bound, described
+
+
+def readme_gradients() -> str:
+    hover, name_h, n_h, ok_h, bound_h, out_h = _gradient_summary(GRADIENT)
+    tuned, name_t, n_t, ok_t, bound_t, out_t = _gradient_summary(GRADIENT_TUNED)
+    record = hover["records"][0]
+    return (
+        f"Gradients (KKT) through the {record['duration_s']:g} s {name_h} solve, N = {record['horizon']}, "
+        f"against central differences of re-solves: {ok_h} of {n_h} entries within {bound_h:.0e}; "
+        + "; ".join(out_h)
+        + f" (`benchmarks/results/gradient.json`, `records[0].finite_differences`). Tracking 1, tuned "
+        f"weights: {ok_t} of {n_t} within {bound_t:.0e} (`gradient_tracking_tuned.json`)."
+    )
+
+
+# --- the reproduction ------------------------------------------------------------------------------
+
+REPRODUCE_FILES = (
+    "benchmarks/results/reproduce/results.json",
+    "benchmarks/results/reproduce/montecarlo/per_mass/montecarlo.json",
+    "benchmarks/results/reproduce/montecarlo/robust/montecarlo.json",
+)
+
+
+def _within(case: dict, percent: float) -> bool:
+    value = case.get("x_ss_error_percent")
+    return value is not None and math.isfinite(value) and abs(value) <= percent
+
+
+def readme_reproduction() -> str:
+    results, per_mass, robust = (load(f) for f in REPRODUCE_FILES)
+    t = results["tracking"]
+    h = results["hover"]["solver"]
+
+    def mass(report, m):
+        return report["masses"][f"{m:g}"]
+
+    first_unstable = next(
+        (
+            m
+            for m, v in sorted(robust["masses"].items(), key=lambda kv: float(kv[0]))
+            if v["status"] == "unstable"
+        ),
+        None,
+    )
+    aware = [v["ilqr_wind_aware"] for v in results["wind"].values() if "ilqr_wind_aware" in v]
+    rows = [
+        [
+            "tracking e_ss, iLQR, condition 1 / 2",
+            f"{t['condition1']['ilqr']['e_ss_m']:.3f} / {t['condition2']['ilqr']['e_ss_m']:.3f} m",
+            "0.02 / 0.14 m",
+        ],
+        [
+            "tracking e_ss, LQR, condition 1 / 2",
+            f"{t['condition1']['lqr']['e_ss_m']:.3f} / {t['condition2']['lqr']['e_ss_m']:.3f} m",
+            "3.57 / 4.13 m",
+        ],
+        [
+            "hover solve from the LQR guess",
+            f"{h['iterations']} iterations ({h['status']}), "
+            f"J {100 * (h['cost'] / h['initial_cost'] - 1):+.0f} %",
+            "1-2 iterations",
+        ],
+        [
+            "Table 6 e_p, a design per payload, 200 / 500 kg",
+            f"{sig(mass(per_mass, 200)['position_error_m']['mean'], 2)} / "
+            f"{sig(mass(per_mass, 500)['position_error_m']['mean'], 2)} m, {mass(per_mass, 200)['status']} / "
+            f"{mass(per_mass, 500)['status']}",
+            "0.031 / 0.064 m, stable",
+        ],
+        [
+            "Table 6, one 300 kg design on every payload, 200 / 500 kg",
+            f"{sig(mass(robust, 200)['position_error_m']['mean'], 3)} / "
+            f"{sig(mass(robust, 500)['position_error_m']['mean'], 3)} m ({mass(robust, 200)['status']} / "
+            f"{mass(robust, 500)['status']})"
+            + (f", unstable from {float(first_unstable):g} kg" if first_unstable else ", stable throughout"),
+            "(the paper's Table 6 is not this)",
+        ],
+        [
+            "wind, x_s error within 5 %, design with the drag in its model",
+            f"{sum(_within(c, 5.0) for c in aware)} of {len(aware)} cases",
+            "all within 5 %",
+        ],
+    ]
+    lines = table(["", "ours", "paper"], rows)
+    lines += [
+        "",
+        "Source: `benchmarks/results/reproduce/results.json` (`tracking`, `hover.solver`, `wind`) "
+        "and `montecarlo/{per_mass,robust}/montecarlo.json` (`masses`) beside it. "
+        f"Run: {run_of(results)}.",
+    ]
+    return "\n".join(lines)
+
+
+# --- studies ---------------------------------------------------------------------------------------
+
+
+def montecarlo_sweeps() -> str:
+    data = load(SWEEPS)
+    s = data["sweeps"]
+    rows = []
+    for group, name in (
+        ("per_mass", "two_chains"),
+        ("per_mass", "one_chain"),
+        ("per_mass", "cold"),
+        ("redesign", "warm"),
+        ("redesign", "cold"),
+    ):
+        r = s[group][name]
+        timing = r.get("timing_s") or {}
+        solves = r.get("solves") or {}
+        iterations = solves.get("iterations") or r.get("iterations") or r["designs"].get("iterations") or {}
+        rows.append(
+            [
+                f"{group.replace('_', '-')}, {name.replace('_', ' ')}",
+                f"{r['wall_s']:.1f}",
+                sig(timing.get("compile"), 3) if timing else "-",
+                f"{iterations.get('mean', float('nan')):.1f} / {iterations.get('max', '-')}",
+                f"{_load(r.get('load_average_before'))}",
+            ]
+        )
+    st = s["settings"]
+    lines = table(["sweep", "wall, s", "compile, s", "iterations mean / max", "load average before"], rows)
+    lines += [
+        "",
+        f"{len(st['masses'])} masses x {st['runs_per_mass']} runs, {st['duration']:g} s, "
+        f"Ts = {st['ts']:g} s; one wall time each (one run of each sweep).",
+        "",
+        source(
+            [
+                (
+                    SWEEPS,
+                    "`sweeps.{per_mass,redesign}.*`: `wall_s`, `timing_s.compile`, "
+                    "`iterations` (or `solves.iterations`), `load_average_before`",
+                )
+            ],
+            data,
+        ),
+    ]
+    return "\n".join(lines)
+
+
+def tuning_heldout() -> str:
+    data = load(TUNING)
+    rows = [
+        [case.replace("_", " "), f"{v['paper']:.6g}", f"{v['tuned']:.6g}", f"{v['tuned'] / v['paper']:.2f}"]
+        for case, v in data["heldout"].items()
+    ]
+    better = sum(v["tuned"] < v["paper"] for k, v in data["heldout"].items() if k != "total")
+    cases = sum(1 for k in data["heldout"] if k != "total")
+    lines = table(["held-out case", "objective, paper's weights", "tuned", "tuned / paper"], rows)
+    timing = data["timing_s"]
+    lines += [
+        "",
+        f"The tuned weights are lower on {better} of {cases} cases. Timing of this run: first step "
+        f"with its compile {timing['first_step_with_compile']:.0f} s, later steps "
+        f"{timing['per_step_after_first']:.1f} s each (mean), total {timing['total'] / 60:.1f} min.",
+        "",
+        source([(TUNING, "`heldout.*.paper`, `.tuned`, `timing_s`")], data),
+    ]
+    return "\n".join(lines)
+
+
+# --- the documents ---------------------------------------------------------------------------------
+
+
+class Block(NamedTuple):
+    document: str  # relative to the repository root
+    name: str
+    render: Callable[[], str]
+
+
+BLOCKS = (
+    Block("README.md", "reproduction", readme_reproduction),
+    Block("README.md", "gradients", readme_gradients),
+    Block("README.md", "speed", readme_speed),
+    Block("docs/performance.md", "iteration", performance_iteration),
+    Block("docs/performance.md", "baselines", performance_baselines),
+    Block("docs/performance.md", "limits", performance_limits),
+    Block("docs/performance.md", "monte-carlo", performance_monte_carlo),
+    Block("docs/performance.md", "peers", performance_peers),
+    Block("docs/performance.md", "peer-minima", performance_peer_minima),
+    Block("docs/performance.md", "peer-gradients", performance_peer_gradients),
+    Block("docs/performance.md", "parts", performance_parts),
+    Block("docs/montecarlo.md", "sweeps", montecarlo_sweeps),
+    Block("docs/tuning.md", "heldout", tuning_heldout),
+)
+
+
+MARKER = re.compile(r"<!-- generated:([\w-]+) -->")
+
+
+def _pattern(name: str) -> re.Pattern:
+    return re.compile(rf"(<!-- generated:{re.escape(name)} -->\n)(.*?)(<!-- end:{re.escape(name)} -->)", re.S)
+
+
+def committed(text: str, name: str) -> str:
+    """The text between a block's markers (ValueError if the markers are missing or doubled)."""
+    found = _pattern(name).findall(text)
+    if len(found) != 1:
+        raise ValueError(f"markers of {name!r}: found {len(found)} pairs, want 1")
+    return found[0][1]
+
+
+def replace(text: str, name: str, body: str) -> str:
+    committed(text, name)
+    return _pattern(name).sub(lambda m: m.group(1) + body.rstrip("\n") + "\n" + m.group(3), text)
+
+
+def generate(block: Block) -> str | None:
+    """The block's text, or None (with the reason printed) where its files are absent."""
+    try:
+        return block.render().rstrip("\n") + "\n"
+    except Missing as why:
+        print(f"{block.document} {block.name}: skipped ({why}; left as committed)", file=sys.stderr)
+        return None
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.docs_tables", description=__doc__.splitlines()[0]
+    )
+    parser.add_argument("--check", action="store_true", help="compare only; exit 1 if a table differs")
+    args = parser.parse_args(argv)
+    texts = {b.document: (ROOT / b.document).read_text() for b in BLOCKS}
+    stale = []
+    for block in BLOCKS:
+        body = generate(block)
+        if body is None:
+            continue
+        if committed(texts[block.document], block.name) != body:
+            stale.append(f"{block.document} {block.name}")
+            texts[block.document] = replace(texts[block.document], block.name, body)
+    if args.check:
+        for line in stale:
+            print(f"differs from what the files give: {line}", file=sys.stderr)
+        return 1 if stale else 0
+    for document, text in texts.items():
+        if (ROOT / document).read_text() != text:
+            (ROOT / document).write_text(text)
+            print(f"wrote {document}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,62 @@
+"""The tables in README.md and docs/ are what `python -m benchmarks.docs_tables` writes from the results."""
+
+from pathlib import Path
+
+import pytest
+
+from benchmarks import docs_tables
+
+ROOT = Path(__file__).resolve().parents[1]
+IDS = [f"{b.document}:{b.name}" for b in docs_tables.BLOCKS]
+
+
+@pytest.mark.parametrize("block", docs_tables.BLOCKS, ids=IDS)
+def test_generated_table_matches_its_files(block):
+    text = (ROOT / block.document).read_text()
+    committed = docs_tables.committed(text, block.name)  # the markers are there, once
+    try:
+        expected = block.render().rstrip("\n") + "\n"
+    except docs_tables.Missing as why:
+        pytest.skip(f"{why}: run `python -m benchmarks.docs_tables` once it is committed")
+    assert committed == expected, (
+        f"{block.document} {block.name} differs from its results files: "
+        "run `python -m benchmarks.docs_tables`"
+    )
+
+
+def test_every_marker_belongs_to_a_block():
+    known = {(b.document, b.name) for b in docs_tables.BLOCKS}
+    for path in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        text = path.read_text()
+        document = str(path.relative_to(ROOT))
+        names = docs_tables.MARKER.findall(text)
+        assert {(document, n) for n in names} <= known, document
+        assert text.count("<!-- generated:") == text.count("<!-- end:"), document
+
+
+def test_readme_stays_under_10_kb():
+    assert len((ROOT / "README.md").read_bytes()) < 10 * 1024
+
+
+def test_equal_cost_reads_the_histories():
+    record = {
+        "stationarity": {
+            "histories": {
+                "ours": {"cost": [10.0, 6.0, 5.0]},
+                "diffilqrax": {"cost": [10.0, 8.0, 6.5, 5.5, 4.0]},
+            }
+        },
+        "ours": {"solve": {"median_s": 3.0}, "iterations": 2},
+        "diffilqrax": {"time_per_iteration_in_solve_s": 0.5},
+    }
+    eq = docs_tables.equal_cost(record)
+    # The worse final cost is ours (5.0): diffilqrax reaches it at its iteration 4.
+    assert eq == {"level": 5.0, "ours_iterations": 2, "theirs_iterations": 4, "ours_s": 3.0, "theirs_s": 2.0}
+
+
+def test_formatting():
+    assert (
+        docs_tables.ms({"median_s": 0.0097, "min_s": 0.0088, "max_s": 0.013, "repeats": 5})
+        == "9.70 [8.80, 13.0] (5)"
+    )
+    assert docs_tables.ratio(176.98) == "177x" and docs_tables.ratio(1.44) == "1.4x"
