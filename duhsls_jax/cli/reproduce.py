@@ -28,6 +28,7 @@ def run(args, progress) -> int:
 
     import numpy as np
 
+    from .. import provenance
     from ..studies import montecarlo, reproduce
 
     config = reproduce.QUICK if args.quick else reproduce.ReproduceConfig()
@@ -52,15 +53,17 @@ def run(args, progress) -> int:
             montecarlo.claim_folder(folders[mode], sweep, montecarlo.settings_hash(sweep, np.float64),
                                     args.overwrite)
 
+    started = provenance.start()  # the checkout as this command found it, before it writes anything
+
     def run_montecarlo(out_dir):
         return reproduce.montecarlo_results({
             mode: montecarlo.run_sweep(sweep, out_dir / mode.replace("-", "_"), progress=progress,
-                                       overwrite=args.overwrite)
+                                       overwrite=args.overwrite, started=provenance.start(git=started.git))
             for mode, sweep in sweeps.items()})
 
     try:
         results = reproduce.run_reproduce(args.out, config, montecarlo_runner=run_montecarlo,
-                                          progress=progress)
+                                          progress=progress, started=started)
     except RuntimeError as error:
         say(f"duhsls reproduce: {error}")
         return FAILED

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 
+from .. import provenance
 from ..studies.files import save_npz, write_json
 from .common import NOT_CONVERGED, OK, count, output_folder, positive, say
 
@@ -65,6 +66,7 @@ def run(args, progress) -> int:
         ) if args.show_iterations else None,
     )
     out = output_folder(args.out)
+    started = provenance.start()
     say(f"solve: {args.scenario}, {problem.control_ref.shape[0]} steps, init {args.init}, "
         f"variant {args.variant}, control_ref {args.control_ref}")
     initial = jax.block_until_ready(ilqr.initial_guess(problem, args.init, config))
@@ -77,6 +79,7 @@ def run(args, progress) -> int:
     solve_s = time.perf_counter() - start
     report = solution_report(problem, config, solution, compile_s, solve_s)
     report["init"] = args.init
+    report["provenance"] = provenance.finish(started, output_dir=out)
     write_json(out / "solution.json", report)
     save_npz(
         out / "solution.npz",

@@ -46,6 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
 
+from ... import provenance
 from ...control import ilqr
 from .. import run_folder
 from ..files import strict_json
@@ -187,7 +188,8 @@ def solve_summary(runs: dict) -> dict:
 
 
 def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None = None, devices=None,
-              dtype=None, after_chunk=None, overwrite: bool = False, recompute_corrupt: bool = False) -> dict:
+              dtype=None, after_chunk=None, overwrite: bool = False, recompute_corrupt: bool = False,
+              started: provenance.Started | None = None) -> dict:
     """Run (or resume) the sweep, write its files to `out_dir` and return the montecarlo.json content.
 
     Args:
@@ -202,6 +204,8 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
             `out_dir` (without it such a folder is refused: `claim_folder`).
         recompute_corrupt: compute a chunk or design file that cannot be
             read again (without it a corrupt file raises ValueError naming it).
+        started: `provenance.start()` of the command this sweep is part of
+            (its git state is recorded); default: now.
 
     The output folder is locked while the sweep runs (by the writing
     process, `run_folder.lock`): a second sweep into it raises ValueError.
@@ -224,9 +228,11 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
         (`solve_summary` of the mass's runs)}}, "timing_s": {design (the
         designs' wall clock, compile apart), compile, simulate, total (s);
         per-mass and redesign modes also design_compile, included in
-        compile}}. NaN is written as null.
+        compile}}, "provenance" (`provenance.finish`: commit, versions,
+        machine, load average, date, command). NaN is written as null.
     """
     total_start = time.perf_counter()
+    started = started or provenance.start()
     dtype = np.dtype(dtype or jnp.result_type(float))
     devices = list(jax.devices() if devices is None else devices)
     mesh = Mesh(np.array(devices), ("batch",))
@@ -270,6 +276,7 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
         runs = {k: np.concatenate([r[k] for r in results]) for k in RunMetrics._fields}
         timing["total"] = time.perf_counter() - total_start
         report = _report(config, runs, designs, folder.digest, dtype, devices, timing)
+        report["provenance"] = provenance.finish(started, output_dir=out)
         if writer:
             write_outputs(out, config, runs, states0, masses, report)
     return report

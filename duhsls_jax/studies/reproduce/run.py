@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ... import provenance
 from ...control import ilqr
 from ...control.cost import CostWeights, paper_weights
 from ...control.lqr import design_lqr, lqr_policy
@@ -427,7 +428,8 @@ def montecarlo_results(reports: dict) -> dict:
 
 
 def run_reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, montecarlo_runner=None,
-                  progress: ProgressCallback | None = None) -> dict:
+                  progress: ProgressCallback | None = None,
+                  started: provenance.Started | None = None) -> dict:
     """Run every stage, writing results.json after each; returns the results.
 
     Args:
@@ -436,6 +438,8 @@ def run_reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, monte
         montecarlo_runner: `f(out_dir) -> dict` for the sweep stage (`montecarlo_results` of
             the sweeps), or None.
         progress: called with a `ProgressEvent` as each stage starts and ends.
+        started: `provenance.start()` of the calling command (default: now);
+            results.json's `provenance` block is finished at each save.
 
     Raises:
         RuntimeError: after writing what it has, when a stage failed.
@@ -445,8 +449,10 @@ def run_reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, monte
     figures.mkdir(parents=True, exist_ok=True)
     params = Params()
     results = {"settings": _settings(config), "timing_s": {}, "failed_stages": []}
+    started = started or provenance.start()
 
     def save():
+        results["provenance"] = provenance.finish(started, output_dir=out)
         write_json(out / "results.json", results)
         write_text(out / "report.md", report_markdown(results))
 

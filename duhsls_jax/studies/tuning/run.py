@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ... import provenance
 from ...control import ilqr
 from ...control.ilqr.gradient import GRADIENTS, design
 from ...control.ilqr.kkt import UNVERIFIED
@@ -409,7 +410,8 @@ class _Steps:
 
 
 def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | None = None,
-               overwrite: bool = False, recompute_corrupt: bool = False) -> dict:
+               overwrite: bool = False, recompute_corrupt: bool = False,
+               started: provenance.Started | None = None) -> dict:
     """Tune the weights, evaluate them held out, write DIR/tuning.json, objective.png, summary.md.
 
     A checkpoint (checkpoint.npz: the optimiser's whole state, one file
@@ -424,15 +426,19 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
     Returns the dict written to tuning.json: `weights` (Q, R, F diagonals,
     the best found), `history`, `heldout.<case>.<paper|tuned>` and
     `heldout.total.<paper|tuned>`, `settings`, `settings_hash`, `timing_s`,
-    `solver_status`, `resumed_from_step`.
+    `solver_status`, `resumed_from_step`, `provenance` (`provenance.finish`:
+    commit, versions, machine, load average, date, command; `started`, the
+    `provenance.start()` of the calling command, defaults to now).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    started = started or provenance.start()
     with run_folder.lock(out):
-        return _tune(config, out, progress, overwrite, recompute_corrupt)
+        return _tune(config, out, progress, overwrite, recompute_corrupt, started)
 
 
-def _tune(config: TuningConfig, out: Path, progress, overwrite: bool, recompute_corrupt: bool) -> dict:
+def _tune(config: TuningConfig, out: Path, progress, overwrite: bool, recompute_corrupt: bool,
+          started: provenance.Started) -> dict:
     start = time.perf_counter()
     params = Params()
     solver = config.solver()
@@ -487,6 +493,7 @@ def _tune(config: TuningConfig, out: Path, progress, overwrite: bool, recompute_
             "total": time.perf_counter() - start,
         },
     }
+    result["provenance"] = provenance.finish(started, output_dir=out)
     write_json(out / "tuning.json", result)
     _plot_objective(history, out / "objective.png")
     write_text(out / "summary.md", _summary(result))
