@@ -54,8 +54,8 @@ HU_LEVELS = (1e3, 1e2, 1e1, 1.0, 1e-1, 1e-2, 1e-3, 1e-4, 1e-6)
 
 
 def gauss_newton_config(max_iterations: int = 1000) -> ilqr.ILQRConfig:
-    return ilqr.ILQRConfig(ts=TS, enforce_limits=False, control_curvature=False, stationarity_check=False,
-                           tolerance=1e-12, max_iterations=max_iterations)
+    return ilqr.ILQRConfig.gauss_newton(ts=TS, enforce_limits=False, tolerance=1e-12,
+                                        max_iterations=max_iterations)
 
 
 def _solution_record(solution, solve_s=None) -> dict[str, Any]:

@@ -31,6 +31,24 @@ def check_count(name: str, value) -> None:
         raise ValueError(f"{name} = {value!r} must be a whole number >= 1")
 
 
+def horizon_steps(duration: float, ts: float, at_least: int = 1) -> int:
+    """The sampling steps N = round(duration / ts) of a horizon of `duration` s sampled every `ts` s.
+
+    The one check of a study's horizon (scenarios, Monte Carlo, tuning,
+    reproduce): a positive sampling time and at least `at_least` steps.
+
+    Raises:
+        ValueError: ts is not > 0, or the horizon holds fewer than `at_least` steps.
+    """
+    if not ts > 0:
+        raise ValueError(f"time step ts = {ts!r} s must be > 0")
+    ratio = duration / ts
+    if not (np.isfinite(ratio) and round(ratio) >= at_least):
+        raise ValueError(f"duration = {duration} s and ts = {ts} s must give at least {at_least} whole "
+                         f"step(s): duration / ts = {ratio:g}")
+    return int(round(ratio))
+
+
 def check_finite(name: str, value) -> None:
     """Raise ValueError naming the first non-finite entry of a concrete array."""
     if not is_concrete(value):

@@ -52,14 +52,13 @@ def run(args, progress) -> int:
         args.scenario, duration=args.duration, ts=args.ts, params=params, control_ref=args.control_ref,
         dtype=jnp.dtype(args.dtype),
     )
-    config = ilqr.ILQRConfig(
+    preset = ilqr.ILQRConfig.gauss_newton if args.gauss_newton else ilqr.ILQRConfig
+    config = preset(
         ts=args.ts,
         integrator=args.integrator,
         variant=args.variant,
         max_iterations=args.max_iterations,
         tolerance=args.tolerance,
-        control_curvature=not args.gauss_newton,
-        stationarity_check=not args.gauss_newton,
         on_iteration=(lambda attempt, cost, status: notify(
             progress, "solve", int(attempt), args.max_iterations, "iteration", f"J = {float(cost):.6g}")
         ) if args.show_iterations else None,

@@ -14,6 +14,7 @@ from ..control.cost import CONTROL_REFERENCES, CostWeights, paper_weights
 from ..control.ilqr import ILQRProblem
 from ..model.dynamics import hover_control
 from ..model.params import DEG, Params, control_limits
+from ..validation import horizon_steps
 
 HOVER_COMMAND = (15.0, 5.0)  # m, Section 4.1
 TRACKING_PERIOD = 50.0  # s: x = 12 sin(pi t / 25), y = 5 + 5 cos(pi t / 25)
@@ -91,11 +92,7 @@ def scenario_problem(
     """
     if name not in SCENARIOS:
         raise ValueError(f"scenario {name!r} is unknown: use one of {SCENARIOS}")
-    if not ts > 0:
-        raise ValueError(f"time step ts = {ts!r} s must be > 0")
-    steps = int(round(duration / ts))
-    if steps < 1:
-        raise ValueError(f"duration = {duration} s is shorter than one step of ts = {ts} s")
+    steps = horizon_steps(duration, ts)
     dtype = dtype or jnp.result_type(float)
     params = params or Params()
     weights = weights or paper_weights(dtype=dtype)

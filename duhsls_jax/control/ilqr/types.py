@@ -182,6 +182,16 @@ class ILQRConfig:
         """The design model's discrete dynamics F_d (no wind)."""
         return self.dynamics or model_step(self.ts, self.integrator)
 
+    @classmethod
+    def gauss_newton(cls, **settings) -> ILQRConfig:
+        """The paper's Gauss-Newton iLQR and Step 5 stop: no `control_curvature`, no `stationarity_check`.
+
+        `settings` are the other fields (ts, tolerance, ...). Examples:
+            >>> ILQRConfig.gauss_newton(ts=0.01).control_curvature
+            False
+        """
+        return cls(control_curvature=False, stationarity_check=False, **settings)
+
 
 class ILQRSolution(NamedTuple):
     """The result of `solve`; `status` is never hidden: check it."""

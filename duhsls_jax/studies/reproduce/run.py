@@ -27,6 +27,7 @@ from ...model.dynamics import hover_control, hover_state
 from ...model.params import Params
 from ...model.simulation import simulate
 from ...model.wind import paper_wind_profiles
+from ...validation import horizon_steps
 from .. import metrics, plotting, scenarios
 from ..files import write_json, write_text
 from ..montecarlo.permass import continuation_guess
@@ -78,8 +79,7 @@ class ReproduceConfig:
     def __post_init__(self):
         if self.weights is not None:
             check_weight_diagonals(self.weights)
-        if not self.ts > 0 or self.steps < 1:
-            raise ValueError(f"duration = {self.duration} s and ts = {self.ts} s give no whole step")
+        horizon_steps(self.duration, self.ts)
         for name in ("tracking_steady_s", "wind_window_s"):
             if not 0 <= getattr(self, name) < self.duration:
                 raise ValueError(
@@ -88,7 +88,7 @@ class ReproduceConfig:
 
     @property
     def steps(self) -> int:
-        return int(round(self.duration / self.ts))
+        return horizon_steps(self.duration, self.ts)
 
     def cost_weights(self) -> CostWeights:
         """The designs' weights: the paper's (F = terminal_scale * Q) or `weights`."""
@@ -96,7 +96,8 @@ class ReproduceConfig:
             return paper_weights(self.terminal_scale)
         return CostWeights(*(jnp.diag(jnp.asarray(self.weights[k], dtype=float)) for k in ("Q", "R", "F")))
 
-    def ilqr_config(self) -> ilqr.ILQRConfig:
+    def solver(self) -> ilqr.ILQRConfig:
+        """The iLQR settings of every stage's designs."""
         return ilqr.ILQRConfig(
             ts=self.ts,
             integrator=self.integrator,
@@ -135,7 +136,7 @@ def _problem(name, config: ReproduceConfig, params: Params):
 def _design(name, config: ReproduceConfig, params: Params):
     """The iLQR solution, the LQR controller and the problem for one scenario."""
     problem = _problem(name, config, params)
-    ilqr_config = config.ilqr_config()
+    ilqr_config = config.solver()
     initial = ilqr.initial_guess(problem, "lqr", ilqr_config)
     start = time.perf_counter()
     solution = jax.block_until_ready(ilqr.solve(problem, initial, ilqr_config))
@@ -246,7 +247,7 @@ def stage_payload(config, out, design):
     the design model, warm-started from the 300 kg design.
     """
     problem, solution = design
-    ilqr_config = config.ilqr_config()
+    ilqr_config = config.solver()
     runs, aware_runs, result = {}, {}, {}
     for mass in (240, 300, 380):
         plant = problem.params.replace(m3=float(mass))
@@ -302,7 +303,7 @@ def stage_wind(config, out, design):
     one compiled solve for every profile), warm-started from the no-wind one.
     """
     problem, solution = design
-    base = config.ilqr_config()
+    base = config.solver()
     windy_model = Discretisation(TabulatedWindField(), base.ts, base.integrator)
     aware_config = dataclasses.replace(base, dynamics=windy_model)
     runs, aware_runs, result = {}, {}, {}

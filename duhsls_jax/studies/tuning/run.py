@@ -30,6 +30,7 @@ from ...control.ilqr.gradient import GRADIENTS, design
 from ...control.ilqr.kkt import KKT_TOLERANCE, UNVERIFIED
 from ...model.params import DEG, Params
 from ...model.wind import paper_wind_profiles
+from ...validation import horizon_steps
 from .. import scenarios
 from ..files import load_json, save_npz, strict_json, write_json, write_text
 from ..progress import ProgressCallback, notify
@@ -119,10 +120,10 @@ class TuningConfig:
             raise ValueError(f"gradient {self.gradient!r} is unknown: use one of {GRADIENTS}")
         if self.unverified not in UNVERIFIED:
             raise ValueError(f"unverified {self.unverified!r} is unknown: use one of {UNVERIFIED}")
-        if not self.ts > 0 or int(round(self.duration / self.ts)) < 2:
-            raise ValueError(f"duration {self.duration} s must hold at least two steps of ts {self.ts} s")
+        horizon_steps(self.duration, self.ts, at_least=2)
 
     def solver(self) -> ilqr.ILQRConfig:
+        """The iLQR settings of the designs ("unrolled": `unrolled_iterations` of them)."""
         iterations = self.max_iterations if self.gradient == "implicit" else self.unrolled_iterations
         return ilqr.ILQRConfig(ts=self.ts, integrator=self.integrator, max_iterations=iterations,
                                tolerance=self.tolerance)
