@@ -23,7 +23,6 @@ from duhsls_jax.model.simulation import simulate
 from duhsls_jax.studies import metrics, scenarios
 from duhsls_jax.studies import montecarlo as mc
 from duhsls_jax.studies.montecarlo import batch as sweep_batch
-from duhsls_jax.studies.montecarlo import config as sweep_config
 from duhsls_jax.studies.montecarlo import report as sweep_report
 
 # 2 s at Ts = 0.05 s (40 steps), 3 masses x 3 runs in chunks of 4: the last chunk is padded. The
@@ -118,7 +117,7 @@ def test_batched_sweep_equals_python_loop(config, design, sweep):
 @pytest.mark.extended  # one more compile; the Python-loop test already checks the sharded path
 def test_mesh_of_one_device_equals_plain_vmap(config, design):
     states, masses = mc.initial_states(config), mc.run_masses(config)
-    batch = jax.jit(lambda *a: sweep_batch.run_batch(config, sweep_config.solver_config(config), *a))
+    batch = jax.jit(lambda *a: sweep_batch.run_batch(config, config.solver(), *a))
     plain = batch(design, jnp.asarray(states), jnp.asarray(masses), config.params, mc.window_steps(config))
     sharded = mc.evaluate_runs(config, states, masses, design=design, devices=jax.devices()[:1])
     for key in FIELDS:
@@ -231,7 +230,7 @@ def test_interrupt_and_resume_lose_nothing(config, sweep, tmp_path):
     other = mc.SweepConfig(**SMALL | dict(seed=5))
     assert mc.settings_hash(other, np.float64) != mc.settings_hash(config, np.float64)
     # A new verdict threshold re-classifies the stored runs without recomputing them.
-    strict = mc.SweepConfig(**SMALL | dict(marginal_position_error_m=1e-9))
+    strict = mc.SweepConfig(**SMALL | dict(verdict=mc.VerdictThresholds(marginal_position_error_m=1e-9)))
     assert mc.settings_hash(strict, np.float64) == mc.settings_hash(config, np.float64)
     reclassified = mc.run_sweep(strict, tmp_path)
     assert reclassified["timing_s"]["simulate"] == 0.0
@@ -297,12 +296,12 @@ def test_redesign_solves_on_one_core_each_linearise_in_short_chunks():
     cpu, gpu = argparse.Namespace(platform="cpu"), argparse.Namespace(platform="gpu")
     default = ilqr.ILQRConfig().linearize_chunk
     assert default == 1024
-    assert sweep_config.solver_config(config).linearize_chunk == default
-    assert sweep_config.solver_config(config, [cpu]).linearize_chunk == default
-    assert sweep_config.solver_config(config, [cpu, cpu]).linearize_chunk == 256
-    assert sweep_config.solver_config(config, [gpu, gpu]).linearize_chunk == default
-    assert sweep_config.solver_config(config).tolerance == config.tolerance
-    assert sweep_config.solver_config(config, tolerance=1e-5).tolerance == 1e-5
+    assert config.solver().linearize_chunk == default
+    assert config.solver([cpu]).linearize_chunk == default
+    assert config.solver([cpu, cpu]).linearize_chunk == 256
+    assert config.solver([gpu, gpu]).linearize_chunk == default
+    assert config.solver().tolerance == config.tolerance
+    assert config.solver(tolerance=1e-5).tolerance == 1e-5
     for bad in (dict(redesign_batch_size=0), dict(redesign_init="cold"), dict(redesign_tolerance=0.0)):
         with pytest.raises(ValueError):
             dataclasses.replace(config, **bad)

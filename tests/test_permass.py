@@ -179,11 +179,12 @@ def test_verdict_rules_on_made_runs(config):
     assert (row["status"], row["verdict_rule"]) == ("offset", "position_offset")
     assert row["rules"] == {"position_offset": 1, "settled": 1} and row["counts"]["offset"] == 1
     # The thresholds re-classify stored metrics: they stay out of the settings hash.
-    loose = dataclasses.replace(one, settled_position_error_m=1.0, settled_angle_error_deg=5.0)
+    loose = dataclasses.replace(one, verdict=mc.VerdictThresholds(settled_position_error_m=1.0,
+                                                                  settled_angle_error_deg=5.0))
     assert mc.settings_hash(loose, np.float64) == mc.settings_hash(one, np.float64)
     assert mc.summarise(loose, two)["300"]["status"] == "stable"
     with pytest.raises(ValueError, match="settled_position_error_m"):
-        dataclasses.replace(one, settled_position_error_m=0.0)
+        mc.VerdictThresholds(settled_position_error_m=0.0)
 
 
 class _Interrupt(Exception):
@@ -274,7 +275,7 @@ def loop_solves(redesign_config, designs):
     """The feasible runs (0-5) solved one by one, as a Python loop would: from their mass's design (warm)
     and from their own LQR guess (cold), with the sweep's solver settings."""
     solved = designs[0]
-    solver = sweep_config.solver_config(redesign_config, tolerance=redesign_config.redesign_tolerance)
+    solver = redesign_config.solver(tolerance=redesign_config.redesign_tolerance)
     lqr_guess = jax.jit(ilqr.initial_guess, static_argnames=("method", "config"))
     states, masses = mc.initial_states(redesign_config), mc.run_masses(redesign_config)
     warm, cold = [], []

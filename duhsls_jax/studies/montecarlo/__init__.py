@@ -1,13 +1,13 @@
 """The Monte Carlo payload-mass sweep of Section 4.1 (Table 6, Figure 12): settings, designs, runs, report.
 
-`config` holds a sweep's settings and draws, `permass` the per-mass mode's
+`config` holds a sweep's settings and draws, `tables` its per-run metrics
+and verdict rules (each declared once), `permass` the per-mass mode's
 designs (one per payload mass, by continuation), `batch` evaluates runs
 batched and sharded over devices, `report` turns per-run metrics into
 verdicts, statistics, Table 6 and Figure 12, and `run` runs or resumes a
 whole sweep chunk by chunk (docs/montecarlo.md).
 """
 
-from .batch import RunMetrics as RunMetrics
 from .batch import evaluate_runs as evaluate_runs
 from .batch import redesign as redesign
 from .batch import window_steps as window_steps
@@ -15,6 +15,7 @@ from .config import MODES as MODES
 from .config import PAPER_MASSES as PAPER_MASSES
 from .config import REDESIGN_INITS as REDESIGN_INITS
 from .config import SweepConfig as SweepConfig
+from .config import VerdictThresholds as VerdictThresholds
 from .config import design_nominal as design_nominal
 from .config import disturbance_half_widths as disturbance_half_widths
 from .config import initial_states as initial_states
@@ -28,8 +29,6 @@ from .permass import design_summary as design_summary
 from .permass import infeasibility as infeasibility
 from .permass import select_design as select_design
 from .permass import solve_designs as solve_designs
-from .report import RULES as RULES
-from .report import VERDICTS as VERDICTS
 from .report import classify_runs as classify_runs
 from .report import rule_descriptions as rule_descriptions
 from .report import summarise as summarise
@@ -39,8 +38,15 @@ from .run import claim_folder as claim_folder
 from .run import run_sweep as run_sweep
 from .run import settings_hash as settings_hash
 from .run import solve_summary as solve_summary
+from .tables import METRICS as METRICS
+from .tables import RULES as RULES
+from .tables import VERDICTS as VERDICTS
+from .tables import Metric as Metric
+from .tables import Rule as Rule
+from .tables import RunMetrics as RunMetrics
 
 __all__ = [
+    "METRICS",
     "MODES",
     "PAPER_MASSES",
     "REDESIGN_INITS",
@@ -48,8 +54,11 @@ __all__ = [
     "VERDICTS",
     "ChainPlan",
     "MassDesigns",
+    "Metric",
+    "Rule",
     "RunMetrics",
     "SweepConfig",
+    "VerdictThresholds",
     "chain_plan",
     "claim_folder",
     "classify_runs",

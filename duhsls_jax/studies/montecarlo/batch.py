@@ -20,7 +20,6 @@ INFEASIBLE with 0 iterations.
 from __future__ import annotations
 
 import time
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -30,47 +29,9 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from ...control import ilqr
 from ...model.params import max_payload
 from ...model.simulation import simulate_unchecked
-from .. import metrics
-from .config import SweepConfig, design_nominal, run_problem, solver_config
+from .config import SweepConfig, design_nominal, run_problem
 from .permass import MassDesigns, continuation_guess, design_index, select_design, solve_designs
-
-_ANGLES = slice(2, 7)  # eps, theta1, theta2, eta1, eta2 in the state
-_THETA1 = 3
-
-
-class RunMetrics(NamedTuple):
-    """Per-run results (leading axis: runs), computed inside the batch."""
-
-    position_error_m: jnp.ndarray  # e_p = |(x_s, y_s)_N - command| (Eq. 36), m
-    theta1_error_deg: jnp.ndarray  # |theta1_N|, deg
-    max_thrust_N: jnp.ndarray  # (.., 2) largest applied P1, P2, N
-    max_angle_deg: jnp.ndarray  # largest |eps|, |theta_i|, |eta_i| over the run, deg
-    saturation_fraction: jnp.ndarray  # share of the last window's samples with a thrust at P_max
-    saturated: jnp.ndarray  # bool: a thrust at P_min or P_max at some sample
-    diverged: jnp.ndarray  # bool: a non-finite state
-    converged: jnp.ndarray  # bool: the iLQR behind the run's law converged
-    solver_status: jnp.ndarray  # ilqr status code of that design
-    solver_iterations: jnp.ndarray  # its accepted iterations
-
-
-def _run_metrics(run, params, command_xy, window, solution) -> RunMetrics:
-    thrusts = run.controls[:, :2]
-    at_max = jnp.any(thrusts >= params.thrust_max, axis=1)
-    in_window = jnp.arange(thrusts.shape[0]) >= thrusts.shape[0] - window
-    late_at_max = (at_max & in_window).astype(thrusts.dtype)
-    at_limit = at_max | jnp.any(thrusts <= params.thrust_min, axis=1)
-    return RunMetrics(
-        position_error_m=metrics.terminal_position_error(run.states, command_xy),
-        theta1_error_deg=jnp.degrees(metrics.terminal_angle_error(run.states, _THETA1)),
-        max_thrust_N=jnp.max(thrusts, axis=0),
-        max_angle_deg=jnp.degrees(jnp.max(jnp.abs(run.states[:, _ANGLES]))),
-        saturation_fraction=jnp.sum(late_at_max) / jnp.asarray(window, thrusts.dtype),
-        saturated=jnp.any(at_limit),
-        diverged=~jnp.all(jnp.isfinite(run.states)),
-        converged=solution.status == ilqr.SolverStatus.CONVERGED,
-        solver_status=solution.status,
-        solver_iterations=solution.iterations,
-    )
+from .tables import FlownRun, RunMetrics, run_metrics
 
 
 def window_steps(config: SweepConfig) -> int:
@@ -120,10 +81,10 @@ def redesign(config: SweepConfig, solver: ilqr.ILQRConfig, problem: ilqr.ILQRPro
 
 
 def run_batch(config: SweepConfig, solver: ilqr.ILQRConfig, design, initial_state, payload_mass, base_params,
-           window):
-    """Metrics of a batch of runs: mapped over initial_state (B, 14) and payload_mass (B,).
+           window) -> RunMetrics:
+    """Metrics (`tables.METRICS`) of a batch of runs: mapped over initial_state (B, 14) and payload_mass (B,).
 
-    `solver`: the redesign solves' settings (`config.solver_config` with
+    `solver`: the redesign solves' settings (`SweepConfig.solver` with
     `config.redesign_tolerance`).
     `design`: the robust mode's `ILQRSolution`, the per-mass and redesign
     modes' `permass.MassDesigns` (per-mass: each run flies the design of its
@@ -147,7 +108,7 @@ def run_batch(config: SweepConfig, solver: ilqr.ILQRConfig, design, initial_stat
             solution = redesign(config, solver, problem, design)
         run = simulate_unchecked(ilqr.ilqr_policy(solution), x0, p, steps=config.steps, dt=config.ts,
                                  wind=None, substeps=1, method=config.integrator)
-        return _run_metrics(run, p, problem.reference[-1, :2], window, solution)
+        return run_metrics(FlownRun(run.states, run.controls, p, problem.reference[-1, :2], window, solution))
 
     if config.mode != "redesign":
         return jax.vmap(one)(initial_state, payload_mass)
@@ -183,7 +144,7 @@ def _compiled_batch(config, mesh, args):
     # all-gather in the program made the devices that finish first wait for
     # the others inside XLA, and XLA's CPU runtime aborts the process after
     # 40 s of such waiting (`_to_host`).
-    solver = solver_config(config, list(mesh.devices.flat), tolerance=config.redesign_tolerance)
+    solver = config.solver(list(mesh.devices.flat), tolerance=config.redesign_tolerance)
     per_device = jax.shard_map(lambda *a: run_batch(config, solver, *a), mesh=mesh, check_vma=False,
                                in_specs=(PartitionSpec(), PartitionSpec("batch"), PartitionSpec("batch"),
                                          PartitionSpec(), PartitionSpec()),

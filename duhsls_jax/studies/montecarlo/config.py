@@ -18,6 +18,7 @@ Modes:
   solved in mass order by continuation (`permass`); the runs of a mass fly
   that mass's design as the robust mode flies its one design.
 
+`VerdictThresholds` holds the thresholds of the verdict rules (`tables.RULES`);
 `batch` evaluates the runs, `run.run_sweep` runs a whole sweep.
 """
 
@@ -30,12 +31,52 @@ import numpy as np
 
 from ...control import ilqr
 from ...model.params import DEG, Params
-from ...validation import check_count
+from ...validation import check_count, horizon_steps
 from .. import scenarios
 
 MODES = ("robust", "redesign", "per-mass")
 REDESIGN_INITS = ("design", "lqr", "hover")
 PAPER_MASSES = tuple(float(m) for m in range(200, 541, 10))  # 35 conditions, kg
+
+
+@dataclasses.dataclass(frozen=True)
+class VerdictThresholds:
+    """The thresholds of the verdict rules (`tables.RULES`), per run. Units: m, deg, fraction.
+
+    Verdicts are made from the stored per-run metrics, so these stay out of
+    the settings hash (`SweepConfig.hashed_settings`): a new threshold
+    re-classifies stored runs without rerunning them.
+    - unstable: a non-finite state (`diverged`), or |eps|, |theta_i| or
+      |eta_i| above `unstable_angle_deg` (90: tumbled) at any time, or a
+      terminal position error above `unstable_position_error_m` (20 m: the
+      load is lost; the Table 4 start is 11.2 m from the command);
+    - marginally stable: not unstable, and a thrust at P_max for more than
+      `marginal_saturation_fraction` (5 %) of the samples of the last
+      `SweepConfig.marginal_window_s` (10 s), or an angle above
+      `marginal_angle_deg` (60) at some time, or a terminal position error
+      above `marginal_position_error_m` (default inf: off);
+    - offset: none of the above, but the run ends farther than
+      `settled_position_error_m` (0.5 m) from its command or with |theta1|
+      above `settled_angle_error_deg` (2 deg);
+    - stable: settled within both.
+    A mass's verdict is its worst run's.
+    """
+
+    unstable_position_error_m: float = 20.0
+    unstable_angle_deg: float = 90.0
+    marginal_angle_deg: float = 60.0
+    marginal_position_error_m: float = math.inf
+    marginal_saturation_fraction: float = 0.05
+    settled_position_error_m: float = 0.5
+    settled_angle_error_deg: float = 2.0
+
+    def __post_init__(self):
+        if not self.marginal_saturation_fraction >= 0:
+            raise ValueError(f"marginal_saturation_fraction = {self.marginal_saturation_fraction!r} must be "
+                             ">= 0")
+        for name, value in dataclasses.asdict(self).items():
+            if name != "marginal_saturation_fraction" and not value > 0:
+                raise ValueError(f"{name} = {value!r} must be > 0")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,22 +89,10 @@ class SweepConfig:
     +-`velocity_disturbance_m_s` on the load velocity and
     +-`angular_rate_disturbance_deg_s` on the five angle rates.
 
-    Verdict rule, per run (thresholds are fields; they stay out of the
-    settings hash, so a new threshold re-classifies stored runs):
-    - unstable: a non-finite state (`diverged`), or |eps|, |theta_i| or
-      |eta_i| above `unstable_angle_deg` (90: tumbled) at any time, or a
-      terminal position error above `unstable_position_error_m` (20 m: the
-      load is lost; the Table 4 start is 11.2 m from the command);
-    - marginally stable: not unstable, and a thrust at P_max for more than
-      `marginal_saturation_fraction` (5 %) of the samples of the last
-      `marginal_window_s` (10 s), or an angle above `marginal_angle_deg`
-      (60) at some time, or a terminal position error above
-      `marginal_position_error_m` (default inf: off);
-    - offset: none of the above, but the run ends farther than
-      `settled_position_error_m` (0.5 m) from its command or with |theta1|
-      above `settled_angle_error_deg` (2 deg);
-    - stable: settled within both.
-    A mass's verdict is its worst run's (`report.RULES` names each rule).
+    Verdicts: `verdict` holds the rules' thresholds (`VerdictThresholds`,
+    left out of the settings hash); `marginal_window_s` (s) is the last
+    window of the saturation metric, measured inside the batch, so it is
+    hashed. `tables.RULES` names each rule.
 
     Attributes (others): `mode` one of `MODES`; `nominal_mass` the robust
     design's payload; `design_init` the initial guess of the robust design
@@ -112,14 +141,8 @@ class SweepConfig:
     angle_disturbance_deg: float = 2.0
     velocity_disturbance_m_s: float = 0.0
     angular_rate_disturbance_deg_s: float = 0.0
-    unstable_position_error_m: float = 20.0
-    unstable_angle_deg: float = 90.0
-    marginal_angle_deg: float = 60.0
-    marginal_position_error_m: float = math.inf
     marginal_window_s: float = 10.0
-    marginal_saturation_fraction: float = 0.05
-    settled_position_error_m: float = 0.5
-    settled_angle_error_deg: float = 2.0
+    verdict: VerdictThresholds = VerdictThresholds()
     params: Params = Params()
 
     def __post_init__(self):
@@ -136,29 +159,50 @@ class SweepConfig:
             raise ValueError(f"masses = {self.masses!r} must be a non-empty list of positive kg")
         for name in ("runs_per_mass", "chunk_size", "max_iterations", "redesign_batch_size"):
             check_count(name, getattr(self, name))
-        if not self.ts > 0 or self.steps < 1:
-            raise ValueError(f"duration = {self.duration} s and ts = {self.ts} s give no whole step")
-        for name in ("unstable_position_error_m", "unstable_angle_deg", "marginal_angle_deg",
-                     "marginal_position_error_m", "marginal_window_s", "nominal_mass",
-                     "settled_position_error_m", "settled_angle_error_deg", "tolerance",
-                     "redesign_tolerance"):
+        horizon_steps(self.duration, self.ts)
+        for name in ("marginal_window_s", "nominal_mass", "tolerance", "redesign_tolerance"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} = {getattr(self, name)!r} must be > 0")
         for name in ("position_disturbance_m", "angle_disturbance_deg", "velocity_disturbance_m_s",
-                     "angular_rate_disturbance_deg_s", "marginal_saturation_fraction"):
+                     "angular_rate_disturbance_deg_s"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} = {getattr(self, name)!r} must be >= 0")
 
     @property
     def steps(self) -> int:
-        return int(round(self.duration / self.ts))
+        return horizon_steps(self.duration, self.ts)
 
     @property
     def num_runs(self) -> int:
         return len(self.masses) * self.runs_per_mass
 
+    def hashed_settings(self) -> dict:
+        """The settings that shape the per-run results, as plain data: all but `verdict` (what is hashed)."""
+        settings = dataclasses.asdict(self) | {"masses": list(self.masses), "steps": self.steps}
+        del settings["verdict"]
+        return settings
+
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self) | {"masses": list(self.masses), "steps": self.steps}
+        """Every setting as plain data, flat (montecarlo.json's "settings"): the thresholds after the rest."""
+        return self.hashed_settings() | dataclasses.asdict(self.verdict)
+
+    def solver(self, devices=(), tolerance=None) -> ilqr.ILQRConfig:
+        """The iLQR settings of the sweep's designs; `devices`: the mesh a redesign solve runs on.
+
+        `tolerance` defaults to `tolerance` (the designs'); the redesign
+        mode's per-run solves pass `redesign_tolerance`. `gauss_newton`
+        selects `ILQRConfig.gauss_newton`.
+
+        On several CPU devices each solve has one core, where 256-step chunks
+        linearise fastest (`ILQRConfig.linearize_chunk`; measured:
+        four redesign runs at N = 5000 on two devices took 3.6-4.2 s with 256
+        against 4.0-4.7 s with the default 1024).
+        """
+        one_core_each = len(devices) > 1 and all(d.platform == "cpu" for d in devices)
+        preset = ilqr.ILQRConfig.gauss_newton if self.gauss_newton else ilqr.ILQRConfig
+        return preset(ts=self.ts, integrator=self.integrator, max_iterations=self.max_iterations,
+                      tolerance=self.tolerance if tolerance is None else tolerance,
+                      linearize_chunk=256 if one_core_each else ilqr.ILQRConfig.linearize_chunk)
 
 
 def run_masses(config: SweepConfig) -> np.ndarray:
@@ -193,28 +237,9 @@ def run_problem(config: SweepConfig, params: Params, initial_state=None, dtype=N
                                       initial_state=initial_state, dtype=dtype)
 
 
-def solver_config(config: SweepConfig, devices=(), tolerance=None) -> ilqr.ILQRConfig:
-    """The iLQR settings of the sweep's designs; `devices`: the mesh a redesign solve runs on, one per device.
-
-    `tolerance` defaults to `config.tolerance` (the designs'); the redesign
-    mode's per-run solves pass `config.redesign_tolerance`.
-
-    On several CPU devices each solve has one core, where 256-step chunks
-    linearise fastest (`ILQRConfig.linearize_chunk`; measured:
-    four redesign runs at N = 5000 on two devices took 3.6-4.2 s with 256
-    against 4.0-4.7 s with the default 1024).
-    """
-    one_core_each = len(devices) > 1 and all(d.platform == "cpu" for d in devices)
-    return ilqr.ILQRConfig(ts=config.ts, integrator=config.integrator, max_iterations=config.max_iterations,
-                           tolerance=config.tolerance if tolerance is None else tolerance,
-                           control_curvature=not config.gauss_newton,
-                           stationarity_check=not config.gauss_newton,
-                           linearize_chunk=256 if one_core_each else ilqr.ILQRConfig.linearize_chunk)
-
-
 def design_nominal(config: SweepConfig, dtype=None) -> ilqr.ILQRSolution:
     """The robust mode's single iLQR design: nominal payload, nominal initial state."""
     problem = run_problem(config, config.params.replace(m3=config.nominal_mass), dtype=dtype)
-    solver = solver_config(config)
+    solver = config.solver()
     return ilqr.solve(problem, ilqr.initial_guess(problem, config.design_init, solver), solver)
 

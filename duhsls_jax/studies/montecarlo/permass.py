@@ -33,7 +33,7 @@ from ...control import ilqr
 from ...model.dynamics import hover_control
 from ...model.params import Params, max_payload
 from ..progress import ProgressCallback, notify
-from .config import SweepConfig, run_problem, solver_config
+from .config import SweepConfig, run_problem
 
 
 class MassDesigns(NamedTuple):
@@ -204,7 +204,7 @@ def solve_designs(config: SweepConfig, dtype=None, progress: ProgressCallback | 
         ValueError: no mass is feasible (nothing to fly), or a problem the
             solver refuses (`ilqr.validate_problem`).
     """
-    solver = solver_config(config)
+    solver = config.solver()
     masses = sorted(set(config.masses))
     feasible = [m for m in masses if infeasibility(config.params.replace(m3=m)) is None]
     if not feasible:

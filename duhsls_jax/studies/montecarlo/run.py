@@ -54,10 +54,6 @@ from .config import SweepConfig, design_nominal, disturbance_half_widths, initia
 from .permass import MassDesigns, design_summary, solve_designs
 from .report import json_safe, rule_descriptions, summarise, write_outputs
 
-_VERDICT_ONLY = ("unstable_position_error_m", "unstable_angle_deg", "marginal_angle_deg",
-                 "marginal_position_error_m", "marginal_saturation_fraction", "settled_position_error_m",
-                 "settled_angle_error_deg")
-
 
 def settings_hash(config: SweepConfig, dtype) -> str:
     """Hash of everything that shapes the per-run results.
@@ -68,9 +64,8 @@ def settings_hash(config: SweepConfig, dtype) -> str:
     """
     from ... import __version__
 
-    settings = {k: v for k, v in config.to_dict().items() if k not in _VERDICT_ONLY}
-    text = json.dumps({"config": settings, "dtype": str(np.dtype(dtype)), "version": __version__},
-                      sort_keys=True)
+    text = json.dumps({"config": config.hashed_settings(), "dtype": str(np.dtype(dtype)),
+                       "version": __version__}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -122,7 +117,7 @@ def claim_folder(out: Path, config: SweepConfig, digest: str, overwrite: bool = 
         return
     report = out / "montecarlo.json"
     theirs = load_json(report, "the sweep report").get("settings", {}) if report.exists() else {}
-    ours = strict_json({k: v for k, v in config.to_dict().items() if k not in _VERDICT_ONLY})
+    ours = strict_json(config.hashed_settings())
     changed = sorted(k for k in ours if k in theirs and theirs[k] != ours[k])
     what = (f"differing: {', '.join(changed)}" if changed else
             f"files of another sweep: {', '.join(sorted(others)[:3])}{', ...' if len(others) > 3 else ''}")
