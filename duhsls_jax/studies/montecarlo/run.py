@@ -56,15 +56,6 @@ from .config import SweepConfig, design_nominal, disturbance_half_widths, initia
 from .permass import MassDesigns, design_summary, solve_designs
 from .report import rule_descriptions, summarise, write_outputs
 
-_VERDICT_ONLY = ("unstable_position_error_m", "unstable_angle_deg", "marginal_angle_deg",
-                 "marginal_position_error_m", "marginal_saturation_fraction", "settled_position_error_m",
-                 "settled_angle_error_deg")
-
-
-def _settings(config: SweepConfig) -> dict:
-    """The settings that shape the per-run results: the config without the verdict thresholds."""
-    return {k: v for k, v in config.to_dict().items() if k not in _VERDICT_ONLY}
-
 
 def settings_hash(config: SweepConfig, dtype) -> str:
     """Hash of everything that shapes the per-run results.
@@ -73,7 +64,7 @@ def settings_hash(config: SweepConfig, dtype) -> str:
     thresholds (verdicts are made from the stored metrics, so changing a
     threshold re-classifies a finished sweep without rerunning it).
     """
-    return run_folder.settings_hash({"config": _settings(config), "dtype": str(np.dtype(dtype))})
+    return run_folder.settings_hash({"config": config.hashed_settings(), "dtype": str(np.dtype(dtype))})
 
 
 # The sweep's result files; montecarlo.json's settings say what differs from another sweep.
@@ -81,7 +72,7 @@ _RESULT_FILES = ("montecarlo.json", "design.npz", "designs.npz", "chunks/chunk_*
 
 
 def _folder(out: Path, config: SweepConfig, digest: str) -> run_folder.RunFolder:
-    return run_folder.RunFolder(Path(out), digest, _settings(config), "sweep")
+    return run_folder.RunFolder(Path(out), digest, config.hashed_settings(), "sweep")
 
 
 def claim_folder(out: Path, config: SweepConfig, digest: str, overwrite: bool = False) -> None:
