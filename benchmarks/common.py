@@ -23,7 +23,7 @@ import jax
 import numpy as np
 
 from duhsls_jax import provenance
-from duhsls_jax.studies.files import strict_json
+from duhsls_jax.studies.files import strict_json, write_text
 
 RESULTS_DIR = Path(__file__).parent / "results"
 # The baselines' versions go into every benchmark file's provenance (None where not installed).
@@ -126,9 +126,7 @@ def write_json(path: Path, payload: dict[str, Any], started: provenance.Started 
         payload = payload | {"provenance": provenance.finish(started, command=command, output_dir=path.parent,
                                                              packages=BASELINE_PACKAGES)}
     data = provenance.relative_paths(strict_json(_plain(payload)), path.parent)
-    partial = path.with_name(path.name + ".partial")
-    partial.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
-    os.replace(partial, path)
+    write_text(path, json.dumps(data, indent=2, allow_nan=False) + "\n")
 
 
 def _plain(value):

@@ -81,8 +81,10 @@ def machine_of(data: dict[str, Any]) -> str:
     block = data.get("provenance")
     if block:
         m, j = block["machine"], block["jax"]
+        if m.get("cpu_model") is None:
+            return f"machine not recorded (device {j.get('device_kind') or 'not recorded'})"
         return f"{m['logical_cores']}-core {m['cpu_model']}, {j['device_kind']} x {j['device_count']}"
-    m = data.get("machine", {})
+    m = data.get("machine") or {}
     return (
         f"{m.get('cpu_count', '?')}-core {m.get('cpu_model', '?')}, {m.get('device_kind', '?')} x "
         f"{m.get('num_devices', '?')}"
@@ -93,7 +95,10 @@ def load_of(data: dict[str, Any]) -> str:
     block = data.get("provenance")
     if block:
         start, finish = block["load_average"]["start"], block["load_average"]["finish"]
-        return f"load average {_load(start)} at the start, {_load(finish)} at the end"
+        if not start:
+            return "no load average recorded"
+        at_end = f", {_load(finish)} at the end" if finish else ""
+        return f"load average {_load(start)} at the start{at_end}"
     load = data.get("machine", {}).get("load_average_at_start")
     return f"load average {_load(load)} at the start" if load else "no load average recorded"
 

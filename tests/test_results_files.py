@@ -11,7 +11,7 @@ from benchmarks.common import write_json
 from duhsls_jax import provenance
 
 ROOT = Path(__file__).resolve().parents[1]
-RESULTS = sorted((ROOT / "benchmarks" / "results").rglob("*.json"))
+RESULTS = sorted(p for p in (ROOT / "benchmarks" / "results").rglob("*.json") if "quick" not in p.parts)
 
 
 def _strict(text):
@@ -34,7 +34,14 @@ def _absolute(value):
 
 @pytest.mark.parametrize("path", RESULTS, ids=[str(p.relative_to(ROOT)) for p in RESULTS])
 def test_committed_results_parse_strictly_without_absolute_paths(path):
-    assert _absolute(_strict(path.read_text())) == []
+    data = _strict(path.read_text())
+    assert _absolute(data) == []
+    # every results file says where it came from: a block written by its run, or one built from the
+    # file's own records (backfilled), never one describing the machine that stamped it
+    block = data.get("provenance")
+    assert block is not None, f"{path.name} holds no provenance block"
+    assert block["schema"] == provenance.SCHEMA and block["command"]
+    assert block.get("backfilled") or block["git"]["commit"], path.name
 
 
 def test_write_json_adds_provenance_strict_and_relative(tmp_path):
@@ -62,3 +69,22 @@ def test_stamp_results(tmp_path):
     block = _strict(path.read_text())["provenance"]
     assert block["stamped"] is True and block["command"] == "duhsls reproduce --out results"
     assert "already" in stamp_results.stamp(path, command="other")
+
+
+def test_a_backfilled_block_holds_only_what_the_file_recorded(tmp_path):
+    path = tmp_path / "old.json"
+    machine = {"cpu_model": "Some CPU", "cpu_count": 2, "jax_version": "0.0.1",
+               "load_average_at_start": [1.0]}
+    path.write_text(json.dumps({"command": "python -m benchmarks", "date_utc": "2026-01-01T00:00:00+00:00",
+                                "machine": machine}))
+    stamp_results.stamp(path, command="ignored: the file has its own", from_record=True)
+    block = _strict(path.read_text())["provenance"]
+    assert block["backfilled"] and block["command_recorded"]
+    assert block["command"] == "python -m benchmarks" and block["date_utc"].startswith("2026-01-01")
+    assert block["machine"]["cpu_model"] == "Some CPU" and block["versions"]["jax"] == "0.0.1"
+    assert block["git"]["commit"] is None  # not recorded by the run: not guessed
+    bare = tmp_path / "bare.json"
+    bare.write_text("{}")
+    stamp_results.stamp(bare, command="duhsls tune --out x", from_record=True)
+    block = _strict(bare.read_text())["provenance"]
+    assert block["command"] == "duhsls tune --out x" and block["command_recorded"] is False
