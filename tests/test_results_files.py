@@ -88,3 +88,21 @@ def test_a_backfilled_block_holds_only_what_the_file_recorded(tmp_path):
     stamp_results.stamp(bare, command="duhsls tune --out x", from_record=True)
     block = _strict(bare.read_text())["provenance"]
     assert block["command"] == "duhsls tune --out x" and block["command_recorded"] is False
+
+
+def test_compare_outputs_finds_content_changes_and_ignores_timings(tmp_path):
+    from benchmarks import compare_outputs
+
+    old, new = tmp_path / "old", tmp_path / "new"
+    for folder, value, seconds in ((old, 1.0, 3.0), (new, 1.0, 9.0)):
+        (folder / "sub").mkdir(parents=True)
+        (folder / "sub" / "r.json").write_text(json.dumps({"a": value, "solve_s": seconds, "Ts_s": 0.01,
+                                                           "timing_s": {"x": seconds}}))
+        (folder / "report.md").write_text(f"# R\n- hover: {seconds}\nvalue {value}\n")
+    assert compare_outputs.main([str(old), str(new)]) == 0
+    (new / "sub" / "r.json").write_text(json.dumps({"a": 2.0, "Ts_s": 0.02, "extra": 1}))
+    (new / "report.md").write_text("# R\nvalue 2.0\n")
+    report = compare_outputs.compare(old, new)
+    assert report["sub/r.json"] == ["/Ts_s: 0.01 vs 0.02", "/a: 1.0 vs 2.0", "/extra: only in the new folder"]
+    assert report["report.md"] == ["line 2: 'value 1.0' vs 'value 2.0'"]
+    assert compare_outputs.main([str(old), str(new)]) == 1
