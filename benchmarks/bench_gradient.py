@@ -50,6 +50,7 @@ import numpy as np  # noqa: E402
 
 from duhsls_jax.control import ilqr  # noqa: E402
 from duhsls_jax.control.ilqr.kkt import free_controls  # noqa: E402
+from duhsls_jax.model.geometry import POSITION  # noqa: E402
 from duhsls_jax.model.simulation import simulate  # noqa: E402
 from duhsls_jax.studies import scenarios, tuning  # noqa: E402
 
@@ -92,7 +93,7 @@ class Objective:
         design = ilqr.design(problem, self.config, gradient=self.gradient, initial=initial)
         run = simulate(ilqr.ilqr_policy(design), problem.initial_state, self.plant, steps=self.steps,
                        dt=self.config.ts)
-        error = run.states[:, :2] - problem.reference[:, :2]
+        error = run.states[:, POSITION] - problem.reference[:, POSITION]
         return jnp.mean(jnp.sum(error**2, axis=1)), design
 
 

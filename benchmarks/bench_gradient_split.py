@@ -27,6 +27,7 @@ import duhsls_jax as dj  # noqa: E402
 from duhsls_jax.control import ilqr  # noqa: E402
 from duhsls_jax.control.ilqr.kkt import free_controls, optimal_costates  # noqa: E402
 from duhsls_jax.model.discretisation import linearize  # noqa: E402
+from duhsls_jax.model.geometry import POSITION  # noqa: E402
 from duhsls_jax.model.simulation import simulate  # noqa: E402
 from duhsls_jax.studies import scenarios  # noqa: E402
 
@@ -85,7 +86,7 @@ def main(argv=None):
                              params=problem.params.replace(m3=t["m3"][0]))
         d = dj.design(p, config, initial=initial)
         run = simulate(ilqr.ilqr_policy(d), p.initial_state, plant, steps=n, dt=args.ts)
-        error = run.states[:, :2] - p.reference[:, :2]
+        error = run.states[:, POSITION] - p.reference[:, POSITION]
         return jnp.stack([jnp.sum(weights[0] * d.states) + jnp.sum(weights[1] * d.controls),
                           jnp.sum(weights[2] * d.gains), jnp.mean(jnp.sum(error**2, axis=1))]), d
 

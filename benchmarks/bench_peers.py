@@ -45,6 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from duhsls_jax import ilqr
+from duhsls_jax.model.geometry import THRUST_ANGLES
 
 from .baselines import diffilqrax_peer as peer
 from .common import summary
@@ -279,7 +280,7 @@ def _compare(client, workdir, scenario, n, rounds, repeats, max_iter, gn_max_ite
 
 def _angles(controls) -> dict[str, Any]:
     """How far the unbounded thrust angles wander: the field is 2 pi periodic in them."""
-    angles = np.abs(np.asarray(controls)[:, 2:])
+    angles = np.abs(np.asarray(controls)[:, THRUST_ANGLES])
     return {"max_abs_rad": angles.max(axis=0).tolist(),
             "steps_beyond_pi": (angles > np.pi).sum(axis=0).tolist()}
 

@@ -34,8 +34,16 @@ from .model.dynamics import hover_control as hover_control
 from .model.dynamics import hover_state as hover_state
 from .model.dynamics import mechanics as mechanics
 from .model.dynamics import state_derivative as state_derivative
+from .model.geometry import ANGLES as ANGLES
 from .model.geometry import CONTROL_NAMES as CONTROL_NAMES
+from .model.geometry import COORDINATES as COORDINATES
+from .model.geometry import POSITION as POSITION
+from .model.geometry import RATES as RATES
 from .model.geometry import STATE_NAMES as STATE_NAMES
+from .model.geometry import THRUST_ANGLES as THRUST_ANGLES
+from .model.geometry import THRUSTS as THRUSTS
+from .model.geometry import Control as Control
+from .model.geometry import State as State
 from .model.geometry import body_positions as body_positions
 from .model.geometry import rotor_hubs as rotor_hubs
 from .model.params import Params as Params
@@ -75,7 +83,10 @@ def __getattr__(name):
 
 
 __all__ = [
+    "ANGLES",
     "CONTROL_NAMES",
+    "COORDINATES",
+    "Control",
     "CostWeights",
     "Discretisation",
     "ILQRConfig",
@@ -83,9 +94,14 @@ __all__ = [
     "ILQRSolution",
     "InitialGuess",
     "ModelVectorField",
+    "POSITION",
     "Params",
+    "RATES",
     "STATE_NAMES",
     "SolverStatus",
+    "State",
+    "THRUSTS",
+    "THRUST_ANGLES",
     "body_positions",
     "constant_wind",
     "control_limits",

@@ -113,3 +113,14 @@ def test_library_modules_print_nothing_and_parse_no_arguments():
         offences += [f"{'.'.join(parts)}: {a.name}" for n in ast.walk(tree) if isinstance(n, ast.Import)
                      for a in n.names if a.name in ("argparse", "tqdm")]
     assert offences == []
+
+
+def test_named_indices_agree_with_the_names():
+    assert [s.name.lower() for s in dj.State] == list(dj.STATE_NAMES)
+    assert [c.name.lower() for c in dj.Control] == [n.lower() for n in dj.CONTROL_NAMES]
+    names = {"POSITION": ("x_s", "y_s"), "ANGLES": ("eps", "theta1", "theta2", "eta1", "eta2"),
+             "COORDINATES": dj.STATE_NAMES[:7], "RATES": dj.STATE_NAMES[7:]}
+    for group, expected in names.items():
+        assert dj.STATE_NAMES[getattr(dj, group)] == expected, group
+    assert dj.CONTROL_NAMES[dj.THRUSTS] == ("P1", "P2")
+    assert dj.CONTROL_NAMES[dj.THRUST_ANGLES] == ("lambda1", "lambda2")

@@ -29,7 +29,7 @@ def run(args, progress) -> int:
     import numpy as np
 
     from ..model.dynamics import hover_control
-    from ..model.geometry import STATE_NAMES
+    from ..model.geometry import ANGLES, STATE_NAMES
     from ..model.params import Params
     from ..model.simulation import simulate, zero_order_hold_policy
     from ..studies import plotting, scenarios
@@ -69,7 +69,7 @@ def run(args, progress) -> int:
         write_text(out / "simulation.csv", buffer.getvalue())
     plotting.open_loop_figure(times, states, out / "open_loop.png")
     finite = np.all(np.isfinite(states))
-    max_angle = float(np.degrees(np.max(np.abs(states[:, 2:7])))) if finite else float("nan")
+    max_angle = float(np.degrees(np.max(np.abs(states[:, ANGLES])))) if finite else float("nan")
     say(f"wrote {out}/simulation.{args.format} and {out}/open_loop.png; largest angle {max_angle:.1f} deg "
         "(open-loop hover is unstable: the helicopters tumble within about 4 s)")
     return OK

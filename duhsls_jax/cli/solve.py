@@ -96,15 +96,17 @@ def solution_report(problem, config, solution, compile_s, solve_s) -> dict:
     """solution.json's content: status (label, code, message), costs, timing and the whole problem."""
     import numpy as np
 
+    from ..model.geometry import POSITION
+
     states = np.asarray(solution.states)
-    command = np.asarray(problem.reference[-1, :2])
+    command = np.asarray(problem.reference[-1, POSITION])
     return solution.solver_status.to_dict() | {
         "iterations": int(solution.iterations),
         "cost": float(solution.cost),
         # J after each attempt (rejected ones repeat the last value), padded with the final J.
         "cost_history": [float(c) for c in np.asarray(solution.cost_history)],
         "line_search_rollouts": int(solution.rollouts),
-        "terminal_position_error_m": float(np.hypot(*(states[-1, :2] - command))),
+        "terminal_position_error_m": float(np.hypot(*(states[-1, POSITION] - command))),
         "dynamics_defect": float(solution.defect),
         "compile_s": compile_s,
         "solve_s": solve_s,

@@ -16,6 +16,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from ..model.geometry import NUM_CONTROLS, NUM_STATES
 from ..validation import check_finite, is_concrete
 
 PAPER_Q_DIAGONAL = (102.0, 305.0, 510.0, 510.0, 8200.0, 8200.0, 8200.0,
@@ -42,7 +43,8 @@ def paper_weights(terminal_scale: float = 1.0, dtype=None) -> CostWeights:
     return CostWeights(Q, R, terminal_scale * Q)
 
 
-def validate_weights(weights: CostWeights, n_states: int = 14, n_controls: int = 4) -> None:
+def validate_weights(weights: CostWeights, n_states: int = NUM_STATES,
+                     n_controls: int = NUM_CONTROLS) -> None:
     """Raise ValueError unless Q, F are symmetric PSD and R symmetric PD (concrete values only)."""
     shapes = {"Q": (n_states, n_states), "R": (n_controls, n_controls), "F": (n_states, n_states)}
     for name, shape in shapes.items():

@@ -73,7 +73,7 @@ import jax
 import jax.numpy as jnp
 
 from ..model.dynamics import energy
-from ..model.geometry import NUM_COORDINATES, NUM_STATES, rotor_hubs
+from ..model.geometry import COORDINATES, NUM_STATES, RATES, State, rotor_hubs
 from ..model.params import Params
 
 
@@ -136,7 +136,7 @@ def commanded_configuration(reference_state, dtype=None):
     """
     reference_state = jnp.asarray(reference_state, dtype)
     keep = jnp.array([1, 1, 0, 1, 1, 0, 0], reference_state.dtype)
-    return keep * reference_state[:NUM_COORDINATES]
+    return keep * reference_state[COORDINATES]
 
 
 def hub_command(reference_state, params: Params, dtype=None):
@@ -148,12 +148,12 @@ def hub_command_velocity(reference_state, params: Params, dtype=None):
     """d xi^c/dt (4,), m/s: the hub command's velocity along the reference rates (14,)."""
     reference_state = jnp.asarray(reference_state, dtype)
     q = commanded_configuration(reference_state)
-    qdot = commanded_configuration(reference_state[NUM_COORDINATES:])
+    qdot = commanded_configuration(reference_state[RATES])
     return jax.jvp(lambda q_: rotor_hubs(q_, params), (q,), (qdot,))[1]
 
 
 def _hubs_and_velocities(state, params):
-    q, qdot = state[:NUM_COORDINATES], state[NUM_COORDINATES:]
+    q, qdot = state[COORDINATES], state[RATES]
     return jax.jvp(lambda q_: rotor_hubs(q_, params), (q,), (qdot,))
 
 
@@ -193,7 +193,7 @@ def forces_to_control(forces, state):
 
     P_i = |w_i| (N), lambda_i = atan2(-w_xi, w_yi) - eta_i (rad); not saturated.
     """
-    eta1, eta2 = state[5], state[6]
+    eta1, eta2 = state[State.ETA1], state[State.ETA2]
     w_x1, w_y1, w_x2, w_y2 = forces[0], forces[1], forces[2], forces[3]
     return jnp.stack([
         jnp.sqrt(w_x1**2 + w_y1**2),
@@ -273,7 +273,7 @@ def lyapunov_function(state, gains: LMCGains, hub_command, params: Params):
     dtype = state.dtype
     gains = _cast(gains, dtype)
     kinetic, potential = energy(state, params)
-    hub = rotor_hubs(state[:NUM_COORDINATES], params)
+    hub = rotor_hubs(state[COORDINATES], params)
     carried = jnp.stack([params.m1 + 0.5 * params.m3, params.m2 + 0.5 * params.m3]) * params.g
     shaped = potential - carried.astype(dtype) @ hub[jnp.array([1, 3])] + lyapunov_offset(params)
     spring = 0.5 * jnp.sum(gains.stiffness() * (hub - jnp.asarray(hub_command, dtype)) ** 2)

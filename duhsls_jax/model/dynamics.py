@@ -34,7 +34,17 @@ import jax.numpy as jnp
 from ..linalg import cholesky_factor, cholesky_solve
 from ..validation import check_finite, check_shape
 from . import geometry, paper_equations
-from .geometry import NUM_CONTROLS, NUM_COORDINATES, NUM_STATES
+from .geometry import (
+    ANGLES,
+    COORDINATES,
+    NUM_CONTROLS,
+    NUM_COORDINATES,
+    NUM_STATES,
+    RATES,
+    THRUSTS,
+    Control,
+    State,
+)
 from .params import Params, hover_thrusts
 from .wind import airspeed, drag_force
 
@@ -65,7 +75,8 @@ def _rotational_inertia(params, like):
 
 def thrust_vectors(control, eta1, eta2):
     """Thrust forces F1, F2 (each (2,), N) of Eq. (7): P_i (-sin(lambda_i + eta_i), cos(...))."""
-    P1, P2, thrust_angle1, thrust_angle2 = control[0], control[1], control[2], control[3]
+    P1, P2 = control[Control.P1], control[Control.P2]
+    thrust_angle1, thrust_angle2 = control[Control.LAMBDA1], control[Control.LAMBDA2]
     direction1, direction2 = thrust_angle1 + eta1, thrust_angle2 + eta2
     return (
         P1 * jnp.stack([-jnp.sin(direction1), jnp.cos(direction1)]),
@@ -85,7 +96,7 @@ def mechanics(state, control, params: Params, wind_speed=None) -> Mechanics:
     Returns:
         Mechanics with M (7, 7) and the generalized force terms (7,).
     """
-    q, qdot = state[:NUM_COORDINATES], state[NUM_COORDINATES:]
+    q, qdot = state[COORDINATES], state[RATES]
     positions = lambda q_: _point_positions(q_, params)  # noqa: E731
     jacobians = jax.jacfwd(positions)(q)  # (5, 2, 7)
     point_velocity = lambda q_: jax.jvp(positions, (q_,), (qdot,))[1]  # noqa: E731
@@ -124,7 +135,7 @@ def generalized_acceleration(state, control, params: Params, wind_speed=None):
 def autodiff_state_derivative(state, control, params, wind_speed):
     """dX/dt (14,) from the energies by automatic differentiation (`mechanics`), unchecked and traceable."""
     qddot = generalized_acceleration(state, control, params, wind_speed)
-    return jnp.concatenate([state[NUM_COORDINATES:], qddot])
+    return jnp.concatenate([state[RATES], qddot])
 
 
 @jax.custom_jvp
@@ -153,10 +164,10 @@ def closed_form_state_derivative(state, control, params: Params, wind_speed=None
     tests/test_fast_path.py), without the input checks; jittable, vmappable
     and differentiable.
     """
-    q = state[:NUM_COORDINATES]
+    q = state[COORDINATES]
     mass_matrix = paper_equations.mass_matrix(q, params)
     rhs = paper_equations.right_hand_side(state, control, params, wind_speed)
-    return jnp.concatenate([state[NUM_COORDINATES:], spd_solve(mass_matrix, rhs)])
+    return jnp.concatenate([state[RATES], spd_solve(mass_matrix, rhs)])
 
 
 def closed_form_jacobians(state, control, params: Params, wind_speed=None):
@@ -198,9 +209,11 @@ def closed_form_jacobians(state, control, params: Params, wind_speed=None):
 
         return jax.vmap(along, out_axes=1)(jnp.eye(len(group), dtype=dtype))  # (7, len(group))
 
-    groups = (range(2, NUM_COORDINATES), range(NUM_COORDINATES, NUM_STATES), range(NUM_STATES, len(inputs)))
+    groups = (range(ANGLES.start, ANGLES.stop), range(RATES.start, RATES.stop),
+              range(NUM_STATES, len(inputs)))
+    position_columns = jnp.zeros((NUM_COORDINATES, ANGLES.start), dtype)  # h does not depend on x_s, y_s
     columns = jnp.concatenate(
-        [jnp.zeros((NUM_COORDINATES, 2), dtype)] + [group_columns(list(group)) for group in groups], axis=1
+        [position_columns] + [group_columns(list(group)) for group in groups], axis=1
     )
     dqddot = cholesky_solve(factor, columns)  # (7, 18)
     top_state = jnp.concatenate(
@@ -208,7 +221,7 @@ def closed_form_jacobians(state, control, params: Params, wind_speed=None):
     )
     A = jnp.concatenate([top_state, dqddot[:, :NUM_STATES]])
     B = jnp.concatenate([jnp.zeros((NUM_COORDINATES, NUM_CONTROLS), dtype), dqddot[:, NUM_STATES:]])
-    return jnp.concatenate([state[NUM_COORDINATES:], qddot]), A, B
+    return jnp.concatenate([state[RATES], qddot]), A, B
 
 
 def second_derivatives_along_axes(fn, x):
@@ -237,9 +250,9 @@ def thrust_angle_curvature(control, control_jacobian, costate):
         control_jacobian: df/du (14, 4) at this state and control.
         costate: (14,).
     """
-    thrust_slopes = costate @ control_jacobian[:, :2]  # costate' df/dP_j
+    thrust_slopes = costate @ control_jacobian[:, THRUSTS]  # costate' df/dP_j
     zero = jnp.zeros_like(thrust_slopes)
-    return jnp.concatenate([zero, -control[:2] * thrust_slopes])
+    return jnp.concatenate([zero, -control[THRUSTS] * thrust_slopes])
 
 
 def state_derivative(state, control, params: Params, wind_speed=None):
@@ -280,7 +293,7 @@ def state_derivative(state, control, params: Params, wind_speed=None):
 
 def energy(state, params: Params):
     """Kinetic and potential energy (T, U), J, of Eq. (5); U = 0 at y = 0."""
-    q, qdot = state[:NUM_COORDINATES], state[NUM_COORDINATES:]
+    q, qdot = state[COORDINATES], state[RATES]
     m = mechanics(state, jnp.zeros(NUM_CONTROLS, state.dtype), params)
     kinetic = 0.5 * qdot @ m.mass_matrix @ qdot
     positions = _point_positions(q, params)
@@ -291,7 +304,7 @@ def energy(state, params: Params):
 def hover_state(x_s=0.0, y_s=0.0, dtype=None):
     """The level hover state at load position (x_s, y_s): all angles and rates zero, (14,)."""
     state = jnp.zeros(NUM_STATES, dtype=dtype or jnp.result_type(float))
-    return state.at[0].set(x_s).at[1].set(y_s)
+    return state.at[State.X_S].set(x_s).at[State.Y_S].set(y_s)
 
 
 def hover_control(params: Params, dtype=None):

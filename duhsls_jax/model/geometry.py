@@ -11,6 +11,7 @@ Jacobians of these positions, so extending the model means changing this file.
 
 from __future__ import annotations
 
+import enum
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -24,6 +25,44 @@ NUM_CONTROLS = 4
 COORDINATE_NAMES = ("x_s", "y_s", "eps", "theta1", "theta2", "eta1", "eta2")
 STATE_NAMES = COORDINATE_NAMES + tuple(name + "_dot" for name in COORDINATE_NAMES)
 CONTROL_NAMES = ("P1", "P2", "lambda1", "lambda2")
+
+
+class State(enum.IntEnum):
+    """Index of each entry of the state X = [q, q_dot], shape (14,); `name.lower()` is in `STATE_NAMES`."""
+
+    X_S = 0  # load centroid x, m
+    Y_S = 1  # load centroid y, m
+    EPS = 2  # load pitch, rad
+    THETA1 = 3  # cable 1 angle from the vertical, rad
+    THETA2 = 4  # cable 2 angle from the vertical, rad
+    ETA1 = 5  # UAH1 pitch, rad
+    ETA2 = 6  # UAH2 pitch, rad
+    X_S_DOT = 7  # m/s
+    Y_S_DOT = 8  # m/s
+    EPS_DOT = 9  # rad/s
+    THETA1_DOT = 10  # rad/s
+    THETA2_DOT = 11  # rad/s
+    ETA1_DOT = 12  # rad/s
+    ETA2_DOT = 13  # rad/s
+
+
+class Control(enum.IntEnum):
+    """Index of each entry of the control u, shape (4,); `name.lower()` is its `CONTROL_NAMES` entry."""
+
+    P1 = 0  # UAH1 rotor thrust, N
+    P2 = 1  # UAH2 rotor thrust, N
+    LAMBDA1 = 2  # UAH1 thrust angle, rad
+    LAMBDA2 = 3  # UAH2 thrust angle, rad
+
+
+# Groups of state entries (index the last axis: `states[:, ANGLES]`).
+POSITION = slice(State.X_S.value, State.Y_S + 1)  # load centroid (x_s, y_s), m
+ANGLES = slice(State.EPS.value, State.ETA2 + 1)  # eps, theta1, theta2, eta1, eta2, rad
+COORDINATES = slice(State.X_S.value, NUM_COORDINATES)  # q
+RATES = slice(NUM_COORDINATES, NUM_STATES)  # q_dot
+# Groups of control entries.
+THRUSTS = slice(Control.P1.value, Control.P2 + 1)  # P1, P2, N
+THRUST_ANGLES = slice(Control.LAMBDA1.value, Control.LAMBDA2 + 1)  # lambda1, lambda2, rad
 
 
 class Coordinates(NamedTuple):

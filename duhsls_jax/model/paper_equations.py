@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from ..linalg import stack
+from .geometry import ANGLES, COORDINATES, RATES, Control, State
 from .params import Params
 from .wind import airspeed, drag_force
 
@@ -73,11 +74,11 @@ def cos(angle: _Angle):
 
 def mass_matrix(q, params: Params):
     """M(q) (7, 7) read off the qddot coefficients of Eq. (10)."""
-    eps, th1, th2, eta1, eta2 = _angles(*(q[i] for i in range(2, 7)))
+    eps, th1, th2, eta1, eta2 = _angles(*(q[i] for i in range(ANGLES.start, ANGLES.stop)))
     m1, m2, m3, b, l1, l2 = params.m1, params.m2, params.m3, params.b, params.l1, params.l2
     s = params.L / 2
     total = m1 + m2 + m3
-    zero = jnp.zeros_like(q[2])
+    zero = jnp.zeros_like(q[State.EPS])
     rows = [
         [
             total,
@@ -148,7 +149,7 @@ def mass_matrix(q, params: Params):
 
 def _velocity_terms(q, qdot, params):
     """The qdot^2 terms of Eq. (10), on the left-hand side, (7,)."""
-    eps, th1, th2, eta1, eta2 = _angles(*(q[i] for i in range(2, 7)))
+    eps, th1, th2, eta1, eta2 = _angles(*(q[i] for i in range(ANGLES.start, ANGLES.stop)))
     _, _, deps, dth1, dth2, deta1, deta2 = (qdot[i] for i in range(7))
     m1, m2, b, l1, l2 = params.m1, params.m2, params.b, params.l1, params.l2
     s = params.L / 2
@@ -172,10 +173,10 @@ def _velocity_terms(q, qdot, params):
 
 def _gravity_terms(q, params):
     """The g terms of Eq. (10), on the left-hand side, (7,)."""
-    eps, th1, th2, eta1, eta2 = _angles(*(q[i] for i in range(2, 7)))
+    eps, th1, th2, eta1, eta2 = _angles(*(q[i] for i in range(ANGLES.start, ANGLES.stop)))
     m1, m2, m3, b, l1, l2, g = params.m1, params.m2, params.m3, params.b, params.l1, params.l2, params.g
     s = params.L / 2
-    zero = jnp.zeros_like(q[2])
+    zero = jnp.zeros_like(q[State.EPS])
     return stack(
         [
             zero,
@@ -191,9 +192,9 @@ def _gravity_terms(q, params):
 
 def generalized_thrust(q, control, params: Params):
     """Q1..Q7 of Eq. (9), (7,)."""
-    eps, th1, th2, eta1, eta2 = _angles(*(q[i] for i in range(2, 7)))
-    P1, P2 = control[0], control[1]
-    lam1, lam2 = _angles(control[2], control[3])
+    eps, th1, th2, eta1, eta2 = _angles(*(q[i] for i in range(ANGLES.start, ANGLES.stop)))
+    P1, P2 = control[Control.P1], control[Control.P2]
+    lam1, lam2 = _angles(control[Control.LAMBDA1], control[Control.LAMBDA2])
     s, hub = params.L / 2, params.a + params.b
     return stack(
         [
@@ -210,7 +211,7 @@ def generalized_thrust(q, control, params: Params):
 
 def _drag_terms(q, qdot, params, wind_speed):
     """The f terms of Eq. (A1), moved to the right-hand side, (7,)."""
-    eps, th1, th2, eta1, eta2 = _angles(*(q[i] for i in range(2, 7)))
+    eps, th1, th2, eta1, eta2 = _angles(*(q[i] for i in range(ANGLES.start, ANGLES.stop)))
     dx, dy, deps, dth1, dth2, deta1, deta2 = (qdot[i] for i in range(7))
     b, l1, l2 = params.b, params.l1, params.l2
     s = params.L / 2
@@ -245,7 +246,7 @@ def _drag_terms(q, qdot, params, wind_speed):
 
 def right_hand_side(state, control, params: Params, wind_speed=None):
     """h(q, qdot, u) (7,) of M qddot = h, from Eq. (10) (or A1 when wind_speed is a number)."""
-    q, qdot = state[:7], state[7:]
+    q, qdot = state[COORDINATES], state[RATES]
     h = generalized_thrust(q, control, params) - _gravity_terms(q, params) - _velocity_terms(q, qdot, params)
     if wind_speed is not None:
         h = h + _drag_terms(q, qdot, params, wind_speed)
@@ -255,6 +256,6 @@ def right_hand_side(state, control, params: Params, wind_speed=None):
 def state_derivative(state, control, params: Params, wind_speed=None):
     """d state / dt from the hand-expanded equations, (14,)."""
     qddot = jnp.linalg.solve(
-        mass_matrix(state[:7], params), right_hand_side(state, control, params, wind_speed)
+        mass_matrix(state[COORDINATES], params), right_hand_side(state, control, params, wind_speed)
     )
-    return jnp.concatenate([state[7:], qddot])
+    return jnp.concatenate([state[RATES], qddot])

@@ -16,7 +16,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from ..model.geometry import STATE_NAMES
+from ..model.geometry import STATE_NAMES, Control, State
 
 CI95_Z = 1.96  # normal quantile of the paper's 95 % confidence interval
 
@@ -153,10 +153,10 @@ def peak_controls(controls) -> ControlPeaks:
     if controls.ndim != 2 or controls.shape[1] != 4 or controls.shape[0] == 0:
         raise ValueError(f"controls must have shape (N, 4) with N >= 1, got {controls.shape}")
     return ControlPeaks(
-        P1=float(controls[:, 0].max()),
-        P2=float(controls[:, 1].max()),
-        lambda1=math.degrees(_signed_extreme(controls[:, 2])),
-        lambda2=math.degrees(_signed_extreme(controls[:, 3])),
+        P1=float(controls[:, Control.P1].max()),
+        P2=float(controls[:, Control.P2].max()),
+        lambda1=math.degrees(_signed_extreme(controls[:, Control.LAMBDA1])),
+        lambda2=math.degrees(_signed_extreme(controls[:, Control.LAMBDA2])),
     )
 
 
@@ -173,7 +173,8 @@ def tracking_error(states, reference):
     """
     states = _floating(states)
     reference = jnp.asarray(reference, states.dtype)
-    return jnp.hypot(states[..., 0] - reference[..., 0], states[..., 1] - reference[..., 1])
+    return jnp.hypot(states[..., State.X_S] - reference[..., State.X_S],
+                     states[..., State.Y_S] - reference[..., State.Y_S])
 
 
 class SteadyStateStats(NamedTuple):
@@ -226,11 +227,11 @@ def terminal_position_error(states, command_xy):
 
 
 def terminal_angle_error(states, index, command=0.0):
-    """|state_index,N - command| at the last state (the paper's e_theta1 with index 3), rad.
+    """|state_index,N - command| at the last state (the paper's e_theta1 with `State.THETA1`), rad.
 
     Args:
         states: (..., N + 1, 14).
-        index: state index (3 for theta1) or name from `STATE_NAMES` ("theta1").
+        index: state index (`State.THETA1` for theta1) or name from `STATE_NAMES` ("theta1").
         command: commanded value, rad (0 in the paper).
     """
     if isinstance(index, str):

@@ -14,7 +14,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ..model.geometry import COORDINATE_NAMES  # noqa: E402
+from ..model.geometry import COORDINATE_NAMES, State  # noqa: E402
 
 _LABELS = {
     "x_s": "x_s (m)", "y_s": "y_s (m)", "eps": "epsilon (deg)", "theta1": "theta1 (deg)",
@@ -104,8 +104,8 @@ def trajectory_figure(runs: dict, reference, path, title="") -> Path:
     """Load-centroid path in the x-y plane (Figures 13a, 15a, 17a)."""
     fig, ax = plt.subplots(figsize=(6, 5))
     for label, (_, states) in runs.items():
-        ax.plot(states[:, 0], states[:, 1], label=label)
-    ax.plot(reference[:, 0], reference[:, 1], "k--", lw=1, label="command")
+        ax.plot(states[:, State.X_S], states[:, State.Y_S], label=label)
+    ax.plot(reference[:, State.X_S], reference[:, State.Y_S], "k--", lw=1, label="command")
     ax.set_xlabel("x_s (m)")
     ax.set_ylabel("y_s (m)")
     ax.set_aspect("equal", adjustable="datalim")

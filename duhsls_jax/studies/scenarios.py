@@ -13,6 +13,7 @@ import jax.numpy as jnp
 from ..control.cost import CONTROL_REFERENCES, CostWeights, paper_weights
 from ..control.ilqr import ILQRProblem
 from ..model.dynamics import hover_control
+from ..model.geometry import NUM_STATES, State
 from ..model.params import DEG, Params, control_limits
 
 HOVER_COMMAND = (15.0, 5.0)  # m, Section 4.1
@@ -39,8 +40,8 @@ def table7_state(x_s0: float = 12.0, dtype=None):
 
 def hover_reference(steps: int, command=HOVER_COMMAND, dtype=None):
     """Constant command Xc = (15, 5, 0, ..., 0), shape (steps + 1, 14)."""
-    reference = jnp.zeros((steps + 1, 14), dtype or jnp.result_type(float))
-    return reference.at[:, 0].set(command[0]).at[:, 1].set(command[1])
+    reference = jnp.zeros((steps + 1, NUM_STATES), dtype or jnp.result_type(float))
+    return reference.at[:, State.X_S].set(command[0]).at[:, State.Y_S].set(command[1])
 
 
 def ellipse_reference(steps: int, ts: float, condition: int = 1, dtype=None):
@@ -55,11 +56,13 @@ def ellipse_reference(steps: int, ts: float, condition: int = 1, dtype=None):
     dtype = dtype or jnp.result_type(float)
     t = ts * jnp.arange(steps + 1, dtype=dtype)
     w = 2.0 * math.pi / TRACKING_PERIOD
-    reference = jnp.zeros((steps + 1, 14), dtype)
-    reference = reference.at[:, 0].set(12.0 * jnp.sin(w * t)).at[:, 1].set(5.0 + 5.0 * jnp.cos(w * t))
-    reference = reference.at[:, 7].set(12.0 * w * jnp.cos(w * t)).at[:, 8].set(-5.0 * w * jnp.sin(w * t))
+    reference = jnp.zeros((steps + 1, NUM_STATES), dtype)
+    reference = reference.at[:, State.X_S].set(12.0 * jnp.sin(w * t))
+    reference = reference.at[:, State.Y_S].set(5.0 + 5.0 * jnp.cos(w * t))
+    reference = reference.at[:, State.X_S_DOT].set(12.0 * w * jnp.cos(w * t))
+    reference = reference.at[:, State.Y_S_DOT].set(-5.0 * w * jnp.sin(w * t))
     if condition == 2:
-        reference = reference.at[:, 3].set(10 * DEG).at[:, 4].set(-10 * DEG)
+        reference = reference.at[:, State.THETA1].set(10 * DEG).at[:, State.THETA2].set(-10 * DEG)
     return reference
 
 

@@ -28,14 +28,12 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ...control import ilqr
+from ...model.geometry import ANGLES, POSITION, THRUSTS, State
 from ...model.params import max_payload
 from ...model.simulation import simulate_unchecked
 from .. import metrics
 from .config import SweepConfig, design_nominal, run_problem, solver_config
 from .permass import MassDesigns, continuation_guess, design_index, select_design, solve_designs
-
-_ANGLES = slice(2, 7)  # eps, theta1, theta2, eta1, eta2 in the state
-_THETA1 = 3
 
 
 class RunMetrics(NamedTuple):
@@ -54,16 +52,16 @@ class RunMetrics(NamedTuple):
 
 
 def _run_metrics(run, params, command_xy, window, solution) -> RunMetrics:
-    thrusts = run.controls[:, :2]
+    thrusts = run.controls[:, THRUSTS]
     at_max = jnp.any(thrusts >= params.thrust_max, axis=1)
     in_window = jnp.arange(thrusts.shape[0]) >= thrusts.shape[0] - window
     late_at_max = (at_max & in_window).astype(thrusts.dtype)
     at_limit = at_max | jnp.any(thrusts <= params.thrust_min, axis=1)
     return RunMetrics(
         position_error_m=metrics.terminal_position_error(run.states, command_xy),
-        theta1_error_deg=jnp.degrees(metrics.terminal_angle_error(run.states, _THETA1)),
+        theta1_error_deg=jnp.degrees(metrics.terminal_angle_error(run.states, State.THETA1)),
         max_thrust_N=jnp.max(thrusts, axis=0),
-        max_angle_deg=jnp.degrees(jnp.max(jnp.abs(run.states[:, _ANGLES]))),
+        max_angle_deg=jnp.degrees(jnp.max(jnp.abs(run.states[:, ANGLES]))),
         saturation_fraction=jnp.sum(late_at_max) / jnp.asarray(window, thrusts.dtype),
         saturated=jnp.any(at_limit),
         diverged=~jnp.all(jnp.isfinite(run.states)),
@@ -147,7 +145,7 @@ def run_batch(config: SweepConfig, solver: ilqr.ILQRConfig, design, initial_stat
             solution = redesign(config, solver, problem, design)
         run = simulate_unchecked(ilqr.ilqr_policy(solution), x0, p, steps=config.steps, dt=config.ts,
                                  wind=None, substeps=1, method=config.integrator)
-        return _run_metrics(run, p, problem.reference[-1, :2], window, solution)
+        return _run_metrics(run, p, problem.reference[-1, POSITION], window, solution)
 
     if config.mode != "redesign":
         return jax.vmap(one)(initial_state, payload_mass)

@@ -24,6 +24,7 @@ from ...control.lqr import design_lqr, lqr_policy
 from ...control.lyapunov import LMCGains, lmc_policy
 from ...model.discretisation import Discretisation, TabulatedWindField, wind_table
 from ...model.dynamics import hover_control, hover_state
+from ...model.geometry import State
 from ...model.params import Params
 from ...model.simulation import simulate
 from ...model.wind import paper_wind_profiles
@@ -280,9 +281,10 @@ def stage_payload(config, out, design):
 
 
 def _wind_errors(config, run) -> dict:
-    x = metrics.steady_state_error(run["times"], run["states"][:, 0], scenarios.HOVER_COMMAND[0],
+    x = metrics.steady_state_error(run["times"], run["states"][:, State.X_S], scenarios.HOVER_COMMAND[0],
                                    config.wind_window_s)
-    th = metrics.steady_state_error(run["times"], np.degrees(run["states"][:, 3]), 0.0, config.wind_window_s)
+    th = metrics.steady_state_error(run["times"], np.degrees(run["states"][:, State.THETA1]), 0.0,
+                                    config.wind_window_s)
     return {
         "x_ss_error_m": x.mean,
         "x_ss_error_percent": x.relative_percent,

@@ -27,11 +27,12 @@ from ...control import ilqr
 from ...control.cost import CostWeights, paper_weights
 from ...control.ilqr.gradient import Design, design
 from ...model.dynamics import hover_control
+from ...model.geometry import POSITION, THRUST_ANGLES, THRUSTS, State
 from ...model.params import DEG, Params, control_limits
 from ...model.simulation import simulate
 from ..progress import notify
 
-_THETA1, _THETA2 = 3, 4  # state indices of the swing angles
+_SWING = slice(State.THETA1.value, State.THETA2 + 1)  # theta1, theta2 in the state
 
 
 class LogWeights(NamedTuple):
@@ -102,14 +103,14 @@ def closed_loop_terms(states, controls, reference, hover_thrust, ts, temperature
     traced): where Eq. (44)'s average starts; a run shorter than it has
     steady_tracking 0.
     """
-    position = states[:, :2] - reference[:, :2]
+    position = states[:, POSITION] - reference[:, POSITION]
     distance = jnp.sqrt(jnp.sum(position**2, axis=1) + jnp.finfo(states.dtype).tiny)  # smooth at 0
     settled = ts * jnp.arange(states.shape[0], dtype=states.dtype) >= settle_time
-    swing = states[:, _THETA1:_THETA2 + 1] - reference[:, _THETA1:_THETA2 + 1]
-    hover_thrust = jnp.broadcast_to(hover_thrust, controls[:, :2].shape)
-    excess = (controls[:, :2] - hover_thrust) / hover_thrust
+    swing = states[:, _SWING] - reference[:, _SWING]
+    hover_thrust = jnp.broadcast_to(hover_thrust, controls[:, THRUSTS].shape)
+    excess = (controls[:, THRUSTS] - hover_thrust) / hover_thrust
     smooth_max = temperature * (jax.nn.logsumexp(excess / temperature) - math.log(excess.size))
-    rate = jnp.diff(controls[:, 2:], axis=0) / ts
+    rate = jnp.diff(controls[:, THRUST_ANGLES], axis=0) / ts
     return ClosedLoopTerms(
         tracking=jnp.mean(jnp.sum(position**2, axis=1)),
         swing=jnp.mean(jnp.sum(swing**2, axis=1)),
@@ -147,7 +148,7 @@ def closed_loop_objective(design_: Design, problem: ilqr.ILQRProblem, plant: Par
     x0 = problem.initial_state if initial_offset is None else problem.initial_state + initial_offset
     run = simulate(ilqr.ilqr_policy(design_), x0, plant, steps=problem.control_ref.shape[0],
                    dt=ts, method=integrator, wind=wind)
-    hover = hover_control(plant, x0.dtype)[:2]
+    hover = hover_control(plant, x0.dtype)[THRUSTS]
     terms = closed_loop_terms(run.states, run.controls, problem.reference, hover, ts,
                               coefficients.temperature, coefficients.settle_time)
     return weighted_objective(terms, coefficients), terms

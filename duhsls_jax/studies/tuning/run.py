@@ -28,6 +28,7 @@ import numpy as np
 from ...control import ilqr
 from ...control.ilqr.gradient import GRADIENTS, design
 from ...control.ilqr.kkt import KKT_TOLERANCE, UNVERIFIED
+from ...model.geometry import ANGLES, NUM_STATES, POSITION
 from ...model.params import DEG, Params
 from ...model.wind import paper_wind_profiles
 from .. import scenarios
@@ -215,9 +216,9 @@ def heldout_evaluation(log_weights: LogWeights, config: TuningConfig,
                     **kwargs)[0])
         rng = np.random.default_rng(config.seed)
         n = config.montecarlo_draws
-        offsets = np.zeros((n, 14))
-        offsets[:, :2] = rng.uniform(-config.montecarlo_position, config.montecarlo_position, (n, 2))
-        offsets[:, 2:7] = rng.uniform(-config.montecarlo_angle, config.montecarlo_angle, (n, 5))
+        offsets = np.zeros((n, NUM_STATES))
+        offsets[:, POSITION] = rng.uniform(-config.montecarlo_position, config.montecarlo_position, (n, 2))
+        offsets[:, ANGLES] = rng.uniform(-config.montecarlo_angle, config.montecarlo_angle, (n, 5))
         plants = stack_trees([params.replace(m3=m3) for m3 in config.montecarlo_payloads for _ in range(n)])
         offsets = jnp.asarray(np.tile(offsets, (len(config.montecarlo_payloads), 1)))
         values = _evaluate(design_, problem, plants, offsets, config.coefficients, **kwargs)
