@@ -116,3 +116,40 @@ def test_reproduce_weights_from_a_tuning_file_are_checked_and_used(tmp_path, cap
     assert cli.main(["reproduce", "--quick", "--weights", str(bad), "--out", str(tmp_path / "r")]) == 2
     assert "the Q diagonal must have 14 entries, not 13" in capsys.readouterr().err
     assert not (tmp_path / "r" / "results.json").exists()
+
+
+def _options(command):
+    """{flag: argparse action} of one subcommand."""
+    parser = cli.build_parser()
+    (sub,) = [a for a in parser._actions if a.dest == "command"]
+    return {flag: action for action in sub.choices[command]._actions for flag in action.option_strings}
+
+
+def test_choices_and_defaults_are_the_librarys():
+    from duhsls_jax import ilqr, scenarios
+    from duhsls_jax.cli.montecarlo import parse_masses
+    from duhsls_jax.control.cost import CONTROL_REFERENCES
+    from duhsls_jax.model.discretisation import INTEGRATORS
+    from duhsls_jax.studies.montecarlo import MODES, REDESIGN_INITS, SweepConfig
+
+    solve = _options("solve")
+    assert solve["--scenario"].choices == scenarios.SCENARIOS
+    assert solve["--init"].choices == ilqr.INITIALISATIONS
+    assert solve["--variant"].choices == ilqr.VARIANTS
+    assert solve["--control-ref"].choices == CONTROL_REFERENCES
+    assert solve["--duration"].default == scenarios.DEFAULT_DURATION
+    assert solve["--tolerance"].default == ilqr.ILQRConfig().tolerance
+    for command in ("simulate", "solve", "montecarlo"):
+        assert _options(command)["--integrator"].choices == INTEGRATORS, command
+    montecarlo = _options("montecarlo")
+    assert (montecarlo["--mode"].choices, montecarlo["--redesign-init"].choices) == (MODES, REDESIGN_INITS)
+    assert montecarlo["--design-init"].choices == ilqr.INITIALISATIONS
+    assert parse_masses(montecarlo["--masses"].default) == SweepConfig().masses
+
+
+def test_a_scenario_added_to_the_library_is_accepted_by_solve(monkeypatch, tmp_path):
+    from duhsls_jax.studies import scenarios
+
+    monkeypatch.setattr(scenarios, "SCENARIOS", scenarios.SCENARIOS + ("hover_copy",))
+    args = cli.build_parser().parse_args(["solve", "--scenario", "hover_copy", "--out", str(tmp_path)])
+    assert args.scenario == "hover_copy"

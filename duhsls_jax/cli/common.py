@@ -9,6 +9,7 @@ anything. JAX's persistent compilation cache is on (in
 from __future__ import annotations
 
 import argparse
+import inspect
 import math
 import os
 import sys
@@ -68,6 +69,32 @@ def count(text: str) -> int:
     """argparse type: a whole number >= 1."""
     value = _number(text, "a whole number >= 1", lambda v: v >= 1 and v == int(v))
     return int(value)
+
+
+def default_of(function, parameter: str):
+    """The default of `function`'s argument `parameter`: the CLI's defaults are the library's."""
+    return inspect.signature(function).parameters[parameter].default
+
+
+def add_horizon(parser, duration: float, what: str, ts: float | None = None) -> None:
+    """--duration (`what`, s) and --ts (sampling time, s; default the scenarios' Ts)."""
+    from ..studies.scenarios import DEFAULT_TS
+
+    parser.add_argument("--duration", type=positive, default=duration,
+                        help=f"{what}, s (default %(default)s)")
+    parser.add_argument("--ts", type=positive, default=DEFAULT_TS if ts is None else ts,
+                        help="sampling time, s (default %(default)s)")
+
+
+def add_plant(parser, integrator: str) -> None:
+    """--integrator (one of the library's `INTEGRATORS`) and --payload (default the model's m3)."""
+    from ..model.discretisation import INTEGRATORS
+    from ..model.params import Params
+
+    parser.add_argument("--integrator", choices=INTEGRATORS, default=integrator,
+                        help="discretisation of the model (default %(default)s)")
+    parser.add_argument("--payload", type=positive, default=Params().m3,
+                        help="load mass m3, kg (default %(default)s)")
 
 
 def output_folder(path) -> Path:

@@ -18,8 +18,14 @@ def parse_masses(text: str) -> tuple[float, ...]:
     return tuple(float(v) for v in text.split(",") if v.strip())
 
 
+def _mass_range(masses) -> str:
+    """"start:stop:step" of an evenly spaced grid of masses (what `parse_masses` reads back), kg."""
+    return f"{masses[0]:g}:{masses[-1]:g}:{masses[1] - masses[0]:g}"
+
+
 def add_parser(sub) -> None:
     from ..control import ilqr
+    from ..model.discretisation import INTEGRATORS
     from ..studies.montecarlo import MODES, REDESIGN_INITS, SweepConfig
 
     parser = sub.add_parser("montecarlo",
@@ -31,8 +37,8 @@ def add_parser(sub) -> None:
                              "(continuation in mass order; a mass above the hover limit flies the heaviest "
                              "feasible design, and in redesign mode is not solved)")
     parser.add_argument("--runs-per-mass", type=int, default=d.runs_per_mass)
-    parser.add_argument("--masses", default="200:540:10",
-                        help="start:stop:step (stop included) or a comma list, kg")
+    parser.add_argument("--masses", default=_mass_range(d.masses),
+                        help="start:stop:step (stop included) or a comma list, kg (default %(default)s)")
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--duration", type=float, default=d.duration, help="horizon, s")
     parser.add_argument("--ts", type=float, default=d.ts, help="sampling time, s")
@@ -61,7 +67,7 @@ def add_parser(sub) -> None:
     parser.add_argument("--max-iterations", type=int, default=d.max_iterations)
     parser.add_argument("--gauss-newton", action="store_true",
                         help="designs by the paper's Gauss-Newton iLQR and Step 5 stop (see ILQRConfig)")
-    parser.add_argument("--integrator", choices=("rk4", "euler"), default=d.integrator,
+    parser.add_argument("--integrator", choices=INTEGRATORS, default=d.integrator,
                         help="discretisation of the designs, the solves and the flights")
     cluster = parser.add_argument_group(
         "cluster", "one process per host (jax.distributed), all three flags together; every process runs "

@@ -6,13 +6,21 @@ from .common import FAILED, OK, count, positive, say
 
 
 def add_parser(sub) -> None:
+    from ..studies.montecarlo import SweepConfig
+    from ..studies.reproduce import QUICK, ReproduceConfig
+
+    d = ReproduceConfig()
     rep = sub.add_parser("reproduce", help="every scenario of the paper, with a report")
     rep.add_argument("--out", required=True)
-    rep.add_argument("--quick", action="store_true", help="short horizons (4 s at Ts = 0.05 s): a smoke run")
-    rep.add_argument("--duration", type=positive, default=None, help="override the horizon, s")
-    rep.add_argument("--ts", type=positive, default=None, help="override the sampling time, s")
+    rep.add_argument("--quick", action="store_true",
+                     help=f"short horizons ({QUICK.duration:g} s at Ts = {QUICK.ts:g} s): a smoke run")
+    rep.add_argument("--duration", type=positive, default=None,
+                     help=f"override the horizon, s (default {d.duration:g})")
+    rep.add_argument("--ts", type=positive, default=None,
+                     help=f"override the sampling time, s (default {d.ts:g})")
     rep.add_argument("--skip-montecarlo", action="store_true", help="leave out the Monte Carlo sweep")
-    rep.add_argument("--montecarlo-runs-per-mass", type=count, default=20, help="runs per payload")
+    rep.add_argument("--montecarlo-runs-per-mass", type=count, default=SweepConfig().runs_per_mass,
+                     help="runs per payload (default %(default)s)")
     rep.add_argument("--devices", type=count, default=2, help="CPU cores exposed as XLA devices")
     rep.add_argument("--weights", default=None, metavar="TUNING_JSON",
                      help="design with the weights of a `duhsls tune` result (its tuning.json) instead of "

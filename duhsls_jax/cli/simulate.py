@@ -4,22 +4,21 @@ from __future__ import annotations
 
 import io
 
-from .common import OK, output_folder, positive, say
+from .common import OK, add_horizon, add_plant, default_of, output_folder, positive, say
+
+OPEN_LOOP_DURATION = 3.0  # s: the open-loop hover tumbles within about 4 s
 
 
 def add_parser(sub) -> None:
+    from ..model.simulation import simulate
+
     sim = sub.add_parser("simulate", help="open-loop response from Table 4 under hover thrust")
-    sim.add_argument(
-        "--duration",
-        type=positive,
-        default=3.0,
-        help="simulated time, s (default 3: the open-loop hover tumbles within about 4 s)",
-    )
-    sim.add_argument("--ts", type=positive, default=0.01, help="time step, s")
-    sim.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
-    sim.add_argument("--payload", type=positive, default=300.0, help="load mass m3, kg")
-    sim.add_argument("--format", choices=("csv", "npz"), default="csv")
-    sim.add_argument("--chunk-s", type=positive, default=1.0, help="simulated in chunks of this, s")
+    add_horizon(sim, OPEN_LOOP_DURATION, "simulated time (the open-loop hover tumbles within about 4 s)",
+                ts=default_of(simulate, "dt"))
+    add_plant(sim, default_of(simulate, "method"))
+    sim.add_argument("--format", choices=("csv", "npz"), default="csv", help="(default %(default)s)")
+    sim.add_argument("--chunk-s", type=positive, default=1.0,
+                     help="simulated in chunks of this, s (default %(default)s)")
     sim.add_argument("--out", required=True)
     sim.set_defaults(func=run)
 

@@ -5,28 +5,39 @@ from __future__ import annotations
 import time
 
 from ..studies.files import save_npz, write_json
-from .common import NOT_CONVERGED, OK, count, output_folder, positive, say
+from .common import NOT_CONVERGED, OK, add_horizon, add_plant, count, default_of, output_folder, positive, say
 
 
 def add_parser(sub) -> None:
+    from ..control import ilqr
+    from ..control.cost import CONTROL_REFERENCES
+    from ..studies import scenarios
+
+    d = ilqr.ILQRConfig()
     solve = sub.add_parser("solve", help="solve one problem by iLQR")
-    solve.add_argument("--scenario", choices=("hover", "tracking1", "tracking2"), default="hover")
-    solve.add_argument("--duration", type=positive, default=50.0, help="horizon, s")
-    solve.add_argument("--ts", type=positive, default=0.01, help="sampling time, s")
-    solve.add_argument("--init", choices=("lqr", "hover", "zero"), default="lqr")
-    solve.add_argument("--variant", choices=("robust", "paper"), default="robust")
+    solve.add_argument("--scenario", choices=scenarios.SCENARIOS,
+                       default=default_of(scenarios.scenario_problem, "name"),
+                       help="the paper's problem (default %(default)s)")
+    add_horizon(solve, default_of(scenarios.scenario_problem, "duration"), "horizon")
+    solve.add_argument("--init", choices=ilqr.INITIALISATIONS,
+                       default=default_of(ilqr.initial_guess, "method"),
+                       help="initial guess (default %(default)s)")
+    solve.add_argument("--variant", choices=ilqr.VARIANTS, default=d.variant,
+                       help="solver variant, see ILQRConfig (default %(default)s)")
     solve.add_argument(
         "--control-ref",
-        choices=("hover", "zero"),
-        default="hover",
-        help="u_ref of the cost: hover (deviation cost, default) or zero (paper-literal)",
+        choices=CONTROL_REFERENCES,
+        default=default_of(scenarios.scenario_problem, "control_ref"),
+        help="u_ref of the cost: hover (deviation cost) or zero (paper-literal); default %(default)s",
     )
-    solve.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
-    solve.add_argument("--payload", type=positive, default=300.0, help="load mass m3, kg")
-    solve.add_argument("--max-iterations", type=count, default=100)
-    solve.add_argument("--tolerance", type=positive, default=1e-6, help="relative cost decrease to stop")
+    add_plant(solve, d.integrator)
+    solve.add_argument("--max-iterations", type=count, default=d.max_iterations,
+                       help="iteration cap (default %(default)s)")
+    solve.add_argument("--tolerance", type=positive, default=d.tolerance,
+                       help="relative cost decrease to stop (default %(default)s)")
     solve.add_argument("--dtype", choices=("float64", "float32"), default="float64",
-                       help="precision of the problem and the solve (float32: about 2x faster at N = 5000)")
+                       help="precision of the problem and the solve (default %(default)s; float32 is "
+                            "faster and less precise: docs/performance.md)")
     solve.add_argument("--gauss-newton", action="store_true",
                        help="the paper's Gauss-Newton iLQR and Step 5 stop: no control curvature, "
                             "no stationarity check (see ILQRConfig)")

@@ -8,26 +8,45 @@ from .common import OK, count, non_negative, positive, say
 def add_parser(sub) -> None:
     from ..control.ilqr import GRADIENTS
     from ..control.ilqr.kkt import UNVERIFIED
+    from ..studies.tuning import TuningConfig
 
+    d = TuningConfig()
     parser = sub.add_parser("tune", help="gradient-based tuning of Q, R, F through iLQR and the closed loop")
-    parser.add_argument("--out", default="tuning", help="output directory")
-    parser.add_argument("--steps", type=count, default=None, help="optimiser steps (default 15, quick 3)")
-    parser.add_argument("--learning-rate", type=positive, default=None, help="Adam step, log-weight units")
-    parser.add_argument("--duration", type=positive, default=None, help="horizon of every scenario, s")
-    parser.add_argument("--ts", type=positive, default=None, help="sampling time, s")
-    parser.add_argument("--gradient", choices=GRADIENTS, default=None, help="gradient path")
-    parser.add_argument("--scenarios", type=_scenarios, default=None,
-                        help="training scenarios, comma-separated (default hover,tracking1,tracking2)")
+    parser.add_argument("--out", default="tuning", help="output directory (default %(default)s)")
+    for flag, kind, what in (("--steps", count, "optimiser steps"),
+                             ("--learning-rate", positive, "Adam step, log-weight units"),
+                             ("--duration", positive, "horizon of every scenario, s"),
+                             ("--ts", positive, "sampling time, s"),
+                             ("--scenarios", _scenarios, "training scenarios, comma-separated")):
+        parser.add_argument(flag, type=kind, default=None, help=f"{what} ({_defaults(flag)})")
+    parser.add_argument("--gradient", choices=GRADIENTS, default=None,
+                        help=f"gradient path ({_defaults('--gradient')})")
     parser.add_argument("--unverified", choices=UNVERIFIED, default=None,
                         help="gradient of a design that is not a verified optimum, such as the 50 s "
-                             "tracking designs: gauss_newton (default, approximate) or nan (none: the step "
-                             "is retried, then skipped); docs/tuning.md")
+                             "tracking designs: gauss_newton (approximate) or nan (none: the step "
+                             f"is retried, then skipped); {_defaults('--unverified')}; docs/tuning.md")
     parser.add_argument("--steady-tracking", type=non_negative, default=None, metavar="COEF",
-                        help="objective coefficient per m of Eq. (44) e_ss, t >= 10 s (default 1e4, 0: off)")
+                        help="objective coefficient per m of Eq. (44) e_ss, "
+                             f"t >= {d.coefficients.settle_time:g} s "
+                             f"(default {d.coefficients.steady_tracking:g}, 0: off)")
     parser.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace a tuning of other settings in --out (default: refuse)")
     parser.set_defaults(func=run)
+
+
+def _defaults(flag: str) -> str:
+    """"default X" of `flag`'s `TuningConfig` field, with `QUICK`'s value where --quick changes it."""
+    from ..studies.tuning import QUICK, TuningConfig
+
+    def shown(value):
+        if isinstance(value, tuple):
+            return ",".join(value)
+        return f"{value:g}" if isinstance(value, float) else value
+
+    field = flag.removeprefix("--").replace("-", "_")
+    default, quick = getattr(TuningConfig(), field), getattr(QUICK, field)
+    return f"default {shown(default)}" + ("" if quick == default else f", --quick {shown(quick)}")
 
 
 def _scenarios(text: str) -> tuple[str, ...]:
