@@ -67,19 +67,31 @@ def check_float_array(name: str, value) -> None:
                          "(convert with numpy.asarray(..., dtype=float))")
 
 
-DEFAULT_MEMORY_LIMIT_GB = 8.0
+MEMORY_FRACTION = 0.5  # of the device's memory (where JAX reports it) or of the machine's
 
 
-def memory_limit_bytes() -> float:
-    """The most memory one call may ask for: $DUHSLS_MEMORY_LIMIT_GB GB (default 8), in bytes."""
-    text = os.environ.get("DUHSLS_MEMORY_LIMIT_GB", str(DEFAULT_MEMORY_LIMIT_GB))
-    return check_real_number("DUHSLS_MEMORY_LIMIT_GB", float(text), positive=True) * 1e9
+def total_memory_bytes() -> float:
+    """Memory of JAX's default device where it reports one (a GPU's), else the machine's physical memory."""
+    stats = jax.devices()[0].memory_stats() or {}
+    if stats.get("bytes_limit"):
+        return float(stats["bytes_limit"])
+    return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
 
 
-def check_memory(what: str, estimate_bytes: float) -> None:
-    """Refuse work whose arrays would need more than `memory_limit_bytes()`, naming both figures."""
-    limit = memory_limit_bytes()
-    if estimate_bytes > limit:
+def memory_limit_gb(limit_gb: float | None = None) -> float:
+    """The most memory one call may ask for, GB: `limit_gb`, else `MEMORY_FRACTION` of the total memory."""
+    if limit_gb is None:
+        return MEMORY_FRACTION * total_memory_bytes() / 1e9
+    return check_real_number("memory_limit_gb", limit_gb, positive=True)
+
+
+def check_memory(what: str, estimate_bytes: float, limit_gb: float | None = None) -> None:
+    """Refuse work whose arrays would need more than `memory_limit_gb(limit_gb)`, naming both figures.
+
+    Called with the shapes alone, before anything is traced or compiled.
+    """
+    limit = memory_limit_gb(limit_gb)
+    if estimate_bytes > limit * 1e9:
         raise ValueError(f"{what} would need about {estimate_bytes / 1e9:.3g} GB of arrays, above the "
-                         f"limit of {limit / 1e9:.3g} GB (raise it with DUHSLS_MEMORY_LIMIT_GB or the CLI's "
+                         f"limit of {limit:.3g} GB (raise it with memory_limit_gb= or the CLI's "
                          "--memory-limit-gb, or use fewer steps)")

@@ -116,6 +116,52 @@ def test_memory_limit_flag_raises_the_limit(tmp_path, capsys):
     assert cli.main(["--memory-limit-gb", "1e-9"] + argv) == 2
     assert "above the limit of 1e-09 GB" in capsys.readouterr().err
     assert cli.main(["--memory-limit-gb", "100"] + argv) == 0
+    assert not any(name.startswith("DUHSLS_MEMORY") for name in os.environ)  # an argument, not a setting
+    assert cli.main(["--memory-limit-gb", "100", "tune", "--quick", "--out", str(tmp_path)]) == 2
+    assert "--memory-limit-gb applies to simulate, solve" in capsys.readouterr().err
+
+
+def _never_compiled(*args, **kwargs):
+    raise AssertionError("compiled before the memory check")
+
+
+def test_memory_limit_argument_refuses_before_any_compile(monkeypatch):
+    from duhsls_jax.control.ilqr import solver
+    from duhsls_jax.model import simulation
+
+    monkeypatch.setattr(solver, "solve_unchecked", _never_compiled)
+    monkeypatch.setattr(simulation, "simulate_unchecked", _never_compiled)
+    problem = _problem()
+    with pytest.raises(ValueError, match=r"an iLQR solve of 2 steps would need about .* GB of arrays, above "
+                                         r"the limit of 1e-09 GB"):
+        ilqr.solve(problem, _guess(), ilqr.ILQRConfig(ts=0.1), memory_limit_gb=1e-9)
+    with pytest.raises(ValueError, match=r"a simulation of 2 steps would need .* above the limit of 1e-09 GB"):
+        dj.simulate(simulation.zero_order_hold_policy(_guess()), problem.initial_state, dj.Params(), steps=2,
+                    dt=0.1, memory_limit_gb=1e-9)
+    with pytest.raises(ValueError, match=r"memory_limit_gb = 0.0 must be > 0"):
+        dj.simulate(simulation.zero_order_hold_policy(_guess()), problem.initial_state, dj.Params(), steps=2,
+                    dt=0.1, memory_limit_gb=0)
+
+
+def test_the_default_memory_limit_is_a_share_of_the_machine():
+    import jax
+
+    from duhsls_jax import validation
+
+    if jax.devices()[0].platform == "cpu":  # JAX reports no memory of its own for the host
+        assert validation.total_memory_bytes() == os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    total_gb = validation.total_memory_bytes() / 1e9
+    assert validation.memory_limit_gb() == pytest.approx(validation.MEMORY_FRACTION * total_gb)
+    assert validation.memory_limit_gb(3) == 3.0
+
+
+@pytest.mark.slow
+def test_a_sweep_refuses_a_design_above_its_memory_limit(tmp_path):
+    from duhsls_jax.studies import montecarlo
+
+    config = montecarlo.SweepConfig(masses=(300.0,), runs_per_mass=1, duration=0.5, ts=0.05, chunk_size=1)
+    with pytest.raises(ValueError, match=r"an iLQR solve of 10 steps would need .* above the limit of 1e-09 GB"):
+        montecarlo.run_sweep(config, tmp_path, memory_limit_gb=1e-9)
 
 
 def test_unexpected_errors_are_one_line_unless_debug(tmp_path, capsys, monkeypatch):

@@ -107,7 +107,7 @@ def run(args, progress) -> int:
         design_chains=args.design_chains, integrator=args.integrator,
     )
     report = run_sweep(config, args.out, progress=progress, overwrite=args.overwrite,
-                       recompute_corrupt=args.recompute_corrupt)
+                       recompute_corrupt=args.recompute_corrupt, memory_limit_gb=args.memory_limit_gb)
     if jax.process_index() != 0:
         return OK
     t = report["timing_s"]

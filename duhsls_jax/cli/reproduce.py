@@ -48,7 +48,8 @@ def run(args, progress) -> int:
             say(f"duhsls reproduce: {args.weights} holds no 'weights' (a tuning.json of `duhsls tune` does)")
             return FAILED
         overrides |= {"weights": tuned["weights"], "weights_source": f"tuned, from {args.weights}"}
-    config = dataclasses.replace(config, montecarlo=not args.skip_montecarlo, **overrides)
+    config = dataclasses.replace(config, montecarlo=not args.skip_montecarlo,
+                                 memory_limit_gb=args.memory_limit_gb, **overrides)
     # Checked before any stage runs: a bad sweep setting fails in the first second.
     sweeps = {mode: montecarlo.SweepConfig(mode=mode, duration=config.duration, ts=config.ts,
                                            runs_per_mass=args.montecarlo_runs_per_mass)
@@ -63,7 +64,7 @@ def run(args, progress) -> int:
     def run_montecarlo(out_dir):
         return reproduce.montecarlo_results({
             mode: montecarlo.run_sweep(sweep, out_dir / mode.replace("-", "_"), progress=progress,
-                                       overwrite=args.overwrite)
+                                       overwrite=args.overwrite, memory_limit_gb=args.memory_limit_gb)
             for mode, sweep in sweeps.items()})
 
     try:

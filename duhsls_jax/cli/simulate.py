@@ -42,7 +42,7 @@ def run(args, progress) -> int:
         raise ValueError(f"--duration {args.duration} s is shorter than one step of --ts {args.ts} s")
     # The whole run is kept for the file: (steps + 1) x 15 numbers, twice while it is written.
     check_memory(f"--duration {args.duration} s at --ts {args.ts} s ({steps} steps)",
-                 2 * 8 * 15 * (steps + 1))
+                 2 * 8 * 15 * (steps + 1), args.memory_limit_gb)
     out = output_folder(args.out)
     u = hover_control(params)
     chunk = max(1, int(round(args.chunk_s / args.ts)))
@@ -50,7 +50,7 @@ def run(args, progress) -> int:
     while done < steps:
         n = min(chunk, steps - done)
         run_ = simulate(zero_order_hold_policy(jnp.tile(u, (n, 1))), state, params, steps=n, dt=args.ts,
-                        method=args.integrator)
+                        method=args.integrator, memory_limit_gb=args.memory_limit_gb)
         states.append(run_.states[1:])
         state, done = run_.states[-1], done + n
         notify(progress, "simulate", done, steps, "step", f"{done * args.ts:.2f} s")

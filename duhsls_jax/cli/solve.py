@@ -79,7 +79,7 @@ def run(args, progress) -> int:
     say(f"solve: {args.scenario}, {problem.control_ref.shape[0]} steps, init {args.init}, "
         f"variant {args.variant}, control_ref {args.control_ref}")
     initial = jax.block_until_ready(ilqr.initial_guess(problem, args.init, config))
-    ilqr.validate_problem(problem, initial, config)
+    ilqr.validate_problem(problem, initial, config, memory_limit_gb=args.memory_limit_gb)
     start = time.perf_counter()
     compiled = ilqr.solve_unchecked.lower(problem, initial, config).compile()  # compile timed apart
     compile_s = time.perf_counter() - start

@@ -85,6 +85,7 @@ def simulate(
     wind: WindProfile | None = None,
     substeps: int = 1,
     method: str = "rk4",
+    memory_limit_gb: float | None = None,
 ) -> SimulationResult:
     """Run `policy` in closed loop on the model for `steps` sampling intervals.
 
@@ -97,6 +98,8 @@ def simulate(
         wind: V_air(t) profile, or None for no aerodynamic force.
         substeps: plant integration steps per sampling interval.
         method: "rk4" (default) or "euler".
+        memory_limit_gb: the most memory the run's arrays may take, GB; None:
+            `validation.MEMORY_FRACTION` of the device's or the machine's memory.
 
     Returns:
         SimulationResult. A run that blows up returns non-finite states from
@@ -106,7 +109,7 @@ def simulate(
         ValueError: a wrong shape, a concrete non-finite initial state, a bad
             step count or Ts, a wind that is not finite on [0, steps * dt], a
             replayed control sequence shorter than `steps`, or arrays above
-            the memory limit (`validation.check_memory`).
+            `memory_limit_gb` (`validation.check_memory`).
     """
     check_shape("initial_state", initial_state, (NUM_STATES,))
     check_float_array("initial_state", initial_state)
@@ -115,7 +118,7 @@ def simulate(
     check_count("substeps", substeps)
     dt = check_real_number("dt", dt, positive=True)
     itemsize = np.dtype(jnp.asarray(initial_state).dtype).itemsize
-    check_memory(f"a simulation of {steps} steps", 2 * steps * (NUM_STATES + 6) * itemsize)
+    check_memory(f"a simulation of {steps} steps", 2 * steps * (NUM_STATES + 6) * itemsize, memory_limit_gb)
     if isinstance(policy, jax.tree_util.Partial) and policy.func is _replay:
         (controls,) = policy.args
         if is_concrete(controls) and np.shape(controls)[0] < steps:

@@ -165,7 +165,7 @@ def _default_initial(problem: ILQRProblem, config: ILQRConfig):
 
 
 def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit", *, initial=None,
-           unverified: str = "nan") -> Design:
+           unverified: str = "nan", memory_limit_gb: float | None = None) -> Design:
     """The iLQR design of `problem`, differentiable w.r.t. every array field of `problem`.
 
     Under `jax.jit`, make `config` and `gradient` static:
@@ -191,6 +191,8 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
             second derivatives dropped): an approximation for a descent
             direction where the solve reaches no stationary point, as on the
             50 s tracking problems (docs/tuning.md), never a derivative.
+        memory_limit_gb: the most memory the solve's arrays may take, GB, as
+            `solve`'s (a Python number: static under `jax.jit`).
 
     Returns:
         Design(states, controls, gains, status, kkt_residual). Check
@@ -205,7 +207,8 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
         ValueError: an unknown gradient or `unverified`, a `config` that is not an
             `ILQRConfig`, or a problem `solve` refuses (`validate_problem`:
             shapes, finite values, ordered limits, PSD weights, the problem's
-            ts against the config's), checked where the inputs are concrete.
+            ts against the config's, the memory limit), checked where the
+            inputs are concrete (the memory limit always: it needs only shapes).
     """
     if not isinstance(config, ILQRConfig):
         raise ValueError(f"config must be an ILQRConfig, not {type(config).__name__}: call "
@@ -217,7 +220,8 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
                          f"{UNVERIFIED} ('gauss_newton' under 'implicit' only)")
     step = config.step
     initial = _default_initial(problem, config) if initial is None else initial
-    validate_problem(problem, initial, config)  # concrete inputs only: under jit or grad, shapes
+    # Concrete inputs only: under jit or grad, shapes (and the memory limit).
+    validate_problem(problem, initial, config, memory_limit_gb=memory_limit_gb)
     initial = jax.lax.stop_gradient(initial)
     residual = jnp.full((), jnp.nan, problem.initial_state.dtype)
     if gradient == "implicit":

@@ -228,15 +228,17 @@ def solve_unchecked(problem: ILQRProblem, initial, config: ILQRConfig) -> ILQRSo
     )
 
 
-def validate_problem(problem: ILQRProblem, initial, config: ILQRConfig | None = None) -> None:
+def validate_problem(problem: ILQRProblem, initial, config: ILQRConfig | None = None, *,
+                     memory_limit_gb: float | None = None) -> None:
     """Raise ValueError for what cannot be solved right: the message names the argument, value and rule.
 
     Checked (concrete values): shapes; float dtypes; finite states, references
     and guesses; control bounds not NaN and lower < upper (+-inf: no bound);
     PSD weights (R positive definite); with `config`, the problem's `ts`
-    equal to the config's step; the horizon's memory within the limit
-    (`validation.check_memory`). `initial`: an `InitialGuess` or a bare
-    (N, 4) control sequence.
+    equal to the config's step and the horizon's memory within
+    `memory_limit_gb` (GB; None: `validation.MEMORY_FRACTION` of the device's
+    or the machine's memory; `validation.check_memory`). `initial`: an
+    `InitialGuess` or a bare (N, 4) control sequence.
     """
     for name in ("initial_state", "reference", "control_ref", "control_lower", "control_upper"):
         check_float_array(name, getattr(problem, name))
@@ -266,7 +268,7 @@ def validate_problem(problem: ILQRProblem, initial, config: ILQRConfig | None = 
                              f"dt = {dt} s: its horizon would be {n * dt:g} s instead of "
                              f"{n * float(problem.ts):g} s")
         itemsize = np.dtype(problem.initial_state.dtype).itemsize
-        check_memory(f"an iLQR solve of {n} steps", _SOLVE_NUMBERS_PER_STEP * n * itemsize)
+        check_memory(f"an iLQR solve of {n} steps", _SOLVE_NUMBERS_PER_STEP * n * itemsize, memory_limit_gb)
 
 
 # Numbers held per horizon step by a solve, an estimate from its arrays: A, B, K, k (about 310), the
@@ -287,7 +289,8 @@ def _check_bounds(problem: ILQRProblem) -> None:
                          "(swapped bounds?)")
 
 
-def solve(problem: ILQRProblem, initial, config: ILQRConfig = ILQRConfig()) -> ILQRSolution:
+def solve(problem: ILQRProblem, initial, config: ILQRConfig = ILQRConfig(), *,
+          memory_limit_gb: float | None = None) -> ILQRSolution:
     """Solve the problem by iLQR from an initial guess.
 
     Args:
@@ -296,15 +299,19 @@ def solve(problem: ILQRProblem, initial, config: ILQRConfig = ILQRConfig()) -> I
             out) or a bare (N, 4) control sequence (replayed open-loop: on
             long horizons of this unstable model prefer a closed-loop guess).
         config: static settings.
+        memory_limit_gb: the most memory the solve's arrays may take, GB
+            (refused before anything compiles); None:
+            `validation.MEMORY_FRACTION` of the device's or the machine's memory.
 
     Returns:
         ILQRSolution; check `solution.solver_status` (a `SolverStatus`): a
         numerically diverging run ends DIVERGED, never with an exception.
 
     Raises:
-        ValueError: a wrong shape, a NaN input or a non-PSD weight (concrete inputs).
+        ValueError: a wrong shape, a NaN input, a non-PSD weight (concrete
+            inputs) or a horizon above the memory limit.
     """
-    validate_problem(problem, initial, config)
+    validate_problem(problem, initial, config, memory_limit_gb=memory_limit_gb)
     initial = initial if isinstance(initial, InitialGuess) else jnp.asarray(initial)
     return solve_unchecked(problem, initial, config)
 

@@ -212,9 +212,10 @@ def solver_config(config: SweepConfig, devices=(), tolerance=None) -> ilqr.ILQRC
                            linearize_chunk=256 if one_core_each else ilqr.ILQRConfig.linearize_chunk)
 
 
-def design_nominal(config: SweepConfig, dtype=None) -> ilqr.ILQRSolution:
-    """The robust mode's single iLQR design: nominal payload, nominal initial state."""
+def design_nominal(config: SweepConfig, dtype=None, memory_limit_gb=None) -> ilqr.ILQRSolution:
+    """The robust mode's single iLQR design: nominal payload, nominal initial state (memory limit in GB)."""
     problem = run_problem(config, config.params.replace(m3=config.nominal_mass), dtype=dtype)
     solver = solver_config(config)
-    return ilqr.solve(problem, ilqr.initial_guess(problem, config.design_init, solver), solver)
+    return ilqr.solve(problem, ilqr.initial_guess(problem, config.design_init, solver), solver,
+                      memory_limit_gb=memory_limit_gb)
 

@@ -139,8 +139,9 @@ def _record(mass, design_mass, status, iterations=0, cost=None, solve_s=0.0, war
 class _Chain:
     """Solves masses one after another on one device, each from the previous converged design."""
 
-    def __init__(self, config, solver, dtype, device, report):
+    def __init__(self, config, solver, dtype, device, report, memory_limit_gb=None):
         self.config, self.solver, self.dtype, self.device, self.report = config, solver, dtype, device, report
+        self.memory_limit_gb = memory_limit_gb
 
     def prepare(self, mass) -> float:
         """Compile (or fetch) this device's first guess and solve (the same for every mass): seconds."""
@@ -160,7 +161,7 @@ class _Chain:
                 start = time.perf_counter()
                 warm = previous is not None and int(previous[1].status) == ilqr.SolverStatus.CONVERGED
                 guess = continuation_guess(previous[1], previous[0], params) if warm else first_guess(problem)
-                ilqr.validate_problem(problem, guess)
+                ilqr.validate_problem(problem, guess, memory_limit_gb=self.memory_limit_gb)
                 solution = jax.tree.map(np.asarray, jax.block_until_ready(solve(problem, guess)))
                 solve_s = time.perf_counter() - start
                 status = ilqr.SolverStatus(int(solution.status))
@@ -174,7 +175,7 @@ class _Chain:
 
 
 def solve_designs(config: SweepConfig, dtype=None, progress: ProgressCallback | None = None,
-                  devices=None) -> tuple[MassDesigns, list[dict], float]:
+                  devices=None, memory_limit_gb=None) -> tuple[MassDesigns, list[dict], float]:
     """Solve the sweep's per-mass designs by continuation along `chain_plan(feasible, config.design_chains)`.
 
     Args:
@@ -186,6 +187,8 @@ def solve_designs(config: SweepConfig, dtype=None, progress: ProgressCallback | 
         devices: the devices the chains run on, one chain per device
             (default this process's `jax.local_devices()`); with one, the
             chains run one after the other. The designs are the same.
+        memory_limit_gb: the most memory one design's solve may take, GB
+            (`ilqr.solve`'s; None: its default).
 
     Returns:
         (designs, records, compile_s): the feasible designs stacked
@@ -225,7 +228,8 @@ def solve_designs(config: SweepConfig, dtype=None, progress: ProgressCallback | 
             records[mass] = _record(mass, feasible[-1], ilqr.SolverStatus.INFEASIBLE, reason=reason)
             report(f"{mass:g} kg: infeasible, not solved")
     plan = chain_plan(feasible, config.design_chains)
-    workers = [_Chain(config, solver, dtype, device, report) for device in devices[:max(1, len(plan.chains))]]
+    workers = [_Chain(config, solver, dtype, device, report, memory_limit_gb)
+               for device in devices[:max(1, len(plan.chains))]]
     start = time.perf_counter()
     compiled = _each(lambda worker: worker.prepare(plan.seed), workers)  # each device its own, together
     compile_s = time.perf_counter() - start if any(compiled) else 0.0

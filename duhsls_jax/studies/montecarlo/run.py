@@ -152,7 +152,8 @@ def _solution(arrays: dict, prefix: str = "") -> ilqr.ILQRSolution:
     return ilqr.ILQRSolution(**{name: jnp.asarray(arrays[prefix + name]) for name in fields})
 
 
-def _robust_design(config, out: Path, digest, dtype, writer, progress, recompute_corrupt=False) -> _Designs:
+def _robust_design(config, out: Path, digest, dtype, writer, progress, recompute_corrupt=False,
+                   memory_limit_gb=None) -> _Designs:
     """The robust design, loaded from out/design.npz when it matches, else solved (and saved)."""
     path = out / "design.npz"
     stored = _load_npz(path, digest, ilqr.ILQRSolution._fields, recompute_corrupt)
@@ -163,7 +164,7 @@ def _robust_design(config, out: Path, digest, dtype, writer, progress, recompute
         notify(progress, "montecarlo", 0, 1, "design",
                f"designing the iLQR for {config.nominal_mass:g} kg ({config.steps} steps)")
         start = time.perf_counter()
-        solution = jax.block_until_ready(design_nominal(config, dtype))
+        solution = jax.block_until_ready(design_nominal(config, dtype, memory_limit_gb))
         elapsed = time.perf_counter() - start
         if writer:
             save_npz(path, settings_hash=digest, **{k: np.asarray(v) for k, v in solution._asdict().items()})
@@ -175,7 +176,8 @@ def _robust_design(config, out: Path, digest, dtype, writer, progress, recompute
 _SOLUTION_KEYS = tuple("solution_" + name for name in ilqr.ILQRSolution._fields)
 
 
-def _mass_designs(config, out: Path, digest, dtype, writer, progress, recompute_corrupt=False) -> _Designs:
+def _mass_designs(config, out: Path, digest, dtype, writer, progress, recompute_corrupt=False,
+                  memory_limit_gb=None) -> _Designs:
     """The per-mass designs, loaded from out/designs.npz when it matches, else solved (and saved).
 
     Under `jax.distributed` every process solves them (or loads them) on its
@@ -190,7 +192,7 @@ def _mass_designs(config, out: Path, digest, dtype, writer, progress, recompute_
         solve_s = 0.0
     else:
         start = time.perf_counter()
-        designs, records, compile_s = solve_designs(config, dtype, progress)
+        designs, records, compile_s = solve_designs(config, dtype, progress, memory_limit_gb=memory_limit_gb)
         solve_s = time.perf_counter() - start - compile_s
         if writer:
             save_npz(path, settings_hash=digest, masses=np.asarray(designs.masses),
@@ -225,7 +227,8 @@ def solve_summary(runs: dict) -> dict:
 
 
 def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None = None, devices=None,
-              dtype=None, after_chunk=None, overwrite: bool = False, recompute_corrupt: bool = False) -> dict:
+              dtype=None, after_chunk=None, overwrite: bool = False, recompute_corrupt: bool = False,
+              memory_limit_gb: float | None = None) -> dict:
     """Run (or resume) the sweep, write its files to `out_dir` and return the montecarlo.json content.
 
     Args:
@@ -240,6 +243,8 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
             `out_dir` (without it such a folder is refused: `claim_folder`).
         recompute_corrupt: compute a chunk or design file that cannot be
             read again (without it a corrupt file raises ValueError naming it).
+        memory_limit_gb: the most memory one design's solve may take, GB
+            (`ilqr.solve`'s; None: its default).
 
     Returns:
         {"settings", "verdict_rules" ({rule: meaning}), "design" (robust:
@@ -276,9 +281,11 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
     n_chunks = -(-config.num_runs // chunk)
     designs = _Designs(None, None, {}, 0.0, 0.0)
     if config.mode == "robust":
-        designs = _robust_design(config, out, digest, dtype, writer, progress, recompute_corrupt)
+        designs = _robust_design(config, out, digest, dtype, writer, progress, recompute_corrupt,
+                                 memory_limit_gb)
     else:
-        designs = _mass_designs(config, out, digest, dtype, writer, progress, recompute_corrupt)
+        designs = _mass_designs(config, out, digest, dtype, writer, progress, recompute_corrupt,
+                                memory_limit_gb)
     timing = {"design": designs.solve_s, "compile": designs.compile_s, "simulate": 0.0}
     if config.mode != "robust":
         timing["design_compile"] = designs.compile_s

@@ -60,6 +60,8 @@ class ReproduceConfig:
             designs of the hover, payload, wind and tracking stages; the Monte
             Carlo sweep keeps the paper's (its own settings).
         weights_source: where `weights` came from, stated in the report.
+        memory_limit_gb: the most memory one solve or simulation may take, GB
+            (`ilqr.solve`'s and `simulate`'s; None: their default).
     """
 
     duration: float = 50.0
@@ -75,6 +77,7 @@ class ReproduceConfig:
     montecarlo: bool = True
     weights: dict | None = None
     weights_source: str = "the paper's Q and R"
+    memory_limit_gb: float | None = None
 
     def __post_init__(self):
         if self.weights is not None:
@@ -139,7 +142,8 @@ def _design(name, config: ReproduceConfig, params: Params):
     ilqr_config = config.ilqr_config()
     initial = ilqr.initial_guess(problem, "lqr", ilqr_config)
     start = time.perf_counter()
-    solution = jax.block_until_ready(ilqr.solve(problem, initial, ilqr_config))
+    solution = jax.block_until_ready(ilqr.solve(problem, initial, ilqr_config,
+                                                memory_limit_gb=config.memory_limit_gb))
     solve_s = time.perf_counter() - start
     controller = design_lqr(
         ilqr_config.step,
@@ -162,7 +166,8 @@ def _policies(problem, solution, controller, params):
 
 
 def _run(policy, x0, params, config, wind=None):
-    run = simulate(policy, x0, params, steps=config.steps, dt=config.ts, wind=wind, method=config.integrator)
+    run = simulate(policy, x0, params, steps=config.steps, dt=config.ts, wind=wind, method=config.integrator,
+                   memory_limit_gb=config.memory_limit_gb)
     return {key: np.asarray(value) for key, value in run._asdict().items()}
 
 
@@ -220,7 +225,7 @@ def stage_hover(config, out, params):
     return result, (problem, solution)
 
 
-def _warm_solve(problem, solution, ilqr_config, solution_params=None):
+def _warm_solve(problem, solution, ilqr_config, memory_limit_gb, solution_params=None):
     """`problem` solved from `solution` by continuation: its law as the guess.
 
     With `solution_params` (the design model `solution` was solved for), the
@@ -231,7 +236,7 @@ def _warm_solve(problem, solution, ilqr_config, solution_params=None):
         guess = ilqr.InitialGuess(solution.controls, solution.states, solution.gains)
     else:
         guess = continuation_guess(solution, solution_params, problem.params)
-    return jax.block_until_ready(ilqr.solve(problem, guess, ilqr_config))
+    return jax.block_until_ready(ilqr.solve(problem, guess, ilqr_config, memory_limit_gb=memory_limit_gb))
 
 
 def _design_summary(solution) -> dict:
@@ -252,8 +257,8 @@ def stage_payload(config, out, design):
     for mass in (240, 300, 380):
         plant = problem.params.replace(m3=float(mass))
         run = _run(ilqr.ilqr_policy(solution), problem.initial_state, plant, config)
-        aware = (solution if mass == 300
-                 else _warm_solve(_problem("hover", config, plant), solution, ilqr_config, problem.params))
+        aware = (solution if mass == 300 else _warm_solve(
+            _problem("hover", config, plant), solution, ilqr_config, config.memory_limit_gb, problem.params))
         aware_run = _run(ilqr.ilqr_policy(aware), problem.initial_state, plant, config)
         runs[f"{mass} kg"] = (run["times"], run["states"])
         aware_runs[f"{mass} kg"] = (aware_run["times"], aware_run["states"])
@@ -311,7 +316,7 @@ def stage_wind(config, out, design):
     for name, profile in paper_wind_profiles(config.gust_reading).items():
         run = _run(ilqr.ilqr_policy(solution), problem.initial_state, problem.params, config, wind=profile)
         table = wind_table(problem.params, profile, config.steps, config.ts, problem.initial_state.dtype)
-        aware = _warm_solve(problem._replace(params=table), solution, aware_config)
+        aware = _warm_solve(problem._replace(params=table), solution, aware_config, config.memory_limit_gb)
         aware_run = _run(ilqr.ilqr_policy(aware), problem.initial_state, problem.params, config, wind=profile)
         runs[name] = (run["times"], run["states"])
         aware_runs[name] = (aware_run["times"], aware_run["states"])
