@@ -209,7 +209,7 @@ def bench_scenario(name, duration, ts, repeats, entries, shooting, log=print,
     record["gradient"] = {k: np.asarray(v).tolist() for k, v in grads.items()}
     save(record)
 
-    warm = ilqr.InitialGuess(base.controls, base.states, base.gains)
+    warm = ilqr.InitialGuess.from_solution(base)
     warm_run, (warm_value, warm_design) = _timed(forward, (theta, warm), repeats)
     record["forward_warm_start"] = warm_run
     record["base"] = {

@@ -97,7 +97,7 @@ def main(argv=None):
           f"{ilqr.status_name(design.status)}, KKT residual {float(design.kkt_residual):.1e}, "
           f"{int(jnp.sum(~free_controls(problem, design.controls)))} controls at a limit", flush=True)
     forward = jax.jit(objectives)
-    warm = ilqr.InitialGuess(design.controls, design.states, design.gains)
+    warm = ilqr.InitialGuess.from_solution(design)
     base_free = np.asarray(free_controls(problem, design.controls))
     print(active_set_margins(problem, config, design), flush=True)
     for group, i in ENTRIES:

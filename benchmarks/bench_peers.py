@@ -308,7 +308,7 @@ def _ours_gradients(problem, guess, steps, seed: int = 0, tolerance: float = 1e-
         p = peer.with_theta(problem, th)
         solution = ilqr.solve_unchecked(p, initial, fd_config)
         return (peer.tracking_objective(p, solution.states), solution.status, solution.iterations,
-                ilqr.InitialGuess(solution.controls, solution.states, solution.gains))
+                ilqr.InitialGuess.from_solution(solution))
 
     def designed(th, initial):
         p = peer.with_theta(problem, th)

@@ -1,6 +1,7 @@
 """The package's shape: the front door, the public/private boundary, the layers' import order, the CLI."""
 
 import ast
+import inspect
 import subprocess
 import sys
 from pathlib import Path
@@ -124,3 +125,38 @@ def test_named_indices_agree_with_the_names():
         assert dj.STATE_NAMES[getattr(dj, group)] == expected, group
     assert dj.CONTROL_NAMES[dj.THRUSTS] == ("P1", "P2")
     assert dj.CONTROL_NAMES[dj.THRUST_ANGLES] == ("lambda1", "lambda2")
+
+
+def _documented_api():
+    """{namespace: [names]} of docs/api.md: a "## `namespace`" heading, then "- `name`: ..." lines."""
+    import re
+
+    api, namespace = {}, None
+    for line in (PACKAGE.parent / "docs" / "api.md").read_text().splitlines():
+        if heading := re.fullmatch(r"## `([\w.]+)`", line):
+            namespace = heading[1]
+            api[namespace] = []
+        elif (entry := re.match(r"- `(\w+)`: ", line)) and namespace:
+            api[namespace].append(entry[1])
+    return api
+
+
+def test_docs_api_lists_every_export_and_nothing_else():
+    api = _documented_api()
+    assert set(api) == {"duhsls_jax", "duhsls_jax.ilqr", "duhsls_jax.montecarlo", "duhsls_jax.tuning",
+                        "duhsls_jax.reproduce"}
+    for namespace, names in api.items():
+        module = dj
+        for part in namespace.split(".")[1:]:
+            module = getattr(module, part)
+        assert len(names) == len(set(names)), namespace
+        assert sorted(names) == sorted(module.__all__), namespace
+
+
+def test_subpackages_export_their_modules_only():
+    import duhsls_jax.control
+    import duhsls_jax.model
+    import duhsls_jax.studies
+
+    for package in (duhsls_jax.model, duhsls_jax.control, duhsls_jax.studies):
+        assert all(inspect.ismodule(getattr(package, name)) for name in package.__all__), package.__name__

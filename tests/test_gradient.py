@@ -136,7 +136,7 @@ def test_lq_kkt_gradient_equals_dense_kkt_and_single_shooting_does_not(lq):
     free = np.asarray(free_controls(problem, base.controls))
     at_low = np.asarray(base.controls) <= np.asarray(problem.control_lower)[None]
     assert 0.1 < free.mean() < 0.95  # some limits are active
-    warm = ilqr.InitialGuess(base.controls, base.states, base.gains)
+    warm = ilqr.InitialGuess.from_solution(base)
 
     def through(gradient):
         def objective(p):
@@ -181,7 +181,7 @@ def test_an_unverified_design_gets_gauss_newton_cotangents_only_when_asked(lq):
     assert int(d.status) == ilqr.SolverStatus.ITERATION_LIMIT
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(unverified))
     # At a verified optimum the exact cotangents, whatever `unverified` says.
-    warm = ilqr.InitialGuess(base.controls, base.states, base.gains)
+    warm = ilqr.InitialGuess.from_solution(base)
     exact, asked = (problem_bar(u, config, warm)[1] for u in ("nan", "gauss_newton"))
     assert _max_relative_error(asked, exact) == 0.0
     with pytest.raises(ValueError, match="unverified"):
@@ -246,7 +246,7 @@ def hover():
     (value, (status, base)), grad = value_and_grad(problem, ilqr.initial_guess(problem, "lqr", config))
     assert int(status) == ilqr.SolverStatus.CONVERGED
     assert float(base.kkt_residual) < 1e-8  # the Newton polish (1e-2 and worse straight from the solver)
-    return HoverSetup(problem, value_and_grad, ilqr.InitialGuess(base.controls, base.states, base.gains),
+    return HoverSetup(problem, value_and_grad, ilqr.InitialGuess.from_solution(base),
                       float(value), grad)
 
 

@@ -378,9 +378,9 @@ def test_online_policy_reproduces_the_optimal_trajectory_on_the_nominal_plant(ho
 
 
 def test_warm_start_from_a_solution_starts_on_it_and_stays(hover_solution):
-    """InitialGuess(solution...) rolls the online law out: the start is the optimum, already converged."""
+    """InitialGuess.from_solution rolls the online law out: the start is the optimum, already converged."""
     problem, config, _, solution = hover_solution
-    warm = ilqr.solve(problem, ilqr.InitialGuess(solution.controls, solution.states, solution.gains), config)
+    warm = ilqr.solve(problem, ilqr.InitialGuess.from_solution(solution), config)
     assert float(warm.cost_history[0]) == pytest.approx(float(solution.cost), rel=1e-12)
     assert ilqr.status_name(warm.status) == "converged"
     assert int(warm.iterations) <= 1

@@ -119,7 +119,8 @@ def test_batched_sweep_equals_python_loop(config, design, sweep):
 def test_mesh_of_one_device_equals_plain_vmap(config, design):
     states, masses = mc.initial_states(config), mc.run_masses(config)
     batch = jax.jit(lambda *a: sweep_batch.run_batch(config, sweep_config.solver_config(config), *a))
-    plain = batch(design, jnp.asarray(states), jnp.asarray(masses), config.params, mc.window_steps(config))
+    window = sweep_batch.window_steps(config)
+    plain = batch(design, jnp.asarray(states), jnp.asarray(masses), config.params, window)
     sharded = mc.evaluate_runs(config, states, masses, design=design, devices=jax.devices()[:1])
     for key in FIELDS:
         np.testing.assert_allclose(sharded[key], np.asarray(getattr(plain, key)), rtol=1e-10, atol=1e-10)

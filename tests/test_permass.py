@@ -16,6 +16,7 @@ from duhsls_jax.model.params import Params, max_payload
 from duhsls_jax.model.simulation import simulate
 from duhsls_jax.studies import montecarlo as mc
 from duhsls_jax.studies.montecarlo import config as sweep_config
+from duhsls_jax.studies.montecarlo.permass import chain_plan, design_index
 
 # 2 s at Ts = 0.05 s (40 steps); 540 kg is above the 526.5 kg hover limit. A tight stopping tolerance
 # makes "the same optimum" sharp: at the default 1e-6 each solve stops within a few 1e-6 of J (measured
@@ -84,9 +85,9 @@ def test_continuation_equals_cold_solve_in_fewer_iterations(config, designs):
 
 
 def test_chains_leave_the_middle_mass_and_agree_with_one_chain(config, designs):
-    assert mc.chain_plan([200.0, 210.0, 220.0, 230.0, 240.0]) == (220.0, ((210.0, 200.0), (230.0, 240.0)))
-    assert mc.chain_plan([200.0, 210.0, 220.0], chains=1) == (200.0, ((210.0, 220.0),))
-    assert mc.chain_plan([200.0, 210.0]) == (200.0, ((210.0,),)) and mc.chain_plan([300.0]) == (300.0, ())
+    assert chain_plan([200.0, 210.0, 220.0, 230.0, 240.0]) == (220.0, ((210.0, 200.0), (230.0, 240.0)))
+    assert chain_plan([200.0, 210.0, 220.0], chains=1) == (200.0, ((210.0, 220.0),))
+    assert chain_plan([200.0, 210.0]) == (200.0, ((210.0,),)) and chain_plan([300.0]) == (300.0, ())
     solved, records, _ = designs
     # One chain from the lightest (the plain continuation): the same optima, in mass order.
     one, one_records, _ = mc.solve_designs(dataclasses.replace(config, design_chains=1))
@@ -120,8 +121,8 @@ def test_runs_fly_their_mass_design_like_a_python_loop(config, designs, sweep):
         assert runs["position_error_m"][i] == pytest.approx(math.hypot(s[-1, 0] - 15.0, s[-1, 1] - 5.0),
                                                             rel=1e-10)
         assert runs["theta1_error_deg"][i] == pytest.approx(math.degrees(abs(s[-1, 3])), rel=1e-10)
-    np.testing.assert_array_equal(mc.design_index(solved.masses, 540.0), 2)
-    np.testing.assert_array_equal(mc.design_index(solved.masses, 210.0), 1)
+    np.testing.assert_array_equal(design_index(solved.masses, 540.0), 2)
+    np.testing.assert_array_equal(design_index(solved.masses, 210.0), 1)
 
 
 def test_infeasible_mass_is_not_solved_and_reported(config, designs, sweep):
@@ -282,7 +283,7 @@ def loop_solves(redesign_config, designs):
         design = jax.tree.map(lambda a: a[int(np.flatnonzero(np.asarray(solved.masses) == mass)[0])],
                               solved.solutions)
         problem = sweep_config.run_problem(redesign_config, Params(m3=float(mass)), jnp.asarray(x0))
-        guess = ilqr.InitialGuess(design.controls, design.states, design.gains)
+        guess = ilqr.InitialGuess.from_solution(design)
         warm.append(ilqr.solve(problem, guess, solver))
         cold.append(ilqr.solve(problem, lqr_guess(problem, "lqr", solver), solver))
     return warm, cold

@@ -18,9 +18,7 @@ from .types import ILQRConfig as ILQRConfig
 from .types import ILQRProblem as ILQRProblem
 from .types import ILQRSolution as ILQRSolution
 from .types import InitialGuess as InitialGuess
-from .types import SolverLoop as SolverLoop
 from .types import SolverStatus as SolverStatus
-from .types import open_loop_guess as open_loop_guess
 from .types import status_name as status_name
 
 __all__ = [
@@ -32,7 +30,6 @@ __all__ = [
     "ILQRProblem",
     "ILQRSolution",
     "InitialGuess",
-    "SolverLoop",
     "SolverStatus",
     "design",
     "feedback_rollout",
@@ -40,7 +37,6 @@ __all__ = [
     "initial_guess",
     "initial_loop",
     "iteration",
-    "open_loop_guess",
     "solve",
     "solve_unchecked",
     "status_name",

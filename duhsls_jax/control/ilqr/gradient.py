@@ -180,7 +180,7 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
         gradient: "implicit" (KKT, `kkt.optimal_trajectory`), "shooting"
             (`optimal_controls`, short horizons only) or "unrolled".
         initial: where the solver starts: an `InitialGuess` (warm start from
-            an earlier design: `InitialGuess(d.controls, d.states, d.gains)`)
+            an earlier design: `InitialGuess.from_solution(d)`)
             or bare (N, 4) controls (replayed open-loop: short horizons only);
             None: the LQR guess (`initial_guess(problem, "lqr", config)`), or
             the control reference for a custom `config.dynamics`. No gradient

@@ -1,8 +1,9 @@
 """The iLQR solver's data: the problem (Eq. 15), its settings, its status, its state and its result.
 
 `solver` solves; these are what goes in and comes out (pytrees, and the
-frozen, hashable `ILQRConfig` that shapes the compiled code). Every name here
-is importable from `duhsls_jax.ilqr` too.
+frozen, hashable `ILQRConfig` that shapes the compiled code). The public ones
+are exported by `duhsls_jax.ilqr`; `open_loop_guess` and `SolverLoop` serve
+the solver.
 """
 
 from __future__ import annotations
@@ -219,6 +220,14 @@ class InitialGuess(NamedTuple):
     controls: jnp.ndarray  # (N, 4) N and rad
     states: jnp.ndarray  # (N + 1, 14) the trajectory the gains act around
     gains: jnp.ndarray  # (N, 4, 14) du/dx of the guess's law (zero: open loop)
+
+    @classmethod
+    def from_solution(cls, solution) -> InitialGuess:
+        """A warm start from an earlier solve's law: its controls, states and gains.
+
+        `solution`: an `ILQRSolution`, a `Design` or anything with those three fields.
+        """
+        return cls(solution.controls, solution.states, solution.gains)
 
 
 def open_loop_guess(problem: ILQRProblem, controls) -> InitialGuess:

@@ -9,8 +9,6 @@ whole sweep chunk by chunk (docs/montecarlo.md).
 
 from .batch import RunMetrics as RunMetrics
 from .batch import evaluate_runs as evaluate_runs
-from .batch import redesign as redesign
-from .batch import window_steps as window_steps
 from .config import MODES as MODES
 from .config import PAPER_MASSES as PAPER_MASSES
 from .config import REDESIGN_INITS as REDESIGN_INITS
@@ -19,19 +17,13 @@ from .config import design_nominal as design_nominal
 from .config import disturbance_half_widths as disturbance_half_widths
 from .config import initial_states as initial_states
 from .config import run_masses as run_masses
-from .permass import ChainPlan as ChainPlan
 from .permass import MassDesigns as MassDesigns
-from .permass import chain_plan as chain_plan
-from .permass import continuation_guess as continuation_guess
-from .permass import design_index as design_index
 from .permass import design_summary as design_summary
 from .permass import infeasibility as infeasibility
-from .permass import select_design as select_design
 from .permass import solve_designs as solve_designs
 from .report import RULES as RULES
 from .report import VERDICTS as VERDICTS
 from .report import classify_runs as classify_runs
-from .report import rule_descriptions as rule_descriptions
 from .report import summarise as summarise
 from .report import table6_markdown as table6_markdown
 from .report import verdict_rules as verdict_rules
@@ -46,31 +38,23 @@ __all__ = [
     "REDESIGN_INITS",
     "RULES",
     "VERDICTS",
-    "ChainPlan",
     "MassDesigns",
     "RunMetrics",
     "SweepConfig",
-    "chain_plan",
     "claim_folder",
     "classify_runs",
-    "continuation_guess",
-    "design_index",
     "design_nominal",
     "design_summary",
     "disturbance_half_widths",
     "evaluate_runs",
     "infeasibility",
     "initial_states",
-    "redesign",
-    "rule_descriptions",
     "run_masses",
     "run_sweep",
-    "select_design",
     "settings_hash",
     "solve_designs",
     "solve_summary",
     "summarise",
     "table6_markdown",
     "verdict_rules",
-    "window_steps",
 ]

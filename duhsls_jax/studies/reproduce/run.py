@@ -233,7 +233,7 @@ def _warm_solve(problem, solution, ilqr_config, memory_limit_gb, solution_params
     (`montecarlo.permass.continuation_guess`), as the per-mass sweep does.
     """
     if solution_params is None:
-        guess = ilqr.InitialGuess(solution.controls, solution.states, solution.gains)
+        guess = ilqr.InitialGuess.from_solution(solution)
     else:
         guess = continuation_guess(solution, solution_params, problem.params)
     return jax.block_until_ready(ilqr.solve(problem, guess, ilqr_config, memory_limit_gb=memory_limit_gb))

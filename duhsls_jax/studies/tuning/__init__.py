@@ -5,19 +5,14 @@ from .objective import LogWeights as LogWeights
 from .objective import ObjectiveCoefficients as ObjectiveCoefficients
 from .objective import OptimiserState as OptimiserState
 from .objective import StepRecord as StepRecord
-from .objective import closed_loop_objective as closed_loop_objective
 from .objective import closed_loop_terms as closed_loop_terms
 from .objective import objective_and_grad as objective_and_grad
 from .objective import objective_value as objective_value
 from .objective import optimise as optimise
 from .objective import paper_log_weights as paper_log_weights
-from .objective import training_objective as training_objective
 from .objective import weighted_objective as weighted_objective
-from .objective import with_design_params as with_design_params
 from .run import QUICK as QUICK
-from .run import HeldOut as HeldOut
 from .run import TuningConfig as TuningConfig
-from .run import heldout_evaluation as heldout_evaluation
 from .run import no_gradient_reason as no_gradient_reason
 from .run import run_tuning as run_tuning
 from .run import skipped_wind_cases as skipped_wind_cases
@@ -27,15 +22,12 @@ from .run import unverified_designs as unverified_designs
 __all__ = [
     "QUICK",
     "ClosedLoopTerms",
-    "HeldOut",
     "LogWeights",
     "ObjectiveCoefficients",
     "OptimiserState",
     "StepRecord",
     "TuningConfig",
-    "closed_loop_objective",
     "closed_loop_terms",
-    "heldout_evaluation",
     "no_gradient_reason",
     "objective_and_grad",
     "objective_value",
@@ -44,8 +36,6 @@ __all__ = [
     "run_tuning",
     "skipped_wind_cases",
     "stack_trees",
-    "training_objective",
     "unverified_designs",
     "weighted_objective",
-    "with_design_params",
 ]

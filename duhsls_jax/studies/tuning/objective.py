@@ -193,7 +193,7 @@ def training_objective(log_weights: LogWeights, design_params: Params, problems:
             return closed_loop_objective(design_, problem, plant, coefficients, ts=config.ts,
                                          integrator=config.integrator)[0]
 
-        guess = jax.lax.stop_gradient(ilqr.InitialGuess(design_.controls, design_.states, design_.gains))
+        guess = jax.lax.stop_gradient(ilqr.InitialGuess.from_solution(design_))
         return jnp.mean(jax.vmap(one_plant)(plant_payloads)), guess, design_.status, design_.kkt_residual
 
     if problems.initial_state.shape[0] == 1:
