@@ -41,3 +41,14 @@ def test_montecarlo_sweep(tmp_path):
 def test_time_iteration():
     out = run_example("time_iteration.py", "--horizon", "20", "--repeats", "2")
     assert "one iteration =" in out and "rollouts" in out
+
+
+@pytest.mark.slow
+def test_the_readme_example_runs_as_written(capsys):
+    import re
+
+    readme = (EXAMPLES.parent / "README.md").read_text()
+    code = re.search(r"```python\n(.*?)```", readme, re.S)[1]
+    exec(compile(code, "README.md", "exec"), {})
+    position = [float(v) for v in re.findall(r"-?\d+\.\d*(?:e-?\d+)?", capsys.readouterr().out)]
+    assert len(position) == 2 and all(abs(v) < 100 for v in position)

@@ -225,7 +225,7 @@ def design_lqr(
 
     Jitted (`step` static: a `Discretisation` is hashable): run eagerly, the
     one-point jacfwd and the recursion's scan were traced and compiled again
-    at every call, 3.6-4.7 s each (measured).
+    at every call, hundreds of times the jitted call's time (docs/performance.md).
     """
     A, B = jax.jacfwd(step, argnums=(0, 1))(state_eq, control_eq, 0.0, params)
     n = control_ref.shape[0]

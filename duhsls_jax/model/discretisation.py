@@ -335,13 +335,10 @@ def over_steps(fn, *per_step, batched=False, chunk=LINEARIZE_CHUNK):
 
     Chunks keep the intermediates in cache; every kernel of the body is
     launched once per chunk, so short chunks pay in dispatch. Which wins
-    depends on the cores the computation gets (measured on the
-    linearisation with costates at N = 5000, one process, medians of 9):
-    with both cores of this 2-core machine, chunks of 256 / 512 / 1024 /
-    2048 / all 5000 steps took 69 / 60 / 59 / 84 / 91 ms in one run and
-    128 / 256 / 512 / 1024 steps 73 / 65 / 57 / 55 ms in another; on one
-    core (taskset), which is what each device of a sharded CPU sweep gets
-    (`monte_carlo`), 67 / 61 / 67 / 81 ms. Padding to whole chunks
+    depends on the cores the computation gets: on the 2-core test machine
+    about 1024 steps with both cores, 256 on one core (what each device of
+    a sharded CPU sweep gets); docs/performance.md, "What was tried", has
+    the timings. Padding to whole chunks
     compiles the body once. `batched`:
     fn takes a whole chunk (leading axis C) itself, no vmap.
     """

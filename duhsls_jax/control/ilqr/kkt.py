@@ -224,8 +224,8 @@ def second_order_terms(step, problem: ILQRProblem, states, controls, *,
     derivatives carry the cotangents of the design's gains (a function of A
     and B) back to (x, u, params) in the reverse pass (`kkt_cotangents`), so
     the gains need no reverse pass of their own through the linearisation:
-    measured on the tuning objective's value and gradient at N = 20, that
-    reverse pass was 18 of its 46 s of tracing. Any other step is
+    that reverse pass was some 40 % of the tracing of the tuning objective's
+    value and gradient (docs/tuning.md). Any other step is
     differentiated as `jax.jacfwd` of `jax.jacfwd`.
     """
     n_steps, n = controls.shape[0], states.shape[-1]

@@ -86,8 +86,8 @@ class SweepConfig:
     solves vmapped together on each device (`lax.map` with that batch size:
     1, the default, solves one after another, fastest on CPU, where a
     vmapped batch of solves runs every member to the slowest one's
-    iterations and measured 1.58 solves/s at batch 700 against 2.42 one by
-    one; raise it on a GPU); `params` the plant apart from m3.
+    iterations, 1.5x slower at batch 700 than one by one, docs/performance.md;
+    raise it on a GPU); `params` the plant apart from m3.
     """
 
     masses: tuple[float, ...] = PAPER_MASSES
@@ -200,9 +200,8 @@ def solver_config(config: SweepConfig, devices=(), tolerance=None) -> ilqr.ILQRC
     mode's per-run solves pass `config.redesign_tolerance`.
 
     On several CPU devices each solve has one core, where 256-step chunks
-    linearise fastest (`ILQRConfig.linearize_chunk`; measured:
-    four redesign runs at N = 5000 on two devices took 3.6-4.2 s with 256
-    against 4.0-4.7 s with the default 1024).
+    linearise fastest (`ILQRConfig.linearize_chunk`; docs/performance.md,
+    "Linearisation in chunks").
     """
     one_core_each = len(devices) > 1 and all(d.platform == "cpu" for d in devices)
     return ilqr.ILQRConfig(ts=config.ts, integrator=config.integrator, max_iterations=config.max_iterations,

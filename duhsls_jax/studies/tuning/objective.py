@@ -198,7 +198,7 @@ def training_objective(log_weights: LogWeights, design_params: Params, problems:
 
     if problems.initial_state.shape[0] == 1:
         # One scenario (the default): called as it is. A vmap would batch the whole traced design
-        # (solve, polish, KKT pass) again, which doubled the objective's trace time (45 s against 100 s).
+        # (solve, polish, KKT pass) again, which doubled the objective's trace time.
         one = one_scenario(*jax.tree.map(lambda a: a[0], (problems, initial)))
         per_scenario, guess, status, residual = jax.tree.map(lambda a: a[None], one)
     else:
