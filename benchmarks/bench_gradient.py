@@ -51,6 +51,7 @@ import numpy as np  # noqa: E402
 from duhsls_jax import provenance  # noqa: E402
 from duhsls_jax.control import ilqr  # noqa: E402
 from duhsls_jax.control.ilqr.kkt import free_controls  # noqa: E402
+from duhsls_jax.model.geometry import POSITION  # noqa: E402
 from duhsls_jax.model.simulation import simulate  # noqa: E402
 from duhsls_jax.studies import scenarios, tuning  # noqa: E402
 
@@ -93,7 +94,7 @@ class Objective:
         design = ilqr.design(problem, self.config, gradient=self.gradient, initial=initial)
         run = simulate(ilqr.ilqr_policy(design), problem.initial_state, self.plant, steps=self.steps,
                        dt=self.config.ts)
-        error = run.states[:, :2] - problem.reference[:, :2]
+        error = run.states[:, POSITION] - problem.reference[:, POSITION]
         return jnp.mean(jnp.sum(error**2, axis=1)), design
 
 
@@ -209,7 +210,7 @@ def bench_scenario(name, duration, ts, repeats, entries, shooting, log=print,
     record["gradient"] = {k: np.asarray(v).tolist() for k, v in grads.items()}
     save(record)
 
-    warm = ilqr.InitialGuess(base.controls, base.states, base.gains)
+    warm = ilqr.InitialGuess.from_solution(base)
     warm_run, (warm_value, warm_design) = _timed(forward, (theta, warm), repeats)
     record["forward_warm_start"] = warm_run
     record["base"] = {

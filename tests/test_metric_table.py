@@ -63,7 +63,7 @@ def _made_report(config, runs):
         if key == "530":
             row["design"] = {"status": "infeasible", "reason": "payload 530 kg is above the hover limit"}
     return strict_json({"settings": config.to_dict(),
-                                   "verdict_rules": mc.rule_descriptions(config), "masses": per_mass})
+                                   "verdict_rules": sweep_report.rule_descriptions(config), "masses": per_mass})
 
 
 def test_report_files_equal_the_golden_ones():
@@ -87,7 +87,7 @@ def test_derived_columns_keys_and_rules_are_the_documented_ones():
         ("diverged", "unstable"), ("tumbled", "unstable"), ("lost", "unstable"),
         ("saturated", "marginally stable"), ("swung", "marginally stable"), ("far", "marginally stable"),
         ("position_offset", "offset"), ("angle_offset", "offset"), ("settled", "stable")]
-    assert mc.rule_descriptions(mc.SweepConfig())["saturated"] == (
+    assert sweep_report.rule_descriptions(mc.SweepConfig())["saturated"] == (
         "marginally stable: a thrust at P_max for more than 5 % of the last 10 s")
 
 

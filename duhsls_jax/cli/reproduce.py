@@ -6,13 +6,21 @@ from .common import FAILED, OK, count, positive, say
 
 
 def add_parser(sub) -> None:
+    from ..studies.montecarlo import SweepConfig
+    from ..studies.reproduce import QUICK, ReproduceConfig
+
+    d = ReproduceConfig()
     rep = sub.add_parser("reproduce", help="every scenario of the paper, with a report")
     rep.add_argument("--out", required=True)
-    rep.add_argument("--quick", action="store_true", help="short horizons (4 s at Ts = 0.05 s): a smoke run")
-    rep.add_argument("--duration", type=positive, default=None, help="override the horizon, s")
-    rep.add_argument("--ts", type=positive, default=None, help="override the sampling time, s")
+    rep.add_argument("--quick", action="store_true",
+                     help=f"short horizons ({QUICK.duration:g} s at Ts = {QUICK.ts:g} s): a smoke run")
+    rep.add_argument("--duration", type=positive, default=None,
+                     help=f"override the horizon, s (default {d.duration:g})")
+    rep.add_argument("--ts", type=positive, default=None,
+                     help=f"override the sampling time, s (default {d.ts:g})")
     rep.add_argument("--skip-montecarlo", action="store_true", help="leave out the Monte Carlo sweep")
-    rep.add_argument("--montecarlo-runs-per-mass", type=count, default=20, help="runs per payload")
+    rep.add_argument("--montecarlo-runs-per-mass", type=count, default=SweepConfig().runs_per_mass,
+                     help="runs per payload (default %(default)s)")
     rep.add_argument("--devices", type=count, default=2, help="CPU cores exposed as XLA devices")
     rep.add_argument("--weights", default=None, metavar="TUNING_JSON",
                      help="design with the weights of a `duhsls tune` result (its tuning.json) instead of "
@@ -41,7 +49,8 @@ def run(args, progress) -> int:
             say(f"duhsls reproduce: {args.weights} holds no 'weights' (a tuning.json of `duhsls tune` does)")
             return FAILED
         overrides |= {"weights": tuned["weights"], "weights_source": f"tuned, from {args.weights}"}
-    config = dataclasses.replace(config, montecarlo=not args.skip_montecarlo, **overrides)
+    config = dataclasses.replace(config, montecarlo=not args.skip_montecarlo,
+                                 memory_limit_gb=args.memory_limit_gb, **overrides)
     # Checked before any stage runs: a bad sweep setting fails in the first second.
     sweeps = {mode: montecarlo.SweepConfig(mode=mode, duration=config.duration, ts=config.ts,
                                            runs_per_mass=args.montecarlo_runs_per_mass)
@@ -58,7 +67,8 @@ def run(args, progress) -> int:
     def run_montecarlo(out_dir):
         return reproduce.montecarlo_results({
             mode: montecarlo.run_sweep(sweep, out_dir / mode.replace("-", "_"), progress=progress,
-                                       overwrite=args.overwrite, started=provenance.start(git=started.git))
+                                       overwrite=args.overwrite, memory_limit_gb=args.memory_limit_gb,
+                                       started=provenance.start(git=started.git))
             for mode, sweep in sweeps.items()})
 
     try:

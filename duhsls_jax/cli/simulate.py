@@ -4,22 +4,21 @@ from __future__ import annotations
 
 import io
 
-from .common import OK, output_folder, positive, say
+from .common import OK, add_horizon, add_plant, default_of, output_folder, positive, say
+
+OPEN_LOOP_DURATION = 3.0  # s: the open-loop hover tumbles within about 4 s
 
 
 def add_parser(sub) -> None:
+    from ..model.simulation import simulate
+
     sim = sub.add_parser("simulate", help="open-loop response from Table 4 under hover thrust")
-    sim.add_argument(
-        "--duration",
-        type=positive,
-        default=3.0,
-        help="simulated time, s (default 3: the open-loop hover tumbles within about 4 s)",
-    )
-    sim.add_argument("--ts", type=positive, default=0.01, help="time step, s")
-    sim.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
-    sim.add_argument("--payload", type=positive, default=300.0, help="load mass m3, kg")
-    sim.add_argument("--format", choices=("csv", "npz"), default="csv")
-    sim.add_argument("--chunk-s", type=positive, default=1.0, help="simulated in chunks of this, s")
+    add_horizon(sim, OPEN_LOOP_DURATION, "simulated time (the open-loop hover tumbles within about 4 s)",
+                ts=default_of(simulate, "dt"))
+    add_plant(sim, default_of(simulate, "method"))
+    sim.add_argument("--format", choices=("csv", "npz"), default="csv", help="(default %(default)s)")
+    sim.add_argument("--chunk-s", type=positive, default=1.0,
+                     help="simulated in chunks of this, s (default %(default)s)")
     sim.add_argument("--out", required=True)
     sim.set_defaults(func=run)
 
@@ -29,7 +28,7 @@ def run(args, progress) -> int:
     import numpy as np
 
     from ..model.dynamics import hover_control
-    from ..model.geometry import STATE_NAMES
+    from ..model.geometry import ANGLES, STATE_NAMES
     from ..model.params import Params
     from ..model.simulation import simulate, zero_order_hold_policy
     from ..studies import plotting, scenarios
@@ -43,7 +42,7 @@ def run(args, progress) -> int:
         raise ValueError(f"--duration {args.duration} s is shorter than one step of --ts {args.ts} s")
     # The whole run is kept for the file: (steps + 1) x 15 numbers, twice while it is written.
     check_memory(f"--duration {args.duration} s at --ts {args.ts} s ({steps} steps)",
-                 2 * 8 * 15 * (steps + 1))
+                 2 * 8 * 15 * (steps + 1), args.memory_limit_gb)
     out = output_folder(args.out)
     u = hover_control(params)
     chunk = max(1, int(round(args.chunk_s / args.ts)))
@@ -51,7 +50,7 @@ def run(args, progress) -> int:
     while done < steps:
         n = min(chunk, steps - done)
         run_ = simulate(zero_order_hold_policy(jnp.tile(u, (n, 1))), state, params, steps=n, dt=args.ts,
-                        method=args.integrator)
+                        method=args.integrator, memory_limit_gb=args.memory_limit_gb)
         states.append(run_.states[1:])
         state, done = run_.states[-1], done + n
         notify(progress, "simulate", done, steps, "step", f"{done * args.ts:.2f} s")
@@ -69,7 +68,7 @@ def run(args, progress) -> int:
         write_text(out / "simulation.csv", buffer.getvalue())
     plotting.open_loop_figure(times, states, out / "open_loop.png")
     finite = np.all(np.isfinite(states))
-    max_angle = float(np.degrees(np.max(np.abs(states[:, 2:7])))) if finite else float("nan")
+    max_angle = float(np.degrees(np.max(np.abs(states[:, ANGLES])))) if finite else float("nan")
     say(f"wrote {out}/simulation.{args.format} and {out}/open_loop.png; largest angle {max_angle:.1f} deg "
         "(open-loop hover is unstable: the helicopters tumble within about 4 s)")
     return OK

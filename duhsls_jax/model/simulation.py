@@ -121,6 +121,7 @@ def simulate(
     noise: SensorNoise | None = None,
     thrust_lag=None,
     delay: int = 0,
+    memory_limit_gb: float | None = None,
 ) -> SimulationResult:
     """Run `policy` in closed loop on the model for `steps` sampling intervals.
 
@@ -140,6 +141,8 @@ def simulate(
             the zero-order hold; the first sample applies its command. None: no lag.
         delay: 1: the policy sees the previous sample's measurement (the
             first sample sees its own); 0 (default): the current one.
+        memory_limit_gb: the most memory the run's arrays may take, GB; None:
+            `validation.MEMORY_FRACTION` of the device's or the machine's memory.
 
     Returns:
         SimulationResult. A run that blows up returns non-finite states from
@@ -150,7 +153,7 @@ def simulate(
         ValueError: a wrong shape, a concrete non-finite initial state, a bad
             step count or Ts, a wind that is not finite on [0, steps * dt], a
             replayed control sequence shorter than `steps`, or arrays above
-            the memory limit (`validation.check_memory`).
+            `memory_limit_gb` (`validation.check_memory`).
     """
     check_shape("initial_state", initial_state, (NUM_STATES,))
     check_float_array("initial_state", initial_state)
@@ -159,7 +162,7 @@ def simulate(
     check_count("substeps", substeps)
     dt = check_real_number("dt", dt, positive=True)
     itemsize = np.dtype(jnp.asarray(initial_state).dtype).itemsize
-    check_memory(f"a simulation of {steps} steps", 2 * steps * (NUM_STATES + 6) * itemsize)
+    check_memory(f"a simulation of {steps} steps", 2 * steps * (NUM_STATES + 6) * itemsize, memory_limit_gb)
     if isinstance(policy, jax.tree_util.Partial) and policy.func is _replay:
         (controls,) = policy.args
         if is_concrete(controls) and np.shape(controls)[0] < steps:

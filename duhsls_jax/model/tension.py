@@ -23,7 +23,7 @@ import jax.numpy as jnp
 
 from . import geometry
 from .dynamics import closed_form_state_derivative, point_forces, point_kinematics
-from .geometry import NUM_COORDINATES
+from .geometry import COORDINATES, RATES
 from .params import Params
 
 
@@ -35,8 +35,8 @@ def cable_tensions(state, control, params: Params, wind_speed=None):
         params: the model's parameters.
         wind_speed: V_air, m/s, or None for no aerodynamic force (as the model).
     """
-    q, qdot = state[:NUM_COORDINATES], state[NUM_COORDINATES:]
-    qddot = closed_form_state_derivative(state, control, params, wind_speed)[NUM_COORDINATES:]
+    q, qdot = state[COORDINATES], state[RATES]
+    qddot = closed_form_state_derivative(state, control, params, wind_speed)[RATES]
     jacobians, _, bias = point_kinematics(q, qdot, params)
     accelerations = jnp.einsum("iaj,j->ia", jacobians, qddot) + bias  # (5, 2)
     masses = jnp.concatenate([jnp.stack([params.m1, params.m2, params.m3]),

@@ -27,6 +27,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ...control import ilqr
+from ...model.geometry import POSITION
 from ...model.params import max_payload
 from ...model.simulation import simulate_unchecked
 from .config import SweepConfig, design_nominal, run_problem
@@ -108,7 +109,8 @@ def run_batch(config: SweepConfig, solver: ilqr.ILQRConfig, design, initial_stat
             solution = redesign(config, solver, problem, design)
         run = simulate_unchecked(ilqr.ilqr_policy(solution), x0, p, steps=config.steps, dt=config.ts,
                                  wind=None, substeps=1, method=config.integrator)
-        return run_metrics(FlownRun(run.states, run.controls, p, problem.reference[-1, :2], window, solution))
+        command = problem.reference[-1, POSITION]
+        return run_metrics(FlownRun(run.states, run.controls, p, command, window, solution))
 
     if config.mode != "redesign":
         return jax.vmap(one)(initial_state, payload_mass)

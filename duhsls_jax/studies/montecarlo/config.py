@@ -115,8 +115,8 @@ class SweepConfig:
     solves vmapped together on each device (`lax.map` with that batch size:
     1, the default, solves one after another, fastest on CPU, where a
     vmapped batch of solves runs every member to the slowest one's
-    iterations and measured 1.58 solves/s at batch 700 against 2.42 one by
-    one; raise it on a GPU); `params` the plant apart from m3.
+    iterations, 1.5x slower at batch 700 than one by one, docs/performance.md;
+    raise it on a GPU); `params` the plant apart from m3.
     """
 
     masses: tuple[float, ...] = PAPER_MASSES
@@ -237,9 +237,10 @@ def run_problem(config: SweepConfig, params: Params, initial_state=None, dtype=N
                                       initial_state=initial_state, dtype=dtype)
 
 
-def design_nominal(config: SweepConfig, dtype=None) -> ilqr.ILQRSolution:
-    """The robust mode's single iLQR design: nominal payload, nominal initial state."""
+def design_nominal(config: SweepConfig, dtype=None, memory_limit_gb=None) -> ilqr.ILQRSolution:
+    """The robust mode's single iLQR design: nominal payload, nominal initial state (memory limit in GB)."""
     problem = run_problem(config, config.params.replace(m3=config.nominal_mass), dtype=dtype)
     solver = config.solver()
-    return ilqr.solve(problem, ilqr.initial_guess(problem, config.design_init, solver), solver)
+    return ilqr.solve(problem, ilqr.initial_guess(problem, config.design_init, solver), solver,
+                      memory_limit_gb=memory_limit_gb)
 

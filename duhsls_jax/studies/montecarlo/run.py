@@ -107,7 +107,8 @@ def _solution(arrays: dict, prefix: str = "") -> ilqr.ILQRSolution:
     return ilqr.ILQRSolution(**{name: jnp.asarray(arrays[prefix + name]) for name in fields})
 
 
-def _robust_design(config, folder, dtype, writer, progress, recompute_corrupt=False) -> _Designs:
+def _robust_design(config, folder, dtype, writer, progress, recompute_corrupt=False,
+                   memory_limit_gb=None) -> _Designs:
     """The robust design, loaded from design.npz in `folder` when it matches, else solved (and saved)."""
     path = folder.path / "design.npz"
     stored = folder.read_npz(path, ilqr.ILQRSolution._fields, recompute_corrupt)
@@ -118,7 +119,7 @@ def _robust_design(config, folder, dtype, writer, progress, recompute_corrupt=Fa
         notify(progress, "montecarlo", 0, 1, "design",
                f"designing the iLQR for {config.nominal_mass:g} kg ({config.steps} steps)")
         start = time.perf_counter()
-        solution = jax.block_until_ready(design_nominal(config, dtype))
+        solution = jax.block_until_ready(design_nominal(config, dtype, memory_limit_gb))
         elapsed = time.perf_counter() - start
         if writer:
             folder.save_npz(path, **{k: np.asarray(v) for k, v in solution._asdict().items()})
@@ -130,7 +131,8 @@ def _robust_design(config, folder, dtype, writer, progress, recompute_corrupt=Fa
 _SOLUTION_KEYS = tuple("solution_" + name for name in ilqr.ILQRSolution._fields)
 
 
-def _mass_designs(config, folder, dtype, writer, progress, recompute_corrupt=False) -> _Designs:
+def _mass_designs(config, folder, dtype, writer, progress, recompute_corrupt=False,
+                  memory_limit_gb=None) -> _Designs:
     """The per-mass designs, loaded from designs.npz in `folder` when it matches, else solved (and saved).
 
     Under `jax.distributed` every process solves them (or loads them) on its
@@ -145,7 +147,7 @@ def _mass_designs(config, folder, dtype, writer, progress, recompute_corrupt=Fal
         solve_s = 0.0
     else:
         start = time.perf_counter()
-        designs, records, compile_s = solve_designs(config, dtype, progress)
+        designs, records, compile_s = solve_designs(config, dtype, progress, memory_limit_gb=memory_limit_gb)
         solve_s = time.perf_counter() - start - compile_s
         if writer:
             folder.save_npz(path, masses=np.asarray(designs.masses), records=json.dumps(records),
@@ -180,7 +182,7 @@ def solve_summary(runs: dict) -> dict:
 
 def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None = None, devices=None,
               dtype=None, after_chunk=None, overwrite: bool = False, recompute_corrupt: bool = False,
-              started: provenance.Started | None = None) -> dict:
+              started: provenance.Started | None = None, memory_limit_gb: float | None = None) -> dict:
     """Run (or resume) the sweep, write its files to `out_dir` and return the montecarlo.json content.
 
     Args:
@@ -195,6 +197,8 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
             `out_dir` (without it such a folder is refused: `claim_folder`).
         recompute_corrupt: compute a chunk or design file that cannot be
             read again (without it a corrupt file raises ValueError naming it).
+        memory_limit_gb: the most memory one design's solve may take, GB
+            (`ilqr.solve`'s; None: its default).
         started: `provenance.start()` of the command this sweep is part of
             (its git state is recorded); default: now.
 
@@ -238,7 +242,7 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
         padded = -(-chunk // len(devices)) * len(devices)
         n_chunks = -(-config.num_runs // chunk)
         solve = _robust_design if config.mode == "robust" else _mass_designs
-        designs = solve(config, folder, dtype, writer, progress, recompute_corrupt)
+        designs = solve(config, folder, dtype, writer, progress, recompute_corrupt, memory_limit_gb)
         timing = {"design": designs.solve_s, "compile": designs.compile_s, "simulate": 0.0}
         if config.mode != "robust":
             timing["design_compile"] = designs.compile_s

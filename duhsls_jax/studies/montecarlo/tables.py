@@ -22,12 +22,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ...control import ilqr
+from ...model.geometry import ANGLES, THRUSTS, State
 from ...model.params import Params
 from .. import metrics
 from .config import SweepConfig, VerdictThresholds
-
-_ANGLES = slice(2, 7)  # eps, theta1, theta2, eta1, eta2 in the state
-_THETA1 = 3
 
 
 class FlownRun(NamedTuple):
@@ -97,7 +95,7 @@ def _count(values) -> int:
 
 
 def _thrusts(run: FlownRun) -> jnp.ndarray:
-    return run.controls[:, :2]
+    return run.controls[:, THRUSTS]
 
 
 def _saturation_fraction(run: FlownRun) -> jnp.ndarray:
@@ -132,14 +130,14 @@ METRICS = (
            table6=Table6Columns(("e_p ours (m)", "95 % CI ours", "e_p paper", "CI paper"), 1.0, ".3f",
                                 _PAPER_POSITION_ERROR)),
     Metric("theta1_error_deg", "deg", "|theta1_N|",
-           lambda run: jnp.degrees(metrics.terminal_angle_error(run.states, _THETA1)),
+           lambda run: jnp.degrees(metrics.terminal_angle_error(run.states, State.THETA1)),
            csv=("theta1_error_deg",), per_mass=_statistics,
            table6=Table6Columns(("theta1 ours (1e-4 deg)", "CI ours", "theta1 paper", "CI paper"), 1e-4,
                                 ".2f", _PAPER_THETA1_ERROR)),
     Metric("max_thrust_N", "N", "(.., 2) largest applied P1, P2", lambda run: jnp.max(_thrusts(run), axis=0),
            csv=("max_P1_N", "max_P2_N"), per_mass=_thrust_maxima),
     Metric("max_angle_deg", "deg", "largest |eps|, |theta_i|, |eta_i| over the run",
-           lambda run: jnp.degrees(jnp.max(jnp.abs(run.states[:, _ANGLES]))),
+           lambda run: jnp.degrees(jnp.max(jnp.abs(run.states[:, ANGLES]))),
            csv=("max_angle_deg",)),
     Metric("saturation_fraction", "1", "share of the last window's samples with a thrust at P_max",
            _saturation_fraction, csv=("saturation_fraction",)),
