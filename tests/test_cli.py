@@ -150,6 +150,11 @@ def test_choices_and_defaults_are_the_librarys():
 def test_a_scenario_added_to_the_library_is_accepted_by_solve(monkeypatch, tmp_path):
     from duhsls_jax.studies import scenarios
 
-    monkeypatch.setattr(scenarios, "SCENARIOS", scenarios.SCENARIOS + ("hover_copy",))
+    # one entry in the library's table, nothing in the CLI
+    monkeypatch.setitem(scenarios.SCENARIO_BUILDERS, "hover_copy", scenarios.SCENARIO_BUILDERS["hover"])
+    monkeypatch.setattr(scenarios, "SCENARIOS", tuple(scenarios.SCENARIO_BUILDERS))
     args = cli.build_parser().parse_args(["solve", "--scenario", "hover_copy", "--out", str(tmp_path)])
     assert args.scenario == "hover_copy"
+    copy = scenarios.scenario_problem("hover_copy", duration=1.0, ts=0.1)
+    hover = scenarios.scenario_problem("hover", duration=1.0, ts=0.1)
+    assert (copy.reference == hover.reference).all() and (copy.initial_state == hover.initial_state).all()

@@ -62,8 +62,8 @@ def _made_report(config, runs):
         row["design_mass_kg"] = 510.0 if key == "530" else float(key)
         if key == "530":
             row["design"] = {"status": "infeasible", "reason": "payload 530 kg is above the hover limit"}
-    return strict_json({"settings": config.to_dict(),
-                                   "verdict_rules": sweep_report.rule_descriptions(config), "masses": per_mass})
+    return strict_json({"settings": config.to_dict(), "verdict_rules": sweep_report.rule_descriptions(config),
+                        "masses": per_mass})
 
 
 def test_report_files_equal_the_golden_ones():

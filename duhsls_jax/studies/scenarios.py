@@ -19,7 +19,6 @@ from ..validation import horizon_steps
 
 HOVER_COMMAND = (15.0, 5.0)  # m, Section 4.1
 TRACKING_PERIOD = 50.0  # s: x = 12 sin(pi t / 25), y = 5 + 5 cos(pi t / 25)
-SCENARIOS = ("hover", "tracking1", "tracking2")
 DEFAULT_DURATION = 50.0  # s
 DEFAULT_TS = 0.01  # s
 
@@ -77,6 +76,27 @@ def control_reference(steps: int, params: Params, kind: str = "hover", dtype=Non
     return jnp.tile(u, (steps, 1))
 
 
+def _hover(steps: int, ts: float, dtype):
+    return table4_state(dtype), hover_reference(steps, dtype=dtype)
+
+
+def _tracking(condition: int):
+    def build(steps: int, ts: float, dtype):
+        return table7_state(dtype=dtype), ellipse_reference(steps, ts, condition, dtype)
+
+    return build
+
+
+# Each scenario: its name and `(steps, ts, dtype) -> (initial state (14,), reference (steps + 1, 14))`.
+# A new scenario is one entry here; the CLI and the studies take their choices from this table.
+SCENARIO_BUILDERS = {
+    "hover": _hover,  # Table 4 start, the load commanded to (15, 5) m
+    "tracking1": _tracking(1),  # Table 7 start, the ellipse of Section 4.2, condition 1
+    "tracking2": _tracking(2),  # the same with the swing commands of condition 2
+}
+SCENARIOS = tuple(SCENARIO_BUILDERS)
+
+
 def scenario_problem(
     name: str = "hover",
     *,
@@ -88,21 +108,18 @@ def scenario_problem(
     initial_state=None,
     dtype=None,
 ) -> ILQRProblem:
-    """One of the paper's problems: "hover", "tracking1" or "tracking2".
+    """One of the problems of `SCENARIO_BUILDERS` (the paper's "hover", "tracking1", "tracking2").
 
     Raises:
         ValueError: an unknown scenario, ts <= 0 or a duration shorter than one step.
     """
-    if name not in SCENARIOS:
-        raise ValueError(f"scenario {name!r} is unknown: use one of {SCENARIOS}")
+    if name not in SCENARIO_BUILDERS:
+        raise ValueError(f"scenario {name!r} is unknown: use one of {tuple(SCENARIO_BUILDERS)}")
     steps = horizon_steps(duration, ts)
     dtype = dtype or jnp.result_type(float)
     params = params or Params()
     weights = weights or paper_weights(dtype=dtype)
-    if name == "hover":
-        x0, reference = table4_state(dtype), hover_reference(steps, dtype=dtype)
-    else:
-        x0, reference = table7_state(dtype=dtype), ellipse_reference(steps, ts, int(name[-1]), dtype)
+    x0, reference = SCENARIO_BUILDERS[name](steps, ts, dtype)
     if initial_state is not None:
         x0 = jnp.asarray(initial_state, dtype)
     u_ref = control_reference(steps, params, control_ref, dtype)
