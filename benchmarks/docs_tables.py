@@ -772,6 +772,80 @@ def readme_reproduction() -> str:
     return "\n".join(lines)
 
 
+def reproduce_results() -> str:
+    """docs/reproduce.md's results table: every headline of the committed reproduction, beside the paper."""
+    from duhsls_jax.studies.montecarlo import METRICS
+    from duhsls_jax.studies.reproduce.report import PAPER_TABLE5, PAPER_TRACKING_ESS, PAPER_TRACKING_VAR_LMC
+
+    results, per_mass, robust = (load(f) for f in REPRODUCE_FILES)
+    paper_table6 = next(m for m in METRICS if m.name == "position_error_m").table6.paper
+    hover, h, t = results["hover"], results["hover"]["solver"], results["tracking"]
+    rows = [["hover iLQR from the LQR guess",
+             f"{h['status']}, {h['iterations']} iterations, "
+             f"J {sig(h['initial_cost'], 4)} -> {sig(h['cost'], 5)}",
+             "\"1-2 iterations\""]]
+    for c in ("ilqr", "lqr", "lmc"):
+        peaks, paper = hover[c]["peaks_deg"], PAPER_TABLE5[c]
+        rows.append([f"Table 5 kappa theta1 / theta2 (deg), {c}",
+                     f"{peaks['theta1']:.1f} / {peaks['theta2']:.1f}",
+                     f"{paper['theta1']} / {paper['theta2']}"])
+    control, paper = hover["ilqr"]["peak_control"], PAPER_TABLE5["ilqr"]
+    rows += [["Table 5 peak P1 / P2 (N), ilqr", f"{control['P1']:.0f} / {control['P2']:.0f}",
+              f"{paper['P1']} / {paper['P2']}"],
+             ["Table 5 lambda1 / lambda2 extreme (deg), ilqr",
+              f"{control['lambda1_deg']:.1f} / {control['lambda2_deg']:.1f} (limits +-25)",
+              f"{paper['lambda1_deg']} / {paper['lambda2_deg']}"]]
+    payload = results["payload"]
+    designs = (("ilqr", "the 300 kg iLQR design"), ("ilqr_aware", "a design that knows the payload"))
+    for design, what in designs:
+        errors = [payload[m][design]["terminal_position_error_m"] for m in ("240", "380")]
+        rows.append([f"payload 240 / 380 kg, terminal position error, {what}",
+                     f"{sig(errors[0])} / {sig(errors[1])} m", "\"nearly identical\" curves"])
+    wind = results["wind"]
+    constant = [wind[k]["ilqr"] for k in ("constant5", "constant10")]
+    rows.append(["wind, constant 5 / 10 m/s, steady x_s error, the no-wind design",
+                 f"{sig(constant[0]['x_ss_error_m'], 2)} / {sig(constant[1]['x_ss_error_m'], 2)} m "
+                 f"({abs(constant[0]['x_ss_error_percent']):.0f} % / "
+                 f"{abs(constant[1]['x_ss_error_percent']):.0f} % of the initial deviation)",
+                 "\"within 5 %\""])
+    within = {d: sum(_within(v[d], 5.0) for v in wind.values()) for d in ("ilqr", "ilqr_wind_aware")}
+    rows.append(["wind, the five profiles, x_s error within 5 %",
+                 f"no-wind design {within['ilqr']} of {len(wind)}; design with the drag in its model "
+                 f"{within['ilqr_wind_aware']} of {len(wind)}", "\"within 5 %\""])
+    for c in ("ilqr", "lqr", "lmc"):
+        ours = [t[k][c]["e_ss_m"] for k in ("condition1", "condition2")]
+        paper = [PAPER_TRACKING_ESS[k][c] for k in ("condition1", "condition2")]
+        variances = [t[k][c]["var_ss_m2"] for k in ("condition1", "condition2")]
+        extra = f" (variance {variances[0]:.2f} / {variances[1]:.2f} m^2)" if c == "lmc" else ""
+        paper_extra = (f" (variance {PAPER_TRACKING_VAR_LMC['condition1']} / "
+                       f"{PAPER_TRACKING_VAR_LMC['condition2']})" if c == "lmc" else "")
+        rows.append([f"tracking e_ss, condition 1 / 2, {c}", f"{ours[0]:.3f} / {ours[1]:.3f} m{extra}",
+                     f"{paper[0]} / {paper[1]} m{paper_extra}"])
+    table6 = (200.0, 300.0, 400.0, 500.0, 510.0)
+    for report, what in ((per_mass, "a design per payload (exact model)"),
+                         (robust, "one 300 kg design (exact model)")):
+        errors = [report["masses"][f"{m:g}"]["position_error_m"]["mean"] for m in table6]
+        statuses = " / ".join(report["masses"][f"{m:g}"]["status"] for m in table6)
+        rows.append([f"Table 6 e_p, {what}, 200 / 300 / 400 / 500 / 510 kg",
+                     " / ".join(sig(e, 2) for e in errors) + f" m ({statuses})",
+                     " / ".join(f"{paper_table6[m][0]:g}" for m in table6)
+                     + " m, stable, marginal at 510 kg"])
+    lines = table(["result", "ours", "paper"], rows)
+    lines += ["", "Source: `benchmarks/results/reproduce/results.json` (`hover`, `payload`, `wind`, "
+              "`tracking`) and `montecarlo/{per_mass,robust}/montecarlo.json` "
+              f"(`masses.*.position_error_m.mean`, `.status`). Run: {run_of(results)}."]
+    return "\n".join(lines)
+
+
+def reproduce_timing() -> str:
+    """docs/reproduce.md's timing sentence: the committed run's `timing_s`, stage by stage."""
+    results = load(REPRODUCE_FILES[0])
+    timing = results["timing_s"]
+    stages = ", ".join(f"{name} {timing[name]:.1f} s" for name in timing if name != "total")
+    return (f"The committed run took {timing['total']:.0f} s in all ({stages}; `results.json`, `timing_s`). "
+            f"Run: {run_of(results)}.")
+
+
 # --- studies ---------------------------------------------------------------------------------------
 
 
@@ -863,6 +937,8 @@ BLOCKS = (
     Block("docs/performance.md", "peer-gradients", performance_peer_gradients),
     Block("docs/performance.md", "parts", performance_parts),
     Block("docs/montecarlo.md", "sweeps", montecarlo_sweeps),
+    Block("docs/reproduce.md", "results", reproduce_results),
+    Block("docs/reproduce.md", "timing", reproduce_timing),
     Block("docs/tuning.md", "heldout", tuning_heldout),
 )
 
