@@ -765,9 +765,8 @@ def readme_reproduction() -> str:
     lines = table(["", "ours", "paper"], rows)
     lines += [
         "",
-        "Source: `benchmarks/results/reproduce/results.json` (`tracking`, `hover.solver`, `wind`) "
-        "and `montecarlo/{per_mass,robust}/montecarlo.json` (`masses`) beside it. "
-        f"Run: {run_of(results)}.",
+        "Source: `benchmarks/results/reproduce/` (`results.json`: `tracking`, `hover.solver`, `wind`; "
+        f"`montecarlo/*/montecarlo.json`: `masses`). Run: {run_of(results)}.",
     ]
     return "\n".join(lines)
 
