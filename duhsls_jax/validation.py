@@ -113,3 +113,23 @@ def check_memory(what: str, estimate_bytes: float, limit_gb: float | None = None
         raise ValueError(f"{what} would need about {estimate_bytes / 1e9:.3g} GB of arrays, above the "
                          f"limit of {limit:.3g} GB (raise it with memory_limit_gb= or the CLI's "
                          "--memory-limit-gb, or use fewer steps)")
+
+
+# Numbers held per horizon step by an iLQR solve, an estimate from its arrays: A, B, K, k (about 310), the
+# trajectory and its line-search copy, and the RK4 stage Jacobians of the linearisation (about 1000).
+SOLVE_NUMBERS_PER_STEP = 1500
+
+
+def solve_memory_bytes(steps: int, dtype=np.float64) -> float:
+    """The bytes of arrays an iLQR solve of `steps` horizon steps in `dtype` holds (an estimate)."""
+    return float(SOLVE_NUMBERS_PER_STEP) * steps * np.dtype(dtype).itemsize
+
+
+def check_solve_memory(steps: int, dtype=np.float64, limit_gb: float | None = None, what: str = "") -> None:
+    """`check_memory` of an iLQR solve of `steps` steps, from the horizon alone (nothing built yet).
+
+    Every entry point that solves calls it before it builds a problem, a
+    guess or a trace; `what` (e.g. the flags the horizon came from) leads
+    the message.
+    """
+    check_memory(f"{what}an iLQR solve of {steps} steps", solve_memory_bytes(steps, dtype), limit_gb)

@@ -37,12 +37,14 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ...model.discretisation import linearize, rollout
+from ...validation import check_solve_memory
 from ..cost import total_cost
 from ..lqr import riccati_backward
 from .kkt import UNVERIFIED, free_controls, optimal_trajectory
-from .solver import initial_guess, solve_unchecked, validate_problem
+from .solver import check_payload, initial_guess, solve_unchecked, validate_problem
 from .types import ILQRConfig, ILQRProblem, SolverStatus
 
 GRADIENTS = ("implicit", "shooting", "unrolled")
@@ -206,9 +208,12 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
     Raises:
         ValueError: an unknown gradient or `unverified`, a `config` that is not an
             `ILQRConfig`, or a problem `solve` refuses (`validate_problem`:
-            shapes, finite values, ordered limits, PSD weights, the problem's
-            ts against the config's, the memory limit), checked where the
-            inputs are concrete (the memory limit always: it needs only shapes).
+            shapes, finite values, ordered limits, PSD weights, a payload m3
+            above the hover limit `max_payload` (named with both masses), the
+            problem's ts against the config's, the memory limit), checked where
+            the inputs are concrete (the memory limit always: it needs only
+            shapes). The memory limit and the payload are checked before the
+            default LQR guess is built.
     """
     if not isinstance(config, ILQRConfig):
         raise ValueError(f"config must be an ILQRConfig, not {type(config).__name__}: call "
@@ -219,6 +224,10 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
         raise ValueError(f"unverified={unverified!r} is unknown or not for gradient={gradient!r}: use one of "
                          f"{UNVERIFIED} ('gauss_newton' under 'implicit' only)")
     step = config.step
+    # From the arguments alone, before the LQR guess is built: a horizon beyond the memory limit or a
+    # payload the model cannot hover is refused at once.
+    check_solve_memory(np.shape(problem.control_ref)[0], problem.initial_state.dtype, memory_limit_gb)
+    check_payload(problem)
     initial = _default_initial(problem, config) if initial is None else initial
     # Concrete inputs only: under jit or grad, shapes (and the memory limit).
     validate_problem(problem, initial, config, memory_limit_gb=memory_limit_gb)

@@ -33,8 +33,10 @@ import numpy as np
 from ...model.discretisation import linearize
 from ...model.dynamics import hover_control, hover_state
 from ...model.geometry import NUM_CONTROLS
+from ...model.params import Params, require_feasible_payload
 from ...model.simulation import simulate
-from ...validation import check_finite, check_float_array, check_memory, check_shape, is_concrete
+from ...model.wind import WindyParams
+from ...validation import check_finite, check_float_array, check_shape, check_solve_memory, is_concrete
 from ..cost import validate_weights
 from ..lqr import BackwardPass, design_lqr, lqr_policy, riccati_backward
 from .line_search import Update, feedback_rollout, trajectory_cost, update
@@ -234,10 +236,13 @@ def validate_problem(problem: ILQRProblem, initial, config: ILQRConfig | None = 
 
     Checked (concrete values): shapes; float dtypes; finite states, references
     and guesses; control bounds not NaN and lower < upper (+-inf: no bound);
-    PSD weights (R positive definite); with `config`, the problem's `ts`
+    PSD weights (R positive definite); a payload the design model can hover
+    (m3 at most `max_payload`, `require_feasible_payload`: above it no
+    trajectory holds the command, so the problem is refused rather than
+    solved to a meaningless "converged"); with `config`, the problem's `ts`
     equal to the config's step and the horizon's memory within
     `memory_limit_gb` (GB; None: `validation.MEMORY_FRACTION` of the device's
-    or the machine's memory; `validation.check_memory`). `initial`: an
+    or the machine's memory; `validation.check_solve_memory`). `initial`: an
     `InitialGuess` or a bare (N, 4) control sequence.
     """
     for name in ("initial_state", "reference", "control_ref", "control_lower", "control_upper"):
@@ -267,13 +272,18 @@ def validate_problem(problem: ILQRProblem, initial, config: ILQRConfig | None = 
             raise ValueError(f"the problem was built for ts = {float(problem.ts)} s but the config steps "
                              f"dt = {dt} s: its horizon would be {n * dt:g} s instead of "
                              f"{n * float(problem.ts):g} s")
-        itemsize = np.dtype(problem.initial_state.dtype).itemsize
-        check_memory(f"an iLQR solve of {n} steps", _SOLVE_NUMBERS_PER_STEP * n * itemsize, memory_limit_gb)
+        check_solve_memory(n, problem.initial_state.dtype, memory_limit_gb)
+    check_payload(problem)
 
 
-# Numbers held per horizon step by a solve, an estimate from its arrays: A, B, K, k (about 310), the
-# trajectory and its line-search copy, and the RK4 stage Jacobians of the linearisation (about 1000).
-_SOLVE_NUMBERS_PER_STEP = 1500
+def check_payload(problem: ILQRProblem) -> None:
+    """Refuse a DUH-SLS design model whose concrete payload m3 is above `max_payload` (ValueError, in kg).
+
+    A custom model's params (`ILQRConfig.dynamics`) are its own and pass.
+    """
+    params = problem.params.params if isinstance(problem.params, WindyParams) else problem.params
+    if isinstance(params, Params):
+        require_feasible_payload(params)
 
 
 def _check_bounds(problem: ILQRProblem) -> None:
@@ -308,8 +318,10 @@ def solve(problem: ILQRProblem, initial, config: ILQRConfig = ILQRConfig(), *,
         numerically diverging run ends DIVERGED, never with an exception.
 
     Raises:
-        ValueError: a wrong shape, a NaN input, a non-PSD weight (concrete
-            inputs) or a horizon above the memory limit.
+        ValueError: a wrong shape, a NaN input, a non-PSD weight, a payload
+            m3 above the hover limit `max_payload(params)` (concrete inputs;
+            the message names m3 and the limit in kg) or a horizon above the
+            memory limit.
     """
     validate_problem(problem, initial, config, memory_limit_gb=memory_limit_gb)
     initial = initial if isinstance(initial, InitialGuess) else jnp.asarray(initial)
