@@ -40,12 +40,19 @@ def configure_jax(devices: int | None = None) -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
-def _number(text: str, rule: str, test) -> float:
+# The one checker of every numeric option: argparse prefixes its message with "argument --flag:", so a
+# refusal names the flag, the value given and the rule. nan and inf are refused everywhere except where a
+# rule says otherwise (`threshold`: inf, "off"), so neither reaches an integer conversion.
+MAX_COUNT = 2**31 - 1  # a count beyond int32 would overflow the arrays it sizes
+
+
+def _number(text: str, rule: str, test, *, allow_inf: bool = False) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(value) or not test(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number: it must be {rule}") from None
+    finite = math.isfinite(value) or (allow_inf and value == math.inf)
+    if not finite or not test(value):
         raise argparse.ArgumentTypeError(f"{text!r} must be {rule}")
     return value
 
@@ -65,10 +72,63 @@ def non_negative(text: str) -> float:
     return _number(text, "a finite number >= 0", lambda v: v >= 0)
 
 
+def threshold(text: str) -> float:
+    """argparse type: a number > 0, or inf (the rule is off); nan refused."""
+    return _number(text, "a number > 0 (inf: off)", lambda v: v > 0, allow_inf=True)
+
+
+def _whole(text: str, low: int) -> int:
+    rule = f"a whole number >= {low} (at most {MAX_COUNT})"
+    return int(_number(text, rule, lambda v: low <= v <= MAX_COUNT and v == int(v)))
+
+
 def count(text: str) -> int:
-    """argparse type: a whole number >= 1."""
-    value = _number(text, "a whole number >= 1", lambda v: v >= 1 and v == int(v))
-    return int(value)
+    """argparse type: a whole number from 1 to `MAX_COUNT`."""
+    return _whole(text, 1)
+
+
+def index(text: str) -> int:
+    """argparse type: a whole number from 0 to `MAX_COUNT` (a seed, a process index)."""
+    return _whole(text, 0)
+
+
+def no_repeats(flag: str, values):
+    """`values` unchanged; ValueError naming `flag` and the first repeated value if one repeats.
+
+    Runs counted as independent must be distinct: a repeated mass, scenario
+    or controller would count the same runs twice.
+    """
+    seen = set()
+    for value in values:
+        if value in seen:
+            shown = f"{value:g}" if isinstance(value, float) else value
+            raise ValueError(f"{flag}: {shown} is given more than once; give each value once")
+        seen.add(value)
+    return values
+
+
+def horizon(args, at_least: int = 1) -> int:
+    """The steps of --duration / --ts (`validation.horizon_steps`); ValueError naming both flags."""
+    from ..validation import horizon_steps
+
+    try:
+        return horizon_steps(args.duration, args.ts, at_least)
+    except ValueError:
+        ratio = args.duration / args.ts
+        raise ValueError(f"--duration {args.duration:g} s and --ts {args.ts:g} s must give at least "
+                         f"{at_least} whole step(s): --duration / --ts = {ratio:g}") from None
+
+
+def check_solve_memory(args, dtype="float64") -> int:
+    """The horizon's steps, after `validation.check_solve_memory` of one solve of them (named by the flags).
+
+    From the arguments alone: call it before any problem, guess or trace is built.
+    """
+    from ..validation import check_solve_memory as check
+
+    steps = horizon(args)
+    check(steps, dtype, args.memory_limit_gb, what=f"--duration {args.duration:g} s at --ts {args.ts:g} s: ")
+    return steps
 
 
 def default_of(function, parameter: str):

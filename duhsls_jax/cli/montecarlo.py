@@ -4,18 +4,35 @@ from __future__ import annotations
 
 import math
 
-from .common import OK, positive, say
+from .common import OK, count, index, no_repeats, non_negative, positive, say
+
+MAX_MASSES = 10_000  # a mass grid beyond this is a typo in --masses, not a sweep
 
 
 def parse_masses(text: str) -> tuple[float, ...]:
-    """"200:540:10" (start:stop:step, stop included) or "200,300,510", kg."""
+    """"200:540:10" (start:stop:step, stop included) or "200,300,510", kg; distinct, finite, > 0.
+
+    A range's length is checked (at most `MAX_MASSES`) before it is built.
+    """
+    try:
+        values = [float(v) for v in (text.split(":") if ":" in text else text.split(",")) if v.strip()]
+    except ValueError:
+        raise ValueError(f"--masses {text!r}: use start:stop:step or a comma list of numbers, kg") from None
     if ":" in text:
-        start, stop, step = (float(v) for v in text.split(":"))
-        if not step > 0 or stop < start:
-            raise ValueError(f"--masses {text!r}: use start:stop:step with step > 0 and stop >= start")
-        count = int(math.floor((stop - start) / step + 1e-9)) + 1
-        return tuple(round(start + i * step, 9) for i in range(count))
-    return tuple(float(v) for v in text.split(",") if v.strip())
+        if len(values) != 3 or not all(math.isfinite(v) for v in values):
+            raise ValueError(f"--masses {text!r}: use start:stop:step, three finite numbers, kg")
+        start, stop, step = values
+        if not (start > 0 and step > 0 and stop >= start):
+            raise ValueError(f"--masses {text!r}: use start:stop:step with start > 0, step > 0 and "
+                             "stop >= start")
+        span = (stop - start) / step
+        if not span < MAX_MASSES:
+            raise ValueError(f"--masses {text!r}: the range holds {span + 1:.3g} masses, more than "
+                             f"{MAX_MASSES}: use a larger step")
+        values = [round(start + i * step, 9) for i in range(int(math.floor(span + 1e-9)) + 1)]
+    if not values or not all(math.isfinite(v) and v > 0 for v in values):
+        raise ValueError(f"--masses {text!r}: every mass must be a finite number > 0 kg")
+    return tuple(no_repeats("--masses", values))
 
 
 def _mass_range(masses) -> str:
@@ -36,17 +53,17 @@ def add_parser(sub) -> None:
                              "(from its mass's per-mass design); per-mass: one design per payload mass "
                              "(continuation in mass order; a mass above the hover limit flies the heaviest "
                              "feasible design, and in redesign mode is not solved)")
-    parser.add_argument("--runs-per-mass", type=int, default=d.runs_per_mass)
+    parser.add_argument("--runs-per-mass", type=count, default=d.runs_per_mass)
     parser.add_argument("--masses", default=_mass_range(d.masses),
                         help="start:stop:step (stop included) or a comma list, kg (default %(default)s)")
-    parser.add_argument("--seed", type=int, default=d.seed)
-    parser.add_argument("--duration", type=float, default=d.duration, help="horizon, s")
-    parser.add_argument("--ts", type=float, default=d.ts, help="sampling time, s")
-    parser.add_argument("--chunk-size", type=int, default=d.chunk_size, help="runs per batch and per file")
-    parser.add_argument("--devices", type=int, default=2, help="CPU cores exposed as devices (CPU only)")
-    parser.add_argument("--position-disturbance", type=float, default=d.position_disturbance_m,
+    parser.add_argument("--seed", type=index, default=d.seed)
+    parser.add_argument("--duration", type=positive, default=d.duration, help="horizon, s")
+    parser.add_argument("--ts", type=positive, default=d.ts, help="sampling time, s")
+    parser.add_argument("--chunk-size", type=count, default=d.chunk_size, help="runs per batch and per file")
+    parser.add_argument("--devices", type=count, default=2, help="CPU cores exposed as devices (CPU only)")
+    parser.add_argument("--position-disturbance", type=non_negative, default=d.position_disturbance_m,
                         help="half-width of the uniform x_s, y_s offsets, m")
-    parser.add_argument("--angle-disturbance", type=float, default=d.angle_disturbance_deg,
+    parser.add_argument("--angle-disturbance", type=non_negative, default=d.angle_disturbance_deg,
                         help="half-width of the uniform eps, theta, eta offsets, deg")
     parser.add_argument("--design-init", choices=ilqr.INITIALISATIONS, default=d.design_init,
                         help="initial guess of the robust mode's nominal design and of the seed of the "
@@ -62,9 +79,9 @@ def add_parser(sub) -> None:
     parser.add_argument("--redesign-tolerance", type=positive, default=d.redesign_tolerance,
                         help="stopping tolerance of the redesign mode's per-run solves "
                              "(docs/montecarlo.md, 'Stopping tolerance')")
-    parser.add_argument("--redesign-batch-size", type=int, default=d.redesign_batch_size,
+    parser.add_argument("--redesign-batch-size", type=count, default=d.redesign_batch_size,
                         help="redesign solves vmapped together per device (1: one by one, best on CPU)")
-    parser.add_argument("--max-iterations", type=int, default=d.max_iterations)
+    parser.add_argument("--max-iterations", type=count, default=d.max_iterations)
     parser.add_argument("--gauss-newton", action="store_true",
                         help="designs by the paper's Gauss-Newton iLQR and Step 5 stop (see ILQRConfig)")
     parser.add_argument("--integrator", choices=INTEGRATORS, default=d.integrator,
@@ -74,8 +91,8 @@ def add_parser(sub) -> None:
                    "the same command with the same --out on a shared file system, and process 0 writes")
     cluster.add_argument("--coordinator", metavar="HOST:PORT",
                          help="address of process 0's coordination service")
-    cluster.add_argument("--num-processes", type=int, help="processes in the job")
-    cluster.add_argument("--process-id", type=int, help="this process's index, 0 to --num-processes - 1")
+    cluster.add_argument("--num-processes", type=count, help="processes in the job")
+    cluster.add_argument("--process-id", type=index, help="this process's index, 0 to --num-processes - 1")
     parser.add_argument("--out", required=True)
     parser.add_argument("--overwrite", action="store_true",
                         help="replace the results of a sweep with other settings in --out (else refused)")

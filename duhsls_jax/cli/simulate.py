@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import io
 
-from .common import OK, add_horizon, add_plant, default_of, output_folder, positive, say
+from .common import OK, add_horizon, add_plant, default_of, horizon, output_folder, positive, say
 
 OPEN_LOOP_DURATION = 3.0  # s: the open-loop hover tumbles within about 4 s
 
@@ -37,15 +37,13 @@ def run(args, progress) -> int:
     from ..validation import check_memory
 
     params = Params(m3=args.payload)
-    steps = round(args.duration / args.ts)
-    if steps < 1:
-        raise ValueError(f"--duration {args.duration} s is shorter than one step of --ts {args.ts} s")
+    steps = horizon(args)
     # The whole run is kept for the file: (steps + 1) x 15 numbers, twice while it is written.
     check_memory(f"--duration {args.duration} s at --ts {args.ts} s ({steps} steps)",
                  2 * 8 * 15 * (steps + 1), args.memory_limit_gb)
     out = output_folder(args.out)
     u = hover_control(params)
-    chunk = max(1, int(round(args.chunk_s / args.ts)))
+    chunk = max(1, int(round(min(args.chunk_s / args.ts, steps))))  # --chunk-s / --ts may overflow
     states, state, done = [scenarios.table4_state()[None]], scenarios.table4_state(), 0
     while done < steps:
         n = min(chunk, steps - done)

@@ -6,7 +6,18 @@ import time
 
 from .. import provenance
 from ..studies.files import save_npz, write_json
-from .common import NOT_CONVERGED, OK, add_horizon, add_plant, count, default_of, output_folder, positive, say
+from .common import (
+    NOT_CONVERGED,
+    OK,
+    add_horizon,
+    add_plant,
+    check_solve_memory,
+    count,
+    default_of,
+    output_folder,
+    positive,
+    say,
+)
 
 
 def add_parser(sub) -> None:
@@ -59,7 +70,12 @@ def run(args, progress) -> int:
     from ..studies.progress import notify
 
     params = Params(m3=args.payload)
-    require_feasible_payload(params)
+    try:
+        require_feasible_payload(params)
+    except ValueError as error:
+        raise ValueError(f"--payload {args.payload:g}: {error}") from None
+    # From the flags alone, before the problem and its LQR guess are built.
+    check_solve_memory(args, args.dtype)
     problem = scenarios.scenario_problem(
         args.scenario, duration=args.duration, ts=args.ts, params=params, control_ref=args.control_ref,
         dtype=jnp.dtype(args.dtype),

@@ -155,18 +155,21 @@ class SweepConfig:
             raise ValueError(f"redesign_init {self.redesign_init!r} is unknown: use one of {REDESIGN_INITS}")
         if self.design_chains not in (1, 2):
             raise ValueError(f"design_chains = {self.design_chains!r} must be 1 or 2")
-        if not self.masses or any(not m > 0 for m in self.masses):
-            raise ValueError(f"masses = {self.masses!r} must be a non-empty list of positive kg")
+        if not self.masses or any(not 0 < m < math.inf for m in self.masses):
+            raise ValueError(f"masses = {self.masses!r} must be a non-empty list of finite positive kg")
+        if len(set(self.masses)) < len(self.masses):  # a repeated mass's runs would repeat their draws
+            repeated = next(m for i, m in enumerate(self.masses) if m in self.masses[:i])
+            raise ValueError(f"masses = {self.masses!r} repeat {repeated:g} kg: give each mass once")
         for name in ("runs_per_mass", "chunk_size", "max_iterations", "redesign_batch_size"):
             check_count(name, getattr(self, name))
         horizon_steps(self.duration, self.ts)
         for name in ("marginal_window_s", "nominal_mass", "tolerance", "redesign_tolerance"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} = {getattr(self, name)!r} must be > 0")
+            if not 0 < getattr(self, name) < math.inf:
+                raise ValueError(f"{name} = {getattr(self, name)!r} must be finite and > 0")
         for name in ("position_disturbance_m", "angle_disturbance_deg", "velocity_disturbance_m_s",
                      "angular_rate_disturbance_deg_s"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} = {getattr(self, name)!r} must be >= 0")
+            if not 0 <= getattr(self, name) < math.inf:
+                raise ValueError(f"{name} = {getattr(self, name)!r} must be finite and >= 0")
 
     @property
     def steps(self) -> int:

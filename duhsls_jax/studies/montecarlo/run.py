@@ -48,6 +48,8 @@ from jax.sharding import Mesh
 
 from ... import provenance
 from ...control import ilqr
+from ...model.geometry import NUM_STATES
+from ...validation import check_memory, check_solve_memory, solve_memory_bytes
 from .. import run_folder
 from ..files import strict_json
 from ..progress import ProgressCallback, notify
@@ -197,8 +199,10 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
             `out_dir` (without it such a folder is refused: `claim_folder`).
         recompute_corrupt: compute a chunk or design file that cannot be
             read again (without it a corrupt file raises ValueError naming it).
-        memory_limit_gb: the most memory one design's solve may take, GB
-            (`ilqr.solve`'s; None: its default).
+        memory_limit_gb: the most memory one design's solve, and one chunk's
+            flights (with the redesign mode's solves running at once), may
+            take, GB (`ilqr.solve`'s; None: its default); checked from the
+            settings before anything is built.
         started: `provenance.start()` of the command this sweep is part of
             (its git state is recorded); default: now.
 
@@ -230,6 +234,7 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
     started = started or provenance.start()
     dtype = np.dtype(dtype or jnp.result_type(float))
     devices = list(jax.devices() if devices is None else devices)
+    _check_memory(config, dtype, len(devices), memory_limit_gb)  # from the settings alone, before any work
     mesh = Mesh(np.array(devices), ("batch",))
     writer = jax.process_index() == 0
     out = Path(out_dir)
@@ -301,3 +306,15 @@ def _report(config, runs, designs: _Designs, digest, dtype, devices, timing) -> 
     if config.mode == "redesign":
         report["solves"] = solve_summary(runs)
     return strict_json(report)
+
+
+def _check_memory(config: SweepConfig, dtype, devices: int, memory_limit_gb) -> None:
+    """Refuse a sweep whose design solve or whose chunk of flights exceeds the memory limit (ValueError)."""
+    check_solve_memory(config.steps, dtype, memory_limit_gb, what="the sweep's design: ")
+    runs = -(-min(config.chunk_size, config.num_runs) // devices) * devices
+    solves = devices * config.redesign_batch_size if config.mode == "redesign" else 0
+    flights = 2.0 * runs * (config.steps + 1) * (NUM_STATES + 6) * np.dtype(dtype).itemsize  # as `simulate`'s
+    what = f"a chunk of {runs} runs of {config.steps} steps"
+    if solves:
+        what += f", {solves} solves at once"
+    check_memory(what, flights + solves * solve_memory_bytes(config.steps, dtype), memory_limit_gb)
