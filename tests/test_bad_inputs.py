@@ -117,8 +117,8 @@ def test_memory_limit_flag_raises_the_limit(tmp_path, capsys):
     assert "above the limit of 1e-09 GB" in capsys.readouterr().err
     assert cli.main(["--memory-limit-gb", "100"] + argv) == 0
     assert not any(name.startswith("DUHSLS_MEMORY") for name in os.environ)  # an argument, not a setting
-    assert cli.main(["--memory-limit-gb", "100", "tune", "--quick", "--out", str(tmp_path)]) == 2
-    assert "--memory-limit-gb applies to simulate, solve" in capsys.readouterr().err
+    assert cli.main(["--memory-limit-gb", "1e-9", "tune", "--quick", "--out", str(tmp_path)]) == 2
+    assert "the tuning's 1 designs of 10 steps would need" in capsys.readouterr().err
 
 
 def _never_compiled(*args, **kwargs):

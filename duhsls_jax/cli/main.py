@@ -10,7 +10,6 @@ from . import montecarlo, reproduce, simulate, solve, tune
 from .common import BAD_INPUT, FAILED, INTERRUPTED, OUTPUT_ERROR, ProgressBars, configure_jax, positive, say
 
 SUBCOMMANDS = (simulate, solve, reproduce, montecarlo, tune)
-MEMORY_LIMITED = ("simulate", "solve", "reproduce", "montecarlo")  # the commands --memory-limit-gb bounds
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -19,9 +18,9 @@ def build_parser() -> argparse.ArgumentParser:
     from ..validation import MEMORY_FRACTION
 
     parser.add_argument("--memory-limit-gb", type=positive, default=None,
-                        help=f"most memory one solve or simulation may ask for, GB "
-                             f"({', '.join(MEMORY_LIMITED)}; default {100 * MEMORY_FRACTION:g} %% of the "
-                             "GPU's memory, or of the machine's)")
+                        help=f"most memory one solve or simulation may ask for, GB, checked before any "
+                             f"work (default {100 * MEMORY_FRACTION:g} %% of the GPU's memory, or of the "
+                             "machine's)")
     sub = parser.add_subparsers(dest="command", required=True)
     for command in SUBCOMMANDS:
         command.add_parser(sub)
@@ -46,9 +45,6 @@ def main(argv=None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as stop:  # --help (0) or a refused flag (2: argparse has said why)
         return int(stop.code or 0)
-    if args.memory_limit_gb is not None and args.command not in MEMORY_LIMITED:
-        say(f"duhsls {args.command}: error: --memory-limit-gb applies to {', '.join(MEMORY_LIMITED)} only")
-        return BAD_INPUT
     configure_jax(getattr(args, "devices", None))
     progress = ProgressBars()
     try:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from .common import OK, count, index, no_repeats, non_negative, positive, say
+from .common import OK, check_solve_memory, count, index, no_repeats, non_negative, positive, say
 
 MAX_MASSES = 10_000  # a mass grid beyond this is a typo in --masses, not a sweep
 
@@ -114,6 +114,7 @@ def run(args, progress) -> int:
         jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
                                    process_id=args.process_id)
 
+    check_solve_memory(args)  # from the flags alone, before anything is built
     config = SweepConfig(
         masses=parse_masses(args.masses), runs_per_mass=args.runs_per_mass, seed=args.seed,
         duration=args.duration, ts=args.ts, mode=args.mode, chunk_size=args.chunk_size,

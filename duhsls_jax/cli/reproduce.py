@@ -38,23 +38,27 @@ def run(args, progress) -> int:
 
     from .. import provenance
     from ..studies import montecarlo, reproduce
+    from ..validation import check_solve_memory
 
     config = reproduce.QUICK if args.quick else reproduce.ReproduceConfig()
     overrides = {k: v for k, v in (("duration", args.duration), ("ts", args.ts)) if v is not None}
     if args.weights is not None:
-        from ..studies.files import load_json
-
-        tuned = load_json(Path(args.weights), "the weights file")
-        if "weights" not in tuned:
-            say(f"duhsls reproduce: {args.weights} holds no 'weights' (a tuning.json of `duhsls tune` does)")
-            return FAILED
-        overrides |= {"weights": tuned["weights"], "weights_source": f"tuned, from {args.weights}"}
-    config = dataclasses.replace(config, montecarlo=not args.skip_montecarlo,
-                                 memory_limit_gb=args.memory_limit_gb, **overrides)
-    # Checked before any stage runs: a bad sweep setting fails in the first second.
+        overrides |= {"weights": _tuned_weights(Path(args.weights)),
+                      "weights_source": f"tuned, from {args.weights}"}
+    try:
+        config = dataclasses.replace(config, montecarlo=not args.skip_montecarlo,
+                                     memory_limit_gb=args.memory_limit_gb, **overrides)
+    except ValueError as error:
+        raise ValueError(f"--duration {config.duration:g} s, --ts {config.ts:g} s: {error}") from None
+    # Checked before any stage runs, from the settings alone: a bad setting fails in the first second.
+    horizon = f"--duration {config.duration:g} s at --ts {config.ts:g} s: "
+    check_solve_memory(config.steps, np.float64, args.memory_limit_gb, what=horizon)
     sweeps = {mode: montecarlo.SweepConfig(mode=mode, duration=config.duration, ts=config.ts,
                                            runs_per_mass=args.montecarlo_runs_per_mass)
               for mode in ("per-mass", "robust")}
+    if config.montecarlo:
+        for sweep in sweeps.values():
+            montecarlo.check_sweep_memory(sweep, np.float64, args.devices, args.memory_limit_gb)
 
     folders = {mode: Path(args.out) / "montecarlo" / mode.replace("-", "_") for mode in sweeps}
     if config.montecarlo:  # a folder of other sweeps is refused now, not after the other stages
@@ -79,3 +83,19 @@ def run(args, progress) -> int:
         return FAILED
     say(f"wrote {args.out}/report.md, results.json and figures/ in {results['timing_s']['total']:.0f} s")
     return OK
+
+
+def _tuned_weights(path) -> dict:
+    """The "weights" of a `duhsls tune` result file; ValueError naming --weights and the path otherwise."""
+    from ..studies.files import load_json
+    from ..studies.reproduce.run import check_weight_diagonals
+
+    tuned = load_json(path, "the --weights file")
+    if not isinstance(tuned, dict) or not isinstance(tuned.get("weights"), dict):
+        raise ValueError(f"--weights {path} holds no 'weights' diagonals (a tuning.json of `duhsls tune` "
+                         "does)")
+    try:
+        check_weight_diagonals(tuned["weights"])
+    except (ValueError, TypeError) as error:
+        raise ValueError(f"--weights {path}: {error}") from None
+    return tuned["weights"]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .common import OK, count, non_negative, positive, say
+from .common import OK, count, no_repeats, non_negative, positive, say
 
 
 def add_parser(sub) -> None:
@@ -61,7 +61,10 @@ def _scenarios(text: str) -> tuple[str, ...]:
     if unknown or not names:
         raise argparse.ArgumentTypeError(f"{', '.join(unknown) or repr(text)}: use some of "
                                          f"{', '.join(SCENARIOS)}")
-    return names
+    try:
+        return no_repeats("--scenarios", names)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error).removeprefix("--scenarios: ")) from None
 
 
 def run(args, progress) -> int:
@@ -79,7 +82,7 @@ def run(args, progress) -> int:
         config = dataclasses.replace(config, coefficients=config.coefficients._replace(
             steady_tracking=args.steady_tracking))
     result = run_tuning(config, args.out, progress=progress, overwrite=args.overwrite,
-                        recompute_corrupt=args.recompute_corrupt)
+                        recompute_corrupt=args.recompute_corrupt, memory_limit_gb=args.memory_limit_gb)
     total = result["heldout"]["total"]
     say(f"tune: held-out total objective: paper {total['paper']:.6g}, tuned {total['tuned']:.6g}; "
         f"wrote {args.out}/tuning.json, objective.png, summary.md")

@@ -71,10 +71,21 @@ def save_npz(path, **arrays) -> None:
     _replace_with(Path(path), buffer.getvalue())
 
 
-def load_json(path, what: str) -> dict:
-    """Read a JSON result file; a truncated or corrupt one raises ValueError naming it and what it held."""
+def load_json(path, what: str, advice: str = "") -> dict:
+    """Read a JSON file; a missing, truncated or corrupt one raises ValueError naming `what` and its path.
+
+    `advice` (e.g. "delete it, or rerun with --overwrite") ends the message
+    of a corrupt file, where the caller has a remedy to offer.
+    """
+    path = Path(path)
     try:
-        return json.loads(Path(path).read_text())
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{what} {path} is corrupt ({error}): delete it, or rerun with --overwrite") \
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ValueError(f"{what} {path} does not exist") from None
+    except UnicodeDecodeError as error:
+        raise ValueError(f"{what} {path} is not a text file ({error})" + (f": {advice}" if advice else "")) \
             from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{what} {path} is corrupt ({error})" + (f": {advice}" if advice else "")) from None

@@ -91,7 +91,7 @@ def _held_hash(path: Path, what: str) -> tuple[str | None, dict]:
     `settings`. A corrupt JSON file raises ValueError naming it.
     """
     if path.suffix == ".json":
-        data = load_json(path, f"the {what} file")
+        data = load_json(path, f"the {what} file", "delete it, or rerun with --overwrite")
         settings = data.get("settings", {})
         return data.get("settings_hash", settings.get("settings_hash")), settings
     try:

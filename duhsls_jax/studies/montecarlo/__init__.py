@@ -26,6 +26,7 @@ from .report import classify_runs as classify_runs
 from .report import summarise as summarise
 from .report import table6_markdown as table6_markdown
 from .report import verdict_rules as verdict_rules
+from .run import check_sweep_memory as check_sweep_memory
 from .run import claim_folder as claim_folder
 from .run import run_sweep as run_sweep
 from .run import settings_hash as settings_hash
@@ -50,6 +51,7 @@ __all__ = [
     "RunMetrics",
     "SweepConfig",
     "VerdictThresholds",
+    "check_sweep_memory",
     "claim_folder",
     "classify_runs",
     "design_nominal",

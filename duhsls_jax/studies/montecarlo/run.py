@@ -234,7 +234,7 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
     started = started or provenance.start()
     dtype = np.dtype(dtype or jnp.result_type(float))
     devices = list(jax.devices() if devices is None else devices)
-    _check_memory(config, dtype, len(devices), memory_limit_gb)  # from the settings alone, before any work
+    check_sweep_memory(config, dtype, len(devices), memory_limit_gb)  # from the settings, before any work
     mesh = Mesh(np.array(devices), ("batch",))
     writer = jax.process_index() == 0
     out = Path(out_dir)
@@ -308,8 +308,16 @@ def _report(config, runs, designs: _Designs, digest, dtype, devices, timing) -> 
     return strict_json(report)
 
 
-def _check_memory(config: SweepConfig, dtype, devices: int, memory_limit_gb) -> None:
-    """Refuse a sweep whose design solve or whose chunk of flights exceeds the memory limit (ValueError)."""
+def check_sweep_memory(config: SweepConfig, dtype=np.float64, devices: int = 1,
+                       memory_limit_gb: float | None = None) -> None:
+    """Refuse a sweep whose design solve or whose chunk of flights on `devices` devices needs more memory.
+
+    From the settings alone (`validation.check_memory`, limit in GB; None:
+    its default), so a caller checks before it builds anything.
+
+    Raises:
+        ValueError: naming the estimate and the limit.
+    """
     check_solve_memory(config.steps, dtype, memory_limit_gb, what="the sweep's design: ")
     runs = -(-min(config.chunk_size, config.num_runs) // devices) * devices
     solves = devices * config.redesign_batch_size if config.mode == "redesign" else 0

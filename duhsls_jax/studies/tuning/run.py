@@ -31,7 +31,7 @@ from ...control.ilqr.kkt import UNVERIFIED
 from ...model.geometry import ANGLES, NUM_STATES, POSITION
 from ...model.params import DEG, Params
 from ...model.wind import paper_wind_profiles
-from ...validation import horizon_steps
+from ...validation import check_memory, horizon_steps, solve_memory_bytes
 from .. import run_folder, scenarios
 from ..files import strict_json, write_json, write_text
 from ..progress import ProgressCallback, notify
@@ -123,6 +123,17 @@ class TuningConfig:
         if self.unverified not in UNVERIFIED:
             raise ValueError(f"unverified {self.unverified!r} is unknown: use one of {UNVERIFIED}")
         horizon_steps(self.duration, self.ts, at_least=2)
+        for name in ("scenarios", "heldout_scenarios"):
+            unknown = [n for n in getattr(self, name) if n not in scenarios.SCENARIOS]
+            if unknown or not self.scenarios:
+                raise ValueError(f"{name} = {getattr(self, name)!r}: use some of {scenarios.SCENARIOS}")
+        # A repeated scenario or payload would count the same case twice in a mean taken over cases.
+        for name in ("scenarios", "heldout_scenarios", "plant_payloads", "heldout_payloads",
+                     "montecarlo_payloads"):
+            values = getattr(self, name)
+            repeated = [v for i, v in enumerate(values) if v in values[:i]]
+            if repeated:
+                raise ValueError(f"{name} = {values!r} repeat {repeated[0]!r}: give each once")
 
     def solver(self) -> ilqr.ILQRConfig:
         """The iLQR settings of the designs ("unrolled": `unrolled_iterations` of them)."""
@@ -413,8 +424,12 @@ class _Steps:
 
 def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | None = None,
                overwrite: bool = False, recompute_corrupt: bool = False,
-               started: provenance.Started | None = None) -> dict:
+               started: provenance.Started | None = None, memory_limit_gb: float | None = None) -> dict:
     """Tune the weights, evaluate them held out, write DIR/tuning.json, objective.png, summary.md.
+
+    The training scenarios' designs must fit in `memory_limit_gb` (GB; None:
+    `validation.MEMORY_FRACTION` of the device's or the machine's memory),
+    checked from the settings before anything is built (ValueError).
 
     A checkpoint (checkpoint.npz: the optimiser's whole state, one file
     written whole) is written every `checkpoint_every` steps; a rerun with
@@ -432,6 +447,9 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
     commit, versions, machine, load average, date, command; `started`, the
     `provenance.start()` of the calling command, defaults to now).
     """
+    steps = horizon_steps(config.duration, config.ts, at_least=2)
+    check_memory(f"the tuning's {len(config.scenarios)} designs of {steps} steps",
+                 len(config.scenarios) * solve_memory_bytes(steps), memory_limit_gb)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     started = started or provenance.start()
