@@ -41,18 +41,17 @@ def configure_jax(devices: int | None = None) -> None:
 
 
 # The one checker of every numeric option: argparse prefixes its message with "argument --flag:", so a
-# refusal names the flag, the value given and the rule. nan and inf are refused everywhere except where a
-# rule says otherwise (`threshold`: inf, "off"), so neither reaches an integer conversion.
+# refusal names the flag, the value given and the rule. nan and inf are refused, so neither reaches an
+# integer conversion or a study.
 MAX_COUNT = 2**31 - 1  # a count beyond int32 would overflow the arrays it sizes
 
 
-def _number(text: str, rule: str, test, *, allow_inf: bool = False) -> float:
+def _number(text: str, rule: str, test) -> float:
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number: it must be {rule}") from None
-    finite = math.isfinite(value) or (allow_inf and value == math.inf)
-    if not finite or not test(value):
+    if not math.isfinite(value) or not test(value):
         raise argparse.ArgumentTypeError(f"{text!r} must be {rule}")
     return value
 
@@ -70,11 +69,6 @@ def positive(text: str) -> float:
 def non_negative(text: str) -> float:
     """argparse type: a finite number >= 0."""
     return _number(text, "a finite number >= 0", lambda v: v >= 0)
-
-
-def threshold(text: str) -> float:
-    """argparse type: a number > 0, or inf (the rule is off); nan refused."""
-    return _number(text, "a number > 0 (inf: off)", lambda v: v > 0, allow_inf=True)
 
 
 def _whole(text: str, low: int) -> int:

@@ -68,7 +68,7 @@ def add_parser(sub) -> None:
     parser.add_argument("--design-init", choices=ilqr.INITIALISATIONS, default=d.design_init,
                         help="initial guess of the robust mode's nominal design and of the seed of the "
                              "per-mass designs")
-    parser.add_argument("--design-chains", type=int, choices=(1, 2), default=d.design_chains,
+    parser.add_argument("--design-chains", type=count, choices=(1, 2), default=d.design_chains,
                         help="per-mass designs (per-mass and redesign modes) as 1 continuation chain from "
                              "the lightest mass, or 2 from the middle mass, down and up, one per device")
     parser.add_argument("--redesign-init", choices=REDESIGN_INITS, default=d.redesign_init,

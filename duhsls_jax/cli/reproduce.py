@@ -27,6 +27,8 @@ def add_parser(sub) -> None:
                           "the paper's; the Monte Carlo keeps the paper's")
     rep.add_argument("--overwrite", action="store_true",
                      help="replace Monte Carlo results of other settings in --out (else refused)")
+    rep.add_argument("--recompute-corrupt", action="store_true",
+                     help="compute a Monte Carlo chunk or design file that cannot be read (else refused)")
     rep.set_defaults(func=run)
 
 
@@ -71,7 +73,8 @@ def run(args, progress) -> int:
     def run_montecarlo(out_dir):
         return reproduce.montecarlo_results({
             mode: montecarlo.run_sweep(sweep, out_dir / mode.replace("-", "_"), progress=progress,
-                                       overwrite=args.overwrite, memory_limit_gb=args.memory_limit_gb,
+                                       overwrite=args.overwrite, recompute_corrupt=args.recompute_corrupt,
+                                       memory_limit_gb=args.memory_limit_gb,
                                        started=provenance.start(git=started.git))
             for mode, sweep in sweeps.items()})
 

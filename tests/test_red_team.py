@@ -1,0 +1,272 @@
+"""Red-team inputs, one rule a test: every guard runs before the work it guards and names what is wrong.
+
+Each refusal comes before anything heavy is built or compiled: the builders
+(`scenario_problem`, `initial_guess`, `solve_unchecked`, the studies' runners)
+are replaced by functions that fail if reached, and each refusal is timed.
+"""
+
+import functools
+import math
+import time
+
+import jax.numpy as jnp
+import pytest
+
+import duhsls_jax as dj
+from duhsls_jax import cli, ilqr, scenarios
+from duhsls_jax.cli import common
+from duhsls_jax.cli.montecarlo import MAX_MASSES, parse_masses
+from duhsls_jax.control.ilqr import gradient, solver
+from duhsls_jax.studies import montecarlo, reproduce, tuning
+
+SECOND = 1.0  # a refusal comes within this, s (the machine may be busy: the checks take milliseconds)
+
+
+def _never(function):
+    """`function`'s signature (the CLI reads its defaults), failing if called."""
+    @functools.wraps(function)
+    def trap(*args, **kwargs):
+        raise AssertionError(f"reached {function.__name__}: the guard should have refused first")
+
+    return trap
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Every builder of problems, guesses, solves, sweeps, reproductions and tunings fails if reached."""
+    for module, name in ((scenarios, "scenario_problem"), (ilqr, "initial_guess"), (solver, "initial_guess"),
+                         (gradient, "initial_guess"), (ilqr, "solve_unchecked"), (solver, "solve_unchecked"),
+                         (gradient, "solve_unchecked"), (montecarlo, "run_sweep"),
+                         (montecarlo.run, "initial_states"), (montecarlo.run, "design_nominal"),
+                         (montecarlo.run, "solve_designs"), (reproduce, "run_reproduce"),
+                         (tuning.run, "_tune")):
+        monkeypatch.setattr(module, name, _never(getattr(module, name)))
+
+
+def _refused(argv, tmp_path, capsys, code=2):
+    """The CLI's stderr for `argv`, asserted refused with `code` within `SECOND` and without a traceback."""
+    start = time.perf_counter()
+    assert cli.main(argv + ["--out", str(tmp_path / "out")]) == code
+    elapsed = time.perf_counter() - start
+    err = capsys.readouterr().err
+    assert elapsed < SECOND, f"refused after {elapsed:.2f} s: {err}"
+    assert "Traceback" not in err
+    return err
+
+
+_HOVER = scenarios.scenario_problem("hover", duration=0.2, ts=0.1)  # built before `no_work` traps the builder
+
+
+def _problem(**changes):
+    return _HOVER._replace(**changes)
+
+
+def _guess():
+    return jnp.tile(dj.hover_control(dj.Params()), (2, 1))
+
+
+# Guards before the work: the memory estimate from the arguments alone.
+
+@pytest.mark.parametrize("argv, message", [
+    (["solve", "--duration", "1e6", "--ts", "0.01"],
+     "--duration 1e+06 s at --ts 0.01 s: an iLQR solve of 100000000 steps would need about 1.2e+03 GB"),
+    (["montecarlo", "--duration", "1e6", "--ts", "0.05"],
+     "--duration 1e+06 s at --ts 0.05 s: an iLQR solve of 20000000 steps would need about 240 GB"),
+    (["reproduce", "--duration", "1e6"],
+     "--duration 1e+06 s at --ts 0.01 s: an iLQR solve of 100000000 steps"),
+    (["tune", "--duration", "1e6"], "the tuning's 3 designs of 100000000 steps would need about 3.6e+03 GB"),
+    (["simulate", "--duration", "1e6", "--ts", "1e-6"], "(1000000000000 steps) would need about"),
+], ids=["solve", "montecarlo", "reproduce", "tune", "simulate"])
+def test_a_horizon_beyond_memory_is_refused_before_building(argv, message, no_work, tmp_path, capsys):
+    err = _refused(["--memory-limit-gb", "10"] + argv, tmp_path, capsys)
+    assert message in err and "above the limit of 10 GB" in err
+
+
+def test_the_library_checks_memory_from_the_settings_before_building(no_work, tmp_path):
+    with pytest.raises(ValueError, match=r"the sweep's design: an iLQR solve of 20000000 steps"):
+        montecarlo.run.run_sweep(montecarlo.SweepConfig(duration=1e6, ts=0.05), tmp_path, memory_limit_gb=10)
+    # The design fits (60 MB) but a chunk of 100 flights of 5000 steps (160 MB) does not.
+    with pytest.raises(ValueError, match=r"a chunk of 100 runs of 5000 steps would need about 0.16 GB"):
+        montecarlo.check_sweep_memory(montecarlo.SweepConfig(), memory_limit_gb=0.1)
+    with pytest.raises(ValueError, match=r"a chunk of 2 runs of 5000 steps, 2 solves at once would need"):
+        montecarlo.check_sweep_memory(montecarlo.SweepConfig(mode="redesign", chunk_size=2), devices=2,
+                                      memory_limit_gb=0.1)
+    with pytest.raises(ValueError, match=r"the tuning's 1 designs of 10 steps would need"):
+        tuning.run_tuning(tuning.QUICK, tmp_path, memory_limit_gb=1e-9)
+    assert not (tmp_path / ".lock").exists()  # refused before the folder was touched
+
+
+def test_design_checks_memory_before_its_lqr_guess(no_work):
+    with pytest.raises(ValueError, match=r"an iLQR solve of 2 steps would need .* above the limit of 1e-09"):
+        dj.design(_problem(), ilqr.ILQRConfig(ts=0.1), memory_limit_gb=1e-9)
+
+
+# Counts and ranges bounded before they are built.
+
+@pytest.mark.parametrize("text, message", [
+    ("200:300:1e-9", rf"the range holds 1e\+11 masses, more than {MAX_MASSES}: use a larger step"),
+    ("200:300:0", r"start > 0, step > 0 and stop >= start"),
+    ("300:200:10", r"start > 0, step > 0 and stop >= start"),
+    ("200:inf:10", r"three finite numbers"),
+    ("200:nan:10", r"three finite numbers"),
+    ("200:300", r"three finite numbers"),
+    ("inf", r"every mass must be a finite number > 0 kg"),
+    ("nan,300", r"every mass must be a finite number > 0 kg"),
+    ("-5,300", r"every mass must be a finite number > 0 kg"),
+    ("heavy", r"use start:stop:step or a comma list of numbers"),
+    ("300,300,400", r"--masses: 300 is given more than once"),
+    ("200:200.0000000005:1e-13", r"is given more than once"),  # a step below the 1e-9 kg rounding
+])
+def test_masses_are_bounded_finite_and_distinct_before_the_grid_is_built(text, message):
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match=r"--masses") as refused:
+        parse_masses(text)
+    assert time.perf_counter() - start < SECOND
+    assert refused.match(message)
+
+
+def test_the_cli_refuses_repeated_masses_before_the_sweep(no_work, tmp_path, capsys):
+    err = _refused(["montecarlo", "--masses", "300,300,400"], tmp_path, capsys)
+    assert "--masses: 300 is given more than once" in err
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"masses": (300, 300, 400)}, r"masses = \(300.0, 300.0, 400.0\) repeat 300 kg: give each mass once"),
+    ({"masses": (300, math.inf)}, r"masses = \(300.0, inf\) must be a non-empty list of finite positive kg"),
+    ({"angle_disturbance_deg": math.inf}, r"angle_disturbance_deg = inf must be finite and >= 0"),
+    ({"position_disturbance_m": math.nan}, r"position_disturbance_m = nan must be finite and >= 0"),
+    ({"marginal_window_s": math.inf}, r"marginal_window_s = inf must be finite and > 0"),
+])
+def test_a_sweep_config_refuses_repeated_or_non_finite_settings(changes, message):
+    with pytest.raises(ValueError, match=message):
+        montecarlo.SweepConfig(**changes)
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"scenarios": ("hover", "hover")}, r"scenarios = \('hover', 'hover'\) repeat 'hover': give each once"),
+    ({"plant_payloads": (300.0, 300.0)}, r"plant_payloads = \(300.0, 300.0\) repeat 300.0"),
+    ({"montecarlo_payloads": (250.0, 250.0)}, r"montecarlo_payloads = \(250.0, 250.0\) repeat 250.0"),
+    ({"scenarios": ("hovr",)}, r"scenarios = \('hovr',\): use some of"),
+])
+def test_a_tuning_config_refuses_repeated_or_unknown_cases(changes, message):
+    with pytest.raises(ValueError, match=message):
+        tuning.TuningConfig(**changes)
+
+
+def test_the_cli_refuses_repeated_scenarios(no_work, tmp_path, capsys):
+    err = _refused(["tune", "--scenarios", "hover,tracking1,hover"], tmp_path, capsys)
+    assert "argument --scenarios: hover is given more than once" in err
+
+
+def test_no_repeats_names_the_flag_and_the_value():
+    assert common.no_repeats("--controllers", ("ilqr", "lqr")) == ("ilqr", "lqr")
+    with pytest.raises(ValueError, match=r"--controllers: lqr is given more than once"):
+        common.no_repeats("--controllers", ("lqr", "ilqr", "lqr"))
+
+
+# Every numeric option through the one checker of cli/common.py: nan and inf refused, naming the flag.
+
+_CHECKERS = (common.positive, common.non_negative, common.finite, common.count, common.index)
+
+
+def _numeric_options():
+    parser = cli.build_parser()
+    (sub,) = [a for a in parser._actions if a.dest == "command"]
+    options = [([], action) for action in parser._actions if action.type is not None]
+    for command, subparser in sub.choices.items():
+        options += [([command], a) for a in subparser._actions if a.type is not None and a.option_strings]
+    return options
+
+
+def test_every_numeric_option_goes_through_the_common_checker():
+    numeric = [(c, a) for c, a in _numeric_options() if a.type in (float, int) or a.type in _CHECKERS]
+    assert len(numeric) > 30
+    unchecked = [f"{' '.join(c)} {a.option_strings[0]}" for c, a in numeric if a.type not in _CHECKERS]
+    assert not unchecked, f"options parsed by a bare float or int: {unchecked}"
+
+
+@pytest.mark.parametrize("value", ["inf", "nan", "-inf"])
+def test_every_numeric_option_refuses_non_finite_values_naming_the_flag(value, no_work, tmp_path, capsys):
+    for command, action in _numeric_options():
+        if action.type not in _CHECKERS:
+            continue
+        flag = action.option_strings[0]
+        argv = [f"{flag}={value}"] + command if not command else command + [f"{flag}={value}"]
+        err = _refused(argv, tmp_path, capsys)
+        assert f"argument {flag}: {value!r} must be " in err, (command, flag, err)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["solve", "--max-iterations", "1e300"], "argument --max-iterations: '1e300' must be a whole number"),
+    (["montecarlo", "--runs-per-mass", "inf"], "argument --runs-per-mass: 'inf' must be a whole number >= 1"),
+    (["montecarlo", "--seed", "-1"], "argument --seed: '-1' must be a whole number >= 0"),
+    (["montecarlo", "--design-chains", "inf"], "argument --design-chains: 'inf' must be a whole number"),
+    (["montecarlo", "--devices", "0"], "argument --devices: '0' must be a whole number >= 1"),
+    (["tune", "--steps", "1e300"], "argument --steps: '1e300' must be a whole number >= 1 (at most"),
+    (["simulate", "--duration", "1e300", "--ts", "1e-300"],
+     "--duration 1e+300 s and --ts 1e-300 s must give at least 1 whole step(s): --duration / --ts = inf"),
+    (["montecarlo", "--duration", "1e300", "--ts", "1e-300"], "--duration / --ts = inf"),
+    (["solve", "--duration", "0.001", "--ts", "0.01"], "--duration 0.001 s and --ts 0.01 s must give"),
+])
+def test_huge_counts_and_horizons_never_reach_an_integer_conversion(argv, message, no_work, tmp_path, capsys):
+    err = _refused(argv, tmp_path, capsys)
+    assert message in err and "OverflowError" not in err
+
+
+# Messages: input files named with their path, advice that applies.
+
+@pytest.mark.parametrize("content, message", [
+    (None, "the --weights file {path} does not exist"),
+    ('{"weights": {"Q": [1', "the --weights file {path} is corrupt (Expecting"),
+    ('[1, 2]', "--weights {path} holds no 'weights' diagonals"),
+    ('{"steps": 3}', "--weights {path} holds no 'weights' diagonals"),
+    ('{"weights": {"Q": ["a"], "R": [], "F": []}}', "--weights {path}: could not convert string to float"),
+], ids=["missing", "truncated", "a list", "no weights", "text weights"])
+def test_a_bad_weights_file_is_named_with_its_path(content, message, no_work, tmp_path, capsys):
+    path = tmp_path / "tuning.json"
+    if content is not None:
+        path.write_text(content)
+    err = _refused(["reproduce", "--weights", str(path)], tmp_path, capsys)
+    assert message.format(path=path) in err
+    assert "--overwrite" not in err  # it would not help: the file is an input
+
+
+def test_a_corrupt_result_file_advises_overwrite_where_it_helps(tmp_path):
+    from duhsls_jax.studies import files, run_folder
+
+    (tmp_path / "result.json").write_text('{"settings": ')
+    folder = run_folder.RunFolder(tmp_path, "abc", {}, "study")
+    with pytest.raises(ValueError, match=r"the study file .* is corrupt .*: delete it, or rerun with --over"):
+        folder.claim(("result.json",))
+    with pytest.raises(ValueError, match=r"the input .* is corrupt \(Expecting value") as refused:
+        files.load_json(tmp_path / "result.json", "the input")  # no remedy offered: none was given
+    assert "--overwrite" not in str(refused.value)
+
+
+def test_every_command_with_a_resume_advice_has_its_flag():
+    parser = cli.build_parser()
+    (sub,) = [a for a in parser._actions if a.dest == "command"]
+    for command in ("montecarlo", "reproduce", "tune"):  # they resume from, or replace, a run folder
+        flags = {f for a in sub.choices[command]._actions for f in a.option_strings}
+        assert {"--overwrite", "--recompute-corrupt"} <= flags, command
+
+
+# The library and the CLI agree: a payload above the hover limit is refused by both.
+
+@pytest.mark.parametrize("call", [
+    lambda p: ilqr.solve(p, _guess(), ilqr.ILQRConfig(ts=0.1)),
+    lambda p: ilqr.validate_problem(p, _guess()),
+    lambda p: dj.design(p, ilqr.ILQRConfig(ts=0.1)),
+    lambda p: ilqr.solve(p._replace(params=dj.with_wind(p.params, dj.constant_wind(1.0))), _guess(),
+                         ilqr.ILQRConfig(ts=0.1)),
+], ids=["solve", "validate_problem", "design", "solve in wind"])
+def test_the_library_refuses_a_payload_above_the_hover_limit(call, no_work):
+    heavy = _problem(params=dj.Params(m3=600.0))
+    with pytest.raises(ValueError, match=r"payload m3 = 600.0 kg is infeasible: the thrust limit "
+                                         r"thrust_max = 6500 N holds at most 526.5 kg in hover"):
+        call(heavy)
+
+
+def test_the_cli_refuses_a_payload_above_the_hover_limit_naming_the_flag(no_work, tmp_path, capsys):
+    err = _refused(["solve", "--payload", "600"], tmp_path, capsys)
+    assert "--payload 600: payload m3 = 600.0 kg is infeasible" in err and "526.5 kg" in err
