@@ -123,9 +123,10 @@ def _finish(procs, timeout=240, kill=False):
 
 
 def _strip(value):
-    """A report without wall-clock seconds and the process count (they differ by construction)."""
+    """A report without wall-clock seconds, the process count and provenance (they differ by construction)."""
     if isinstance(value, dict):
-        return {k: _strip(v) for k, v in value.items() if not k.endswith("_s") and k != "processes"}
+        return {k: _strip(v) for k, v in value.items()
+                if not k.endswith("_s") and k not in ("processes", "provenance")}
     return value
 
 

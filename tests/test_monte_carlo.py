@@ -221,7 +221,7 @@ def test_interrupt_and_resume_lose_nothing(config, sweep, tmp_path):
     first = np.load(tmp_path / "chunks" / "chunk_0000.npz")["position_error_m"].copy()
     resumed = mc.run_sweep(config, tmp_path)
     assert resumed["timing_s"]["design"] == 0.0  # the design came back from design.npz
-    strip = lambda r: {k: v for k, v in r.items() if k != "timing_s"}  # noqa: E731
+    strip = lambda r: {k: v for k, v in r.items() if k not in ("timing_s", "provenance")}  # noqa: E731
     assert strip(resumed) == strip(report)
     np.testing.assert_array_equal(np.load(tmp_path / "chunks" / "chunk_0000.npz")["position_error_m"], first)
     # A deleted chunk is recomputed; a chunk from other settings is not trusted.

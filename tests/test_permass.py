@@ -53,9 +53,9 @@ def _chunks(out):
 
 
 def _strip(value):
-    """The report without wall-clock seconds (keys ending in _s), which differ from run to run."""
+    """The report without what records the run, not its results: seconds (keys ending in _s), provenance."""
     if isinstance(value, dict):
-        return {k: _strip(v) for k, v in value.items() if not k.endswith("_s")}
+        return {k: _strip(v) for k, v in value.items() if not k.endswith("_s") and k != "provenance"}
     return value
 
 
