@@ -90,7 +90,7 @@ MEMORY_FRACTION = 0.5  # of the device's memory (where JAX reports it) or of the
 
 def total_memory_bytes() -> float:
     """Memory of JAX's default device where it reports one (a GPU's), else the machine's physical memory."""
-    stats = jax.devices()[0].memory_stats() or {}
+    stats = jax.local_devices()[0].memory_stats() or {}  # under jax.distributed, a device of this process
     if stats.get("bytes_limit"):
         return float(stats["bytes_limit"])
     return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
