@@ -14,6 +14,8 @@ import pytest
 from conftest import DATA
 
 from duhsls_jax.control import ilqr
+from duhsls_jax.model.params import Params
+from duhsls_jax.model.uncertainty import PHYSICAL_PARAMETERS
 from duhsls_jax.studies import metrics, scenarios, tuning
 from duhsls_jax.studies import montecarlo as mc
 from duhsls_jax.studies.files import strict_json
@@ -37,13 +39,15 @@ def _made_runs():
         max_thrust_N=np.stack([5000.0 + 3.5 * k, 5010.0 + 2.25 * k], axis=1),
         max_angle_deg=10.0 + 0.5 * k, saturation_fraction=np.zeros(n), saturated=k % 3 == 0,
         diverged=np.zeros(n, bool), converged=k % 5 != 4, solver_status=np.where(k % 5 == 4, 1, 0),
-        solver_iterations=(10 + 3 * k).astype(int))
+        solver_iterations=(10 + 3 * k).astype(int), min_tension_N=1400.0 + 10.0 * k,
+        plant=np.tile([getattr(Params(), name) for name in PHYSICAL_PARAMETERS], (n, 1)),
+        mean_wind_m_s=np.zeros(n))
     cases = {  # run: {metric: value} hitting one rule each (marginal_position_error_m 5 m)
         5: dict(position_error_m=np.nan, theta1_error_deg=np.nan, max_angle_deg=np.nan, diverged=True,
                 max_thrust_N=(np.nan, np.nan), converged=False, solver_status=2),
         9: dict(max_angle_deg=95.0), 10: dict(position_error_m=25.0), 11: dict(saturation_fraction=0.25),
         13: dict(max_angle_deg=70.0), 14: dict(position_error_m=7.5), 15: dict(position_error_m=0.8),
-        17: dict(theta1_error_deg=2.5), 18: dict(position_error_m=np.inf),
+        17: dict(theta1_error_deg=2.5), 18: dict(position_error_m=np.inf), 6: dict(min_tension_N=-25.0),
     }
     for run, values in cases.items():
         for key, value in values.items():
@@ -79,12 +83,14 @@ def test_report_files_equal_the_golden_ones():
 
 def test_derived_columns_keys_and_rules_are_the_documented_ones():
     assert sweep_report.csv_columns(2) == (
-        "run_index", "payload_mass_kg", "run", "position_error_m", "theta1_error_deg", "max_P1_N", "max_P2_N",
-        "max_angle_deg", "saturation_fraction", "saturated", "diverged", "converged", "solver_status",
-        "solver_iterations", "design_mass_kg", "verdict", "verdict_rule", "initial_0", "initial_1")
+        "run_index", "payload_mass_kg", "run", "controller", "position_error_m", "theta1_error_deg",
+        "max_P1_N", "max_P2_N", "max_angle_deg", "saturation_fraction", "saturated", "diverged", "converged",
+        "solver_status", "solver_iterations", "min_tension_N",
+        *(f"plant_{name}" for name in PHYSICAL_PARAMETERS), "mean_wind_m_s", "design_mass_kg", "verdict",
+        "verdict_rule", "initial_0", "initial_1")
     assert mc.RunMetrics._fields == tuple(metric.name for metric in mc.METRICS)
     assert [(rule.name, mc.VERDICTS[rule.verdict]) for rule in mc.RULES] == [
-        ("diverged", "unstable"), ("tumbled", "unstable"), ("lost", "unstable"),
+        ("slack", "model invalid"), ("diverged", "unstable"), ("tumbled", "unstable"), ("lost", "unstable"),
         ("saturated", "marginally stable"), ("swung", "marginally stable"), ("far", "marginally stable"),
         ("position_offset", "offset"), ("angle_offset", "offset"), ("settled", "stable")]
     assert mc.rule_descriptions(mc.SweepConfig())["saturated"] == (
@@ -105,10 +111,10 @@ def test_a_metric_added_by_one_entry_reaches_the_csv_the_json_and_table6(monkeyp
     assert report["masses"]["300"]["payload_swing_deg"]["mean"] == 0.25 * 5.5
     csv = sweep_report.runs_csv(MADE, runs, _made_states(MADE.num_runs), mc.run_masses(MADE), report)
     header, first = csv.splitlines()[:2]
-    assert header.split(",")[14] == "payload_swing_deg" and first.split(",")[14] == "0.0"
+    assert header.split(",")[32] == "payload_swing_deg" and first.split(",")[32] == "0.0"
     table = mc.table6_markdown(report)
     assert "| swing ours (deg) | CI ours | swing paper | CI paper | status ours |" in table
-    assert "| 1.38 ± 0.28 | [1.1, 1.65] | n/a | n/a | unstable | stable |" in table
+    assert "| 1.38 ± 0.28 | [1.1, 1.65] | n/a | n/a | model invalid | stable |" in table
 
 
 # Settings hashes of these sweeps, computed before the thresholds moved into `VerdictThresholds`: a

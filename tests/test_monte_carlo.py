@@ -118,10 +118,13 @@ def test_batched_sweep_equals_python_loop(config, design, sweep):
 def test_mesh_of_one_device_equals_plain_vmap(config, design):
     states, masses = mc.initial_states(config), mc.run_masses(config)
     batch = jax.jit(lambda *a: sweep_batch.run_batch(config, config.solver(), *a))
-    plain = batch(design, jnp.asarray(states), jnp.asarray(masses), config.params, mc.window_steps(config))
+    plain = batch(design, mc.design_controllers(config), jnp.asarray(states), jnp.asarray(masses),
+                  jnp.arange(masses.size) % config.runs_per_mass, config.params,
+                  jax.tree.leaves(config.uncertainty), mc.window_steps(config), config.seed)
     sharded = mc.evaluate_runs(config, states, masses, design=design, devices=jax.devices()[:1])
     for key in FIELDS:
-        np.testing.assert_allclose(sharded[key], np.asarray(getattr(plain, key)), rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(sharded[key], np.asarray(getattr(plain, key))[:, 0], rtol=1e-10,
+                                   atol=1e-10)
     if len(jax.devices()) >= 2:
         two = mc.evaluate_runs(config, states, masses, design=design, devices=jax.devices()[:2])
         _assert_runs_close(two, sharded)
@@ -134,7 +137,8 @@ def test_statistics_on_hand_made_runs():
                 max_thrust_N=np.array([[5000.0, 5100.0], [5200.0, 5050.0], [6500.0, 5000.0], [np.nan] * 2]),
                 max_angle_deg=np.array([10.0, 95.0, 10.0, np.nan]),
                 saturation_fraction=np.array([0.0, 0.0, 0.5, 0.0]), saturated=np.array([0, 0, 1, 0]),
-                diverged=np.array([False, False, False, True]), converged=np.ones(4, bool))
+                diverged=np.array([False, False, False, True]), converged=np.ones(4, bool),
+                min_tension_N=np.array([1400.0, 1300.0, 1200.0, np.nan]))
     np.testing.assert_array_equal(sweep_report.classify_runs(config, runs), [sweep_report.STABLE,
                                   sweep_report.UNSTABLE, sweep_report.MARGINAL, sweep_report.UNSTABLE])
     swung = runs | dict(max_angle_deg=np.array([70.0, 10.0, 10.0, 10.0]))  # past 60 deg, not 90: marginal
@@ -149,7 +153,8 @@ def test_statistics_on_hand_made_runs():
     assert (row["position_error_m"]["count"], row["position_error_m"]["excluded"]) == (3, 1)
     assert row["theta1_error_deg"]["mean"] == pytest.approx(2e-4, abs=1e-18)
     assert row["max_thrust_N"] == {"P1": 6500.0, "P2": 5100.0}
-    assert row["counts"] == {"stable": 1, "offset": 0, "marginal": 1, "unstable": 2, "diverged": 1}
+    assert row["counts"] == {"stable": 1, "offset": 0, "marginal": 1, "unstable": 2, "invalid": 0,
+                             "diverged": 1}
     assert row["status"] == "unstable" and row["runs"] == 4 and row["saturated"] == 1
     empty = mc.summarise(config, runs | dict(position_error_m=np.full(4, np.nan)))["300"]
     assert empty["position_error_m"]["mean"] is None and empty["position_error_m"]["excluded"] == 4

@@ -22,6 +22,9 @@ RK4 stage times of the horizon (a `wind.TabulatedWind`, exact there).
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -29,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..validation import check_real_number, is_concrete
-from .geometry import NUM_STATES
+from .geometry import NUM_STATES, STATE_NAMES
 from .params import Params
 from .simulation import SensorNoise
 from .wind import TabulatedWind
@@ -204,3 +207,126 @@ def sample_plant(uncertainty: PlantUncertainty, key, params: Params, *, steps: i
         wind = TabulatedWind(times, mean + _turbulence(uncertainty.turbulence, turbulence_key, times))
     noise = SensorNoise(jnp.asarray(uncertainty.sensor_noise), noise_key)
     return PlantDraw(plant, wind, noise, jnp.asarray(uncertainty.thrust_lag))
+
+
+# A model for robustness studies (docs/montecarlo.md, "The uncertainty model"): every physical parameter
+# +-5 % (uniform), a mean wind up to 2 m/s either way (a light breeze), light Dryden turbulence (0.5 m/s,
+# 200 m), navigation-grade sensor noise and a 0.05 s rotor thrust lag.
+_STANDARD_NOISE = {"x_s": 0.02, "y_s": 0.02, **dict.fromkeys(("eps", "theta1", "theta2", "eta1", "eta2"),
+                                                              0.2 * np.pi / 180),
+                   "x_s_dot": 0.05, "y_s_dot": 0.05,
+                   **dict.fromkeys(("eps_dot", "theta1_dot", "theta2_dot", "eta1_dot", "eta2_dot"),
+                                   0.5 * np.pi / 180)}
+PRESETS = {
+    "none": {},
+    "standard": {
+        "parameters": {name: {"relative": 0.05} for name in PHYSICAL_PARAMETERS},
+        "mean_wind": {"absolute": 2.0},
+        "turbulence": {"intensity": 0.5, "length_scale": 200.0, "airspeed": 10.0},
+        "sensor_noise": [_STANDARD_NOISE[name] for name in STATE_NAMES],
+        "thrust_lag": 0.05,
+    },
+}
+
+_SPREAD_KEYS = ("relative", "absolute", "distribution")
+_TURBULENCE_KEYS = ("intensity", "length_scale", "airspeed")
+_TOP_KEYS = ("parameters", "mean_wind", "turbulence", "sensor_noise", "thrust_lag", "delay")
+
+
+def uncertainty_to_dict(uncertainty: PlantUncertainty) -> dict:
+    """The model as plain JSON data, in the file format (`uncertainty_from_dict` reads it back)."""
+    def spread(s: Spread) -> dict:
+        return {"relative": float(s.relative), "absolute": float(s.absolute), "distribution": s.distribution}
+
+    return {"parameters": {name: spread(uncertainty.parameters[name])
+                           for name in PHYSICAL_PARAMETERS if name in uncertainty.parameters},
+            "mean_wind": spread(uncertainty.mean_wind),
+            "turbulence": {name: float(getattr(uncertainty.turbulence, name)) for name in _TURBULENCE_KEYS},
+            "sensor_noise": [float(v) for v in np.asarray(uncertainty.sensor_noise, dtype=float)],
+            "thrust_lag": float(uncertainty.thrust_lag), "delay": int(uncertainty.delay)}
+
+
+def _fields(data, allowed, where: str) -> dict:
+    if not isinstance(data, dict):
+        raise ValueError(f"{where} must be an object {{...}}, got {data!r}")
+    unknown = sorted(set(data) - set(allowed))
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {unknown}: use {list(allowed)}")
+    return data
+
+
+def _number(value, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{where} = {value!r} must be a number")
+    if not (math.isfinite(value) and value >= 0):
+        raise ValueError(f"{where} = {value!r} must be finite and >= 0")
+    return float(value)
+
+
+def _spread(data, where: str) -> Spread:
+    data = _fields(data, _SPREAD_KEYS, where)
+    distribution = data.get("distribution", "uniform")
+    if distribution not in DISTRIBUTIONS:
+        raise ValueError(f"{where}.distribution = {distribution!r} is unknown: use one of {DISTRIBUTIONS}")
+    values = {key: _number(data[key], f"{where}.{key}") for key in ("relative", "absolute") if key in data}
+    return Spread(**values, distribution=distribution)
+
+
+def _sensor_noise(data, where: str) -> tuple:
+    if isinstance(data, dict):
+        _fields(data, STATE_NAMES, where)
+        return tuple(_number(data.get(name, 0.0), f"{where}.{name}") for name in STATE_NAMES)
+    if not isinstance(data, list) or len(data) != NUM_STATES:
+        raise ValueError(f"{where} must be a list of {NUM_STATES} standard deviations or an object "
+                         f"{{state name: std}}, got {data!r}")
+    return tuple(_number(v, f"{where}[{i}]") for i, v in enumerate(data))
+
+
+def uncertainty_from_dict(data, source: str = "the uncertainty model") -> PlantUncertainty:
+    """A `PlantUncertainty` from plain data in the file format (docs/montecarlo.md), checked key by key.
+
+    Every key is optional (absent: no spread). `sensor_noise` is a list of 14
+    standard deviations (SI units, in `STATE_NAMES` order) or an object
+    {state name: std}.
+
+    Raises:
+        ValueError: an unknown key, a value that is not a finite number
+            >= 0, an unknown distribution, a bad delay; the message names the
+            field and `source` (the file).
+    """
+    try:
+        data = _fields(data, _TOP_KEYS, "the model")
+        parameters = _fields(data.get("parameters", {}), PHYSICAL_PARAMETERS, "parameters")
+        turbulence = _fields(data.get("turbulence", {}), _TURBULENCE_KEYS, "turbulence")
+        delay = data.get("delay", 0)
+        if isinstance(delay, bool) or delay not in (0, 1):
+            raise ValueError(f"delay = {delay!r} must be 0 or 1 (samples)")
+        return PlantUncertainty(
+            parameters={name: _spread(spread, f"parameters.{name}") for name, spread in parameters.items()},
+            mean_wind=_spread(data.get("mean_wind", {}), "mean_wind"),
+            turbulence=Turbulence(**{key: _number(value, f"turbulence.{key}")
+                                     for key, value in turbulence.items()}),
+            sensor_noise=_sensor_noise(data.get("sensor_noise", [0.0] * NUM_STATES), "sensor_noise"),
+            thrust_lag=_number(data.get("thrust_lag", 0.0), "thrust_lag"), delay=int(delay))
+    except ValueError as error:
+        raise ValueError(f"{source}: {error}") from None
+
+
+def load_uncertainty(name_or_path) -> PlantUncertainty:
+    """A preset by name (`PRESETS`: "none", "standard") or a JSON file (the `uncertainty_from_dict` format).
+
+    Raises:
+        ValueError: neither a preset nor an existing file, a file that is not
+            JSON, or a model refused by `uncertainty_from_dict` (naming the file).
+    """
+    text = str(name_or_path)
+    if text in PRESETS:
+        return uncertainty_from_dict(PRESETS[text], f"preset {text!r}")
+    path = Path(text)
+    if not path.is_file():
+        raise ValueError(f"uncertainty {text!r} is neither a preset ({', '.join(PRESETS)}) nor a file")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path}: not a readable JSON file ({error})") from None
+    return uncertainty_from_dict(data, str(path))

@@ -1,6 +1,7 @@
 """The Monte Carlo payload-mass sweep of Section 4.1 (Table 6, Figure 12): settings, designs, runs, report.
 
-`config` holds a sweep's settings and draws, `tables` its per-run metrics
+`config` holds a sweep's settings and draws, `controllers` the laws it can
+fly (each on the same sampled plants), `tables` its per-run metrics
 and verdict rules (each declared once), `permass` the per-mass mode's
 designs (one per payload mass, by continuation), `batch` evaluates runs
 batched and sharded over devices, `report` turns per-run metrics into
@@ -16,10 +17,13 @@ from .config import PAPER_MASSES as PAPER_MASSES
 from .config import REDESIGN_INITS as REDESIGN_INITS
 from .config import SweepConfig as SweepConfig
 from .config import VerdictThresholds as VerdictThresholds
+from .config import design_controllers as design_controllers
 from .config import design_nominal as design_nominal
 from .config import disturbance_half_widths as disturbance_half_widths
 from .config import initial_states as initial_states
 from .config import run_masses as run_masses
+from .controllers import CONTROLLERS as CONTROLLERS
+from .controllers import Controller as Controller
 from .permass import ChainPlan as ChainPlan
 from .permass import MassDesigns as MassDesigns
 from .permass import chain_plan as chain_plan
@@ -30,6 +34,7 @@ from .permass import infeasibility as infeasibility
 from .permass import select_design as select_design
 from .permass import solve_designs as solve_designs
 from .report import classify_runs as classify_runs
+from .report import paired_differences as paired_differences
 from .report import rule_descriptions as rule_descriptions
 from .report import summarise as summarise
 from .report import table6_markdown as table6_markdown
@@ -46,6 +51,7 @@ from .tables import Rule as Rule
 from .tables import RunMetrics as RunMetrics
 
 __all__ = [
+    "CONTROLLERS",
     "METRICS",
     "MODES",
     "PAPER_MASSES",
@@ -53,6 +59,7 @@ __all__ = [
     "RULES",
     "VERDICTS",
     "ChainPlan",
+    "Controller",
     "MassDesigns",
     "Metric",
     "Rule",
@@ -63,6 +70,7 @@ __all__ = [
     "claim_folder",
     "classify_runs",
     "continuation_guess",
+    "design_controllers",
     "design_index",
     "design_nominal",
     "design_summary",
@@ -70,6 +78,7 @@ __all__ = [
     "evaluate_runs",
     "infeasibility",
     "initial_states",
+    "paired_differences",
     "redesign",
     "rule_descriptions",
     "run_masses",

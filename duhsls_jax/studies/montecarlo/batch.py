@@ -19,7 +19,9 @@ INFEASIBLE with 0 iterations.
 
 from __future__ import annotations
 
+import dataclasses
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -29,7 +31,9 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from ...control import ilqr
 from ...model.params import max_payload
 from ...model.simulation import simulate_unchecked
-from .config import SweepConfig, design_nominal, run_problem
+from ...model.uncertainty import PlantUncertainty, Spread, Turbulence, run_key, sample_plant
+from .config import SweepConfig, design_controllers, design_nominal, run_problem
+from .controllers import CONTROLLERS
 from .permass import MassDesigns, continuation_guess, design_index, select_design, solve_designs
 from .tables import FlownRun, RunMetrics, run_metrics
 
@@ -80,9 +84,29 @@ def redesign(config: SweepConfig, solver: ilqr.ILQRConfig, problem: ilqr.ILQRPro
     return jax.lax.cond(feasible, solve, not_solved, None)
 
 
-def run_batch(config: SweepConfig, solver: ilqr.ILQRConfig, design, initial_state, payload_mass, base_params,
-           window) -> RunMetrics:
-    """Metrics (`tables.METRICS`) of a batch of runs: mapped over initial_state (B, 14) and payload_mass (B,).
+class Drawn(NamedTuple):
+    """What a sweep's uncertainty draws, decided on the host from its values (it shapes the trace)."""
+
+    anything: bool  # False: the `none` model, each run flies its exact plant
+    wind: bool  # a mean wind or turbulence
+    noise: bool  # sensor noise
+    lag: bool  # a thrust lag
+
+
+def drawn(uncertainty: PlantUncertainty) -> Drawn:
+    """`Drawn` of a concrete `PlantUncertainty`."""
+    noise = bool(np.any(np.asarray(uncertainty.sensor_noise, dtype=float) != 0.0))
+    lag = float(uncertainty.thrust_lag) != 0.0
+    anything = bool(uncertainty.parameters) or uncertainty.has_wind or noise or lag or uncertainty.delay != 0
+    return Drawn(anything, uncertainty.has_wind, noise, lag)
+
+
+def run_batch(config: SweepConfig, solver: ilqr.ILQRConfig, design, laws, initial_state, payload_mass, run,
+              base_params, uncertainty, window, seed) -> RunMetrics:
+    """Metrics (`tables.METRICS`) of a batch of runs, each flown by every controller: (B, controllers, ...).
+
+    Mapped over initial_state (B, 14), payload_mass (B,) and run (B,), each
+    run's index among the runs of its mass (its draw's `run_key`).
 
     `solver`: the redesign solves' settings (`SweepConfig.solver` with
     `config.redesign_tolerance`).
@@ -90,14 +114,27 @@ def run_batch(config: SweepConfig, solver: ilqr.ILQRConfig, design, initial_stat
     modes' `permass.MassDesigns` (per-mass: each run flies the design of its
     mass, `permass.select_design`; redesign: its warm start, and the law of
     a run that cannot hover, `redesign`).
+    `laws`: each of `config.controllers`' law data (`config.design_controllers`).
+    `uncertainty`: the leaves of `config.uncertainty` (traced: a new spread
+    does not recompile; passed as leaves because JAX's placeholders for a
+    lowering would fail its checks), drawn per run with `run_key(seed, mass, run)`
+    (`sample_plant`) unless it draws nothing (`drawn`): then each run flies
+    its exact plant, as a sweep without uncertainty does. Every controller
+    flies the same draw.
 
     Robust and per-mass modes vmap the runs; redesign mode maps them one
     after another, or vmapped `config.redesign_batch_size` at a time
     (`SweepConfig`).
 
-    `window` (traced, so a new threshold does not recompile) is `window_steps(config)`.
+    `window` (traced, so a new threshold does not recompile) is `window_steps(config)`; `seed` is
+    `config.seed` (traced).
     """
-    def one(x0, m3):
+    what = drawn(config.uncertainty)
+    uncertainty = jax.tree.unflatten(jax.tree.structure(config.uncertainty), uncertainty)
+    if not what.wind:  # no wind table to draw and interpolate
+        uncertainty = dataclasses.replace(uncertainty, mean_wind=Spread(), turbulence=Turbulence())
+
+    def one(x0, m3, j):
         p = base_params.replace(m3=m3)
         problem = run_problem(config, p, x0, x0.dtype)
         if config.mode == "robust":
@@ -106,15 +143,26 @@ def run_batch(config: SweepConfig, solver: ilqr.ILQRConfig, design, initial_stat
             solution = select_design(design, m3)
         else:
             solution = redesign(config, solver, problem, design)
-        run = simulate_unchecked(ilqr.ilqr_policy(solution), x0, p, steps=config.steps, dt=config.ts,
-                                 wind=None, substeps=1, method=config.integrator)
-        return run_metrics(FlownRun(run.states, run.controls, p, problem.reference[-1, :2], window, solution))
+        plant, flight = p, dict(wind=None)
+        if what.anything:
+            draw = sample_plant(uncertainty, run_key(seed, m3, j), p, steps=config.steps, dt=config.ts)
+            plant = draw.params
+            flight = dict(wind=draw.wind, noise=draw.noise if what.noise else None,
+                          thrust_lag=draw.thrust_lag if what.lag else None, delay=uncertainty.delay)
+        flown = []
+        for name, law in zip(config.controllers, laws):
+            policy = CONTROLLERS[name].policy(law, solution)
+            run = simulate_unchecked(policy, x0, plant, steps=config.steps, dt=config.ts, substeps=1,
+                                     method=config.integrator, **flight)
+            flown.append(run_metrics(FlownRun(run.states, run.controls, plant, problem.reference[-1, :2],
+                                              window, solution, flight["wind"], config.ts)))
+        return jax.tree.map(lambda *values: jnp.stack(values), *flown)
 
     if config.mode != "redesign":
-        return jax.vmap(one)(initial_state, payload_mass)
+        return jax.vmap(one)(initial_state, payload_mass, run)
     # Batch size 1: a plain scan, so `redesign`'s cond really skips the infeasible runs' solves.
     size = config.redesign_batch_size
-    return jax.lax.map(lambda run: one(*run), (initial_state, payload_mass),
+    return jax.lax.map(lambda args: one(*args), (initial_state, payload_mass, run),
                        batch_size=size if size > 1 else None)
 
 
@@ -130,11 +178,12 @@ def _global(array, sharding):
 def _compiled_batch(config, mesh, args):
     """The jitted, sharded `run_batch` for these shapes, compiled once per process (seconds spent)."""
     devices = tuple(d.id for d in mesh.devices.flat)
-    shapes = jax.tree.map(lambda x: (x.shape, str(x.dtype)), args)
+    shapes = [(x.shape, str(x.dtype)) for x in jax.tree.leaves(args)]
     # The fields `run_batch` reads; the others leave the compiled code alone.
     traced = ("mode", "scenario", "duration", "ts", "integrator", "redesign_init", "redesign_batch_size",
-              "max_iterations", "tolerance", "redesign_tolerance", "gauss_newton")
-    key = (tuple(getattr(config, name) for name in traced), devices, str(shapes))
+              "max_iterations", "tolerance", "redesign_tolerance", "gauss_newton", "controllers")
+    key = (tuple(getattr(config, name) for name in traced), drawn(config.uncertainty), devices,
+           str(jax.tree.structure(args)), str(shapes))
     if key in COMPILED_BATCHES:
         return COMPILED_BATCHES[key], 0.0
     start = time.perf_counter()
@@ -145,12 +194,14 @@ def _compiled_batch(config, mesh, args):
     # the others inside XLA, and XLA's CPU runtime aborts the process after
     # 40 s of such waiting (`_to_host`).
     solver = config.solver(list(mesh.devices.flat), tolerance=config.redesign_tolerance)
+    # The arguments of `run_batch` after `solver`: which are split over the devices (the runs').
+    split = (False, False, True, True, True, False, False, False, False)
+    specs = tuple(PartitionSpec("batch") if s else PartitionSpec() for s in split)
     per_device = jax.shard_map(lambda *a: run_batch(config, solver, *a), mesh=mesh, check_vma=False,
-                               in_specs=(PartitionSpec(), PartitionSpec("batch"), PartitionSpec("batch"),
-                                         PartitionSpec(), PartitionSpec()),
+                               in_specs=specs,
                                out_specs=PartitionSpec("batch"))
     fn = jax.jit(per_device, out_shardings=batch,
-                 in_shardings=(replicated, batch, batch, replicated, replicated))
+                 in_shardings=tuple(batch if s else replicated for s in split))
     COMPILED_BATCHES[key] = fn.lower(*args).compile()
     return COMPILED_BATCHES[key], time.perf_counter() - start
 
@@ -183,34 +234,66 @@ def _to_host(array) -> np.ndarray:
     return np.asarray(multihost_utils.process_allgather(jax.block_until_ready(array), tiled=True))
 
 
-def evaluate_chunk(config, initial_state, payload_mass, design, mesh, padded):
-    """Per-run metrics of these runs on `mesh`, padded to `padded` runs: (values, compile_s, run_s)."""
+def runs_within_mass(payload_mass) -> np.ndarray:
+    """Each run's index among the runs of its mass before it (num,): j of run j of its mass, as drawn."""
+    payload_mass = np.asarray(payload_mass)
+    return np.array([int(np.sum(payload_mass[:i] == m)) for i, m in enumerate(payload_mass)], dtype=int)
+
+
+def _in_dtype(x, dtype):
+    x = np.asarray(x)
+    return x.astype(dtype) if x.dtype.kind == "f" else x
+
+
+def evaluate_chunk(config, initial_state, payload_mass, design, mesh, padded, run=None, laws=None):
+    """Per-row metrics of these runs on `mesh`, padded to `padded` runs: (values, compile_s, run_s).
+
+    A row is a (run, controller) pair, run-major: row r * C + c is run r
+    flown by `config.controllers[c]`. `run` (num,): each run's index within
+    its mass (default `runs_within_mass`); `laws` default
+    `config.design_controllers`.
+    """
     n = payload_mass.shape[0]
+    dtype = initial_state.dtype
+    run = runs_within_mass(payload_mass) if run is None else np.asarray(run)
+    laws = design_controllers(config, dtype) if laws is None else laws
     order = device_order(padded, mesh.devices.size)
     take = np.concatenate([np.arange(n), np.full(padded - n, n - 1)])[order]
     back = np.argsort(order)  # position of each padded run in the batch
-    dtype = initial_state.dtype
     batch, replicated = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
-    args = (jax.tree.map(lambda x: _global(x, replicated), design),
-            _global(initial_state[take], batch), _global(payload_mass[take], batch),
-            jax.tree.map(lambda x: _global(np.asarray(x, dtype), replicated), config.params),
-            _global(np.asarray(window_steps(config)), replicated))
+
+    def everywhere(tree):
+        return jax.tree.map(lambda x: _global(_in_dtype(x, dtype), replicated), tree)
+
+    args = (jax.tree.map(lambda x: _global(x, replicated), design), everywhere(laws),
+            *(_global(x[take], batch) for x in (initial_state, payload_mass, run)),
+            everywhere(config.params), everywhere(jax.tree.leaves(config.uncertainty)),
+            everywhere(np.asarray(window_steps(config))), everywhere(np.asarray(config.seed)))
     compiled, compile_s = _compiled_batch(config, mesh, args)
     start = time.perf_counter()
-    values = {k: _to_host(v)[back][:n] for k, v in compiled(*args)._asdict().items()}
+    values = {}
+    for k, v in compiled(*args)._asdict().items():
+        v = _to_host(v)[back][:n]
+        values[k] = v.reshape((n * v.shape[1],) + v.shape[2:])
     return values, compile_s, time.perf_counter() - start
 
 
-def evaluate_runs(config: SweepConfig, initial_state, payload_mass, *, design=None, devices=None) -> dict:
-    """Per-run metrics (`RunMetrics` fields, NumPy) of arbitrary runs, batched and sharded like `run_sweep`.
+def evaluate_runs(config: SweepConfig, initial_state, payload_mass, *, design=None, devices=None,
+                  run=None) -> dict:
+    """Per-row metrics (`RunMetrics` fields, NumPy) of arbitrary runs, batched and sharded like `run_sweep`.
 
     Args:
-        config: the sweep settings (mode, horizon, solver, stability window).
+        config: the sweep settings (mode, horizon, solver, stability window, uncertainty, controllers).
         initial_state: (B, 14) initial states.
         payload_mass: (B,) plant payload masses, kg.
         design: the robust mode's `ILQRSolution` (default `design_nominal(config)`) or the per-mass
             and redesign modes' `permass.MassDesigns` (default `permass.solve_designs(config)`'s).
         devices: devices of the mesh; default every device.
+        run: (B,) each run's index within its mass, which picks its plant draw (default
+            `runs_within_mass`).
+
+    Returns:
+        {metric: (B * C, ...)}: row r * C + c is run r flown by `config.controllers[c]`.
     """
     initial_state = np.asarray(initial_state)
     if not jnp.issubdtype(initial_state.dtype, jnp.floating):
@@ -226,5 +309,5 @@ def evaluate_runs(config: SweepConfig, initial_state, payload_mass, *, design=No
     devices = list(jax.devices() if devices is None else devices)
     padded = -(-payload_mass.shape[0] // len(devices)) * len(devices)
     mesh = Mesh(np.array(devices), ("batch",))
-    return evaluate_chunk(config, initial_state, payload_mass, design, mesh, padded)[0]
+    return evaluate_chunk(config, initial_state, payload_mass, design, mesh, padded, run)[0]
 

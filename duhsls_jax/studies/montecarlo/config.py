@@ -31,8 +31,10 @@ import numpy as np
 
 from ...control import ilqr
 from ...model.params import DEG, Params
+from ...model.uncertainty import PlantUncertainty, uncertainty_to_dict
 from ...validation import check_count, horizon_steps
 from .. import scenarios
+from .controllers import check_controllers, design_laws
 
 MODES = ("robust", "redesign", "per-mass")
 REDESIGN_INITS = ("design", "lqr", "hover")
@@ -60,6 +62,9 @@ class VerdictThresholds:
       above `settled_angle_error_deg` (2 deg);
     - stable: settled within both.
     A mass's verdict is its worst run's.
+    A run whose cable tension falls below `slack_tension_N` (0 N: a cable
+    would have to push) at some sample is "model invalid" (rule `slack`):
+    the rigid-cable model does not hold for it, whatever else it did.
     """
 
     unstable_position_error_m: float = 20.0
@@ -69,13 +74,16 @@ class VerdictThresholds:
     marginal_saturation_fraction: float = 0.05
     settled_position_error_m: float = 0.5
     settled_angle_error_deg: float = 2.0
+    slack_tension_N: float = 0.0
 
     def __post_init__(self):
         if not self.marginal_saturation_fraction >= 0:
             raise ValueError(f"marginal_saturation_fraction = {self.marginal_saturation_fraction!r} must be "
                              ">= 0")
+        if not math.isfinite(self.slack_tension_N):
+            raise ValueError(f"slack_tension_N = {self.slack_tension_N!r} must be finite")
         for name, value in dataclasses.asdict(self).items():
-            if name != "marginal_saturation_fraction" and not value > 0:
+            if name not in ("marginal_saturation_fraction", "slack_tension_N") and not value > 0:
                 raise ValueError(f"{name} = {value!r} must be > 0")
 
 
@@ -117,6 +125,12 @@ class SweepConfig:
     vmapped batch of solves runs every member to the slowest one's
     iterations and measured 1.58 solves/s at batch 700 against 2.42 one by
     one; raise it on a GPU); `params` the plant apart from m3.
+
+    Plants: `uncertainty` (a `PlantUncertainty`, default none: every run
+    flies `params` with its payload, no wind, exact sensors) is drawn per
+    run from `run_key(seed, mass, run)`, so a run's plant, wind and noise
+    depend on nothing else; `controllers` (names in `controllers.CONTROLLERS`,
+    default the iLQR law only) all fly each run's draw.
     """
 
     masses: tuple[float, ...] = PAPER_MASSES
@@ -144,9 +158,14 @@ class SweepConfig:
     marginal_window_s: float = 10.0
     verdict: VerdictThresholds = VerdictThresholds()
     params: Params = Params()
+    uncertainty: PlantUncertainty = dataclasses.field(default_factory=PlantUncertainty)
+    controllers: tuple[str, ...] = ("ilqr",)
 
     def __post_init__(self):
         object.__setattr__(self, "masses", tuple(float(m) for m in self.masses))
+        object.__setattr__(self, "controllers", check_controllers(self.controllers))
+        if not isinstance(self.uncertainty, PlantUncertainty):
+            raise ValueError(f"uncertainty = {self.uncertainty!r} must be a PlantUncertainty")
         if self.mode not in MODES:
             raise ValueError(f"mode {self.mode!r} is unknown: use one of {MODES}")
         if self.scenario not in scenarios.SCENARIOS:
@@ -177,8 +196,13 @@ class SweepConfig:
         return len(self.masses) * self.runs_per_mass
 
     def hashed_settings(self) -> dict:
-        """The settings that shape the per-run results, as plain data: all but `verdict` (what is hashed)."""
-        settings = dataclasses.asdict(self) | {"masses": list(self.masses), "steps": self.steps}
+        """The settings that shape the per-run results, as plain data: all but `verdict` (what is hashed).
+
+        `uncertainty` is written in the file format (`uncertainty_to_dict`).
+        """
+        settings = dataclasses.asdict(self) | {"masses": list(self.masses), "steps": self.steps,
+                                               "uncertainty": uncertainty_to_dict(self.uncertainty),
+                                               "controllers": list(self.controllers)}
         del settings["verdict"]
         return settings
 
@@ -243,3 +267,9 @@ def design_nominal(config: SweepConfig, dtype=None) -> ilqr.ILQRSolution:
     solver = config.solver()
     return ilqr.solve(problem, ilqr.initial_guess(problem, config.design_init, solver), solver)
 
+
+
+def design_controllers(config: SweepConfig, dtype=None) -> tuple:
+    """The law data of each of `config.controllers` (`controllers.design_laws`), at the nominal payload."""
+    problem = run_problem(config, config.params.replace(m3=config.nominal_mass), dtype=dtype)
+    return design_laws(config.controllers, problem, config.solver())

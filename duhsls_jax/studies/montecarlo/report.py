@@ -17,9 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import metrics
 from ..files import strict_json, write_bytes, write_json, write_text
+from ..metrics import failure_upper_bound
 from .config import SweepConfig, run_masses
-from .tables import MARGINAL, METRICS, OFFSET, RULES, STABLE, UNSTABLE, VERDICTS, Metric
+from .tables import INVALID, MARGINAL, METRICS, OFFSET, RULES, STABLE, UNSTABLE, VERDICTS, Metric
 
 TABLE6_MASSES = (200.0, 300.0, 400.0, 500.0, 510.0)
 PAPER_STATUS = {200.0: "stable", 300.0: "stable", 400.0: "stable", 500.0: "stable",
@@ -30,6 +32,16 @@ _RULE_VERDICT = np.array([rule.verdict for rule in RULES])
 def rule_descriptions(config: SweepConfig) -> dict:
     """{rule name: what it means with this sweep's thresholds}, in the order the rules are tried."""
     return {rule.name: rule.describe(config) for rule in RULES}
+
+
+def row_runs(config: SweepConfig) -> np.ndarray:
+    """The run of each per-row result (num_runs * C,): rows are (run, controller) pairs, run-major."""
+    return np.repeat(np.arange(config.num_runs), len(config.controllers))
+
+
+def row_controllers(config: SweepConfig) -> np.ndarray:
+    """The controller (index into `config.controllers`) of each per-row result (num_runs * C,)."""
+    return np.tile(np.arange(len(config.controllers)), config.num_runs)
 
 
 def verdict_rules(config: SweepConfig, runs: dict) -> np.ndarray:
@@ -49,6 +61,20 @@ def _json_key(metric: Metric) -> tuple[str, ...]:
     return metric.json_key or (metric.name,)
 
 
+_COUNT_KEYS = {STABLE: "stable", OFFSET: "offset", MARGINAL: "marginal", UNSTABLE: "unstable",
+               INVALID: "invalid"}
+
+
+def _failures(verdicts: np.ndarray) -> dict:
+    """Runs of each verdict worse than stable, and of any ("not_stable"), with the exact 95 % upper bound
+    on its probability (`metrics.failure_upper_bound`, Clopper-Pearson: 0 of 20 bounds it at 0.139)."""
+    def bound(count):
+        return {"count": int(count), "upper_bound_95": failure_upper_bound(int(count), verdicts.size)}
+
+    return {**{_COUNT_KEYS[v]: bound(np.sum(verdicts == v)) for v in (OFFSET, MARGINAL, UNSTABLE, INVALID)},
+            "not_stable": bound(np.sum(verdicts != STABLE))}
+
+
 def _verdict_record(rules: np.ndarray) -> dict:
     """The verdict entries of a mass's record from its runs' rules (indices into `RULES`)."""
     verdicts = _RULE_VERDICT[rules]
@@ -58,29 +84,32 @@ def _verdict_record(rules: np.ndarray) -> dict:
     deciding = int(np.argmax(np.where(_RULE_VERDICT == worst, by_rule, -1)))  # most frequent, then first
     return {"status": VERDICTS[worst], "verdict_rule": RULES[deciding].name,
             "rules": {RULES[r].name: int(by_rule[r]) for r in np.flatnonzero(by_rule)},
-            "counts": {"stable": int(counts[STABLE]), "offset": int(counts[OFFSET]),
-                       "marginal": int(counts[MARGINAL]), "unstable": int(counts[UNSTABLE])},
-            "runs": int(rules.size)}
+            "counts": {key: int(counts[v]) for v, key in _COUNT_KEYS.items()},
+            "failures": _failures(verdicts), "runs": int(rules.size)}
 
 
-def summarise(config: SweepConfig, runs: dict) -> dict:
-    """Per-mass records of per-run metrics (`RunMetrics` fields, runs in `run_masses` order).
+def summarise(config: SweepConfig, runs: dict, controller: int = 0) -> dict:
+    """Per-mass records of one controller's runs (per-row metrics: `RunMetrics` fields, rows as `row_runs`).
 
-    Returns {"<kg>": {...}} as in montecarlo.json's "masses": "status" is
+    Returns {"<kg>": {...}} as in montecarlo.json's "masses" (`controller`
+    0, the first of `config.controllers`) and "controllers": "status" is
     the worst run's verdict, "verdict_rule" the rule (`RULES`) that gave it
     (the most frequent among the runs with that verdict), "rules" how many
-    runs each rule decided, "counts" how many runs got each verdict, "runs"
-    their number; then each metric's `per_mass` reduction at its `json_key`
-    (`METRICS`): for the errors, statistics that leave out the non-finite
-    values of diverged runs and count them in "excluded" (a diverged run is
-    also counted in counts.diverged, and is unstable).
+    runs each rule decided, "counts" how many runs got each verdict,
+    "failures" the runs of each verdict worse than stable with the exact
+    95 % upper bound on its probability, "runs" their number; then each
+    metric's `per_mass` reduction at its `json_key` (`METRICS`): for the
+    errors and the tension, statistics (with quantiles) that leave out the
+    non-finite values of diverged runs and count them in "excluded" (a
+    diverged run is also counted in counts.diverged, and is unstable).
     """
     runs = {k: np.asarray(v) for k, v in runs.items()}
     rules = verdict_rules(config, runs)
-    masses = run_masses(config)
+    masses = run_masses(config)[row_runs(config)]
+    mine = row_controllers(config) == controller
     per_mass = {}
     for mass in config.masses:
-        sel = masses == mass
+        sel = (masses == mass) & mine
         record = _verdict_record(rules[sel])
         for metric in METRICS:
             if metric.per_mass is not None:
@@ -93,9 +122,37 @@ def summarise(config: SweepConfig, runs: dict) -> dict:
     return strict_json(per_mass)
 
 
+PAIRED_METRICS = tuple(metric.name for metric in METRICS if metric.table6 is not None)
+
+
+def paired_differences(config: SweepConfig, runs: dict) -> dict:
+    """Controllers compared on the same draws: {"a - b": {"<kg>": {metric: statistics of a - b}}}.
+
+    For every pair of `config.controllers` (a listed before b) and mass, the
+    run by run differences of a's and b's Table 6 metrics (e_p and terminal
+    theta1), with `metrics.summary_statistics` (mean, std, 95 % CI; a run
+    that diverged under either law is excluded): a CI that excludes 0 says
+    which law does better at that mass on these plants.
+    """
+    names, masses = config.controllers, run_masses(config)
+    by_run = {name: np.asarray(runs[name], dtype=float).reshape(config.num_runs, len(names))
+              for name in PAIRED_METRICS}  # (run, controller)
+    paired = {}
+    for a in range(len(names)):
+        for b in range(a + 1, len(names)):
+            paired[f"{names[a]} - {names[b]}"] = {
+                f"{mass:g}": {name: metrics.summary_statistics(values[masses == mass, a]
+                                                               - values[masses == mass, b])._asdict()
+                              for name, values in by_run.items()}
+                for mass in config.masses}
+    return strict_json(paired)
+
+
 def csv_columns(state_size: int = 14) -> tuple[str, ...]:
-    """montecarlo_runs.csv's header: the run, each metric's `csv` columns, its law and verdict, its start."""
-    return ("run_index", "payload_mass_kg", "run", *(column for metric in METRICS for column in metric.csv),
+    """montecarlo_runs.csv's header: the run and its controller, each metric's `csv` columns (the flown
+    plant's among them), its law and verdict, its start."""
+    return ("run_index", "payload_mass_kg", "run", "controller",
+            *(column for metric in METRICS for column in metric.csv),
             "design_mass_kg", "verdict", "verdict_rule", *(f"initial_{i}" for i in range(state_size)))
 
 
@@ -107,20 +164,23 @@ def _csv_cells(metric: Metric, value) -> list[str]:
 
 
 def runs_csv(config: SweepConfig, runs: dict, states0, masses, report: dict) -> str:
-    """montecarlo_runs.csv: a row per run (`csv_columns`).
+    """montecarlo_runs.csv: a row per run and controller (`csv_columns`), run-major (`row_runs`).
 
-    `runs` the per-run metrics, `states0` (num_runs, 14) the initial
+    `runs` the per-row metrics, `states0` (num_runs, 14) the initial
     states, `masses` (num_runs,) the payloads (kg), `report` the
-    montecarlo.json content (each mass's design_mass_kg).
+    montecarlo.json content (each mass's design_mass_kg: the iLQR law's;
+    the other controllers are designed for `nominal_mass`).
     """
     rules = verdict_rules(config, runs)
     shown = [metric for metric in METRICS if metric.csv]
     lines = [",".join(csv_columns(states0.shape[1]))]
-    for i in range(config.num_runs):
-        design_mass = report["masses"][f"{masses[i]:g}"]["design_mass_kg"]
-        row = [str(i), f"{masses[i]:g}", str(i % config.runs_per_mass),
-               *(cell for metric in shown for cell in _csv_cells(metric, runs[metric.name][i])),
-               f"{design_mass:g}", VERDICTS[_RULE_VERDICT[rules[i]]], RULES[rules[i]].name,
+    for row_index, (i, c) in enumerate(zip(row_runs(config), row_controllers(config))):
+        controller = config.controllers[c]
+        design_mass = (report["masses"][f"{masses[i]:g}"]["design_mass_kg"] if controller == "ilqr"
+                       else config.nominal_mass)
+        row = [str(i), f"{masses[i]:g}", str(i % config.runs_per_mass), controller,
+               *(cell for metric in shown for cell in _csv_cells(metric, runs[metric.name][row_index])),
+               f"{design_mass:g}", VERDICTS[_RULE_VERDICT[rules[row_index]]], RULES[rules[row_index]].name,
                *(repr(float(x)) for x in states0[i])]
         lines.append(",".join(row))
     return "\n".join(lines) + "\n"
@@ -176,7 +236,7 @@ def figure12(report: dict, path) -> Path:
     codes = [VERDICTS.index(report["masses"][f"{m:g}"]["status"]) for m in x]
     axes[1, 1].step(x, codes, where="mid")
     axes[1, 1].scatter(x, codes, s=12)
-    axes[1, 1].set_yticks(range(len(VERDICTS)), ["stable", "offset", "marginal", "unstable"])
+    axes[1, 1].set_yticks(range(len(VERDICTS)), ["stable", "offset", "marginal", "unstable", "invalid"])
     axes[1, 1].set_ylim(-0.3, len(VERDICTS) - 0.7)
     params = report["settings"]["params"]
     limit_mass = 2.0 * (params["thrust_max"] / params["g"] - max(params["m1"], params["m2"]))

@@ -48,13 +48,25 @@ from jax.sharding import Mesh
 
 from ... import provenance
 from ...control import ilqr
+from ...model.uncertainty import PlantUncertainty, uncertainty_to_dict
 from .. import run_folder
 from ..files import strict_json
 from ..progress import ProgressCallback, notify
 from .batch import RunMetrics, evaluate_chunk
-from .config import SweepConfig, design_nominal, disturbance_half_widths, initial_states, run_masses
+from .config import (
+    SweepConfig,
+    design_controllers,
+    design_nominal,
+    disturbance_half_widths,
+    initial_states,
+    run_masses,
+)
 from .permass import MassDesigns, design_summary, solve_designs
-from .report import rule_descriptions, summarise, write_outputs
+from .report import paired_differences, row_controllers, rule_descriptions, summarise, write_outputs
+
+# Settings that sweeps did not have when their folders were first written: hashed only when they differ
+# from these defaults, so such a folder (an exact plant, the iLQR law alone) keeps its hash.
+_HASHED_WHEN_SET = {"uncertainty": uncertainty_to_dict(PlantUncertainty()), "controllers": ["ilqr"]}
 
 
 def settings_hash(config: SweepConfig, dtype) -> str:
@@ -64,7 +76,9 @@ def settings_hash(config: SweepConfig, dtype) -> str:
     thresholds (verdicts are made from the stored metrics, so changing a
     threshold re-classifies a finished sweep without rerunning it).
     """
-    return run_folder.settings_hash({"config": config.hashed_settings(), "dtype": str(np.dtype(dtype))})
+    settings = {key: value for key, value in config.hashed_settings().items()
+                if key not in _HASHED_WHEN_SET or value != _HASHED_WHEN_SET[key]}
+    return run_folder.settings_hash({"config": settings, "dtype": str(np.dtype(dtype))})
 
 
 # The sweep's result files; montecarlo.json's settings say what differs from another sweep.
@@ -239,25 +253,31 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
         n_chunks = -(-config.num_runs // chunk)
         solve = _robust_design if config.mode == "robust" else _mass_designs
         designs = solve(config, folder, dtype, writer, progress, recompute_corrupt)
+        laws = design_controllers(config, dtype)
+        names = np.asarray(config.controllers)
+        run_in_mass = np.arange(config.num_runs) % config.runs_per_mass
         timing = {"design": designs.solve_s, "compile": designs.compile_s, "simulate": 0.0}
         if config.mode != "robust":
             timing["design_compile"] = designs.compile_s
         results = []
         for c in range(n_chunks):
             indices = np.arange(c * chunk, min((c + 1) * chunk, config.num_runs))
+            rows = np.repeat(indices, len(names))  # the run of each (run, controller) row
             path = out / "chunks" / f"chunk_{c:04d}.npz"
-            loaded = _load_chunk(folder, path, indices, recompute_corrupt)
+            loaded = _load_chunk(folder, path, rows, recompute_corrupt)
             if loaded is not None:
                 results.append(loaded)
                 notify(progress, "montecarlo", c + 1, n_chunks, "chunk",
                        f"runs {indices[0]}-{indices[-1]}: already done")
                 continue
             values, compile_s, elapsed = evaluate_chunk(config, states0[indices], masses[indices],
-                                                        designs.design, mesh, padded)
+                                                        designs.design, mesh, padded, run_in_mass[indices],
+                                                        laws)
             timing["compile"] += compile_s
             timing["simulate"] += elapsed
             if writer:
-                folder.save_npz(path, run_index=indices, devices=len(devices), **values)
+                folder.save_npz(path, run_index=rows, controller=np.tile(names, indices.size),
+                                devices=len(devices), **values)
             results.append(values)
             notify(progress, "montecarlo", c + 1, n_chunks, "chunk",
                    f"runs {indices[0]}-{indices[-1]} ({masses[indices[0]]:g}-{masses[indices[-1]]:g} kg) on "
@@ -274,17 +294,20 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
 
 
 def _report(config, runs, designs: _Designs, digest, dtype, devices, timing) -> dict:
-    per_mass = summarise(config, runs)
+    by_controller = {}
     masses = run_masses(config)
-    for key, row in per_mass.items():
-        if config.mode == "robust":
-            row["design_mass_kg"] = config.nominal_mass
-            continue
-        row["design"] = designs.records[key]
-        row["design_mass_kg"] = designs.records[key]["design_mass_kg"]
-        if config.mode == "redesign":  # a feasible run's law is its own solve, for its own mass
-            row["solves"] = solve_summary({k: np.asarray(runs[k])[masses == float(key)]
-                                           for k in ("solver_status", "solver_iterations")})
+    first = row_controllers(config) == 0  # the solver's metrics are the same in every controller's rows
+    for c, name in enumerate(config.controllers):
+        by_controller[name] = per_mass = summarise(config, runs, c)
+        for key, row in per_mass.items():
+            if name != "ilqr" or config.mode == "robust":
+                row["design_mass_kg"] = config.nominal_mass
+                continue
+            row["design"] = designs.records[key]
+            row["design_mass_kg"] = designs.records[key]["design_mass_kg"]
+            if config.mode == "redesign":  # a feasible run's law is its own solve, for its own mass
+                row["solves"] = solve_summary({k: np.asarray(runs[k])[first][masses == float(key)]
+                                               for k in ("solver_status", "solver_iterations")})
     settings = config.to_dict() | {
         "settings_hash": digest, "dtype": str(dtype), "devices": len(devices),
         "device_kind": devices[0].device_kind, "platform": devices[0].platform,
@@ -293,7 +316,11 @@ def _report(config, runs, designs: _Designs, digest, dtype, devices, timing) -> 
                        + str(disturbance_half_widths(config).round(6).tolist()),
     }
     report = {"settings": settings, "verdict_rules": rule_descriptions(config), "design": designs.summary,
-              "masses": per_mass, "timing_s": timing}
+              "masses": by_controller[config.controllers[0]], "timing_s": timing}
+    if len(config.controllers) > 1:
+        report["controllers"] = by_controller
+        report["paired"] = paired_differences(config, runs)
     if config.mode == "redesign":
-        report["solves"] = solve_summary(runs)
+        report["solves"] = solve_summary({k: np.asarray(runs[k])[first]
+                                          for k in ("solver_status", "solver_iterations")})
     return strict_json(report)

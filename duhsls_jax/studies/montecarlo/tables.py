@@ -23,6 +23,8 @@ import numpy as np
 
 from ...control import ilqr
 from ...model.params import Params
+from ...model.tension import tension_history
+from ...model.uncertainty import PHYSICAL_PARAMETERS
 from .. import metrics
 from .config import SweepConfig, VerdictThresholds
 
@@ -38,7 +40,9 @@ class FlownRun(NamedTuple):
     params: Params  # the plant
     command_xy: jnp.ndarray  # (2,) the terminal command of (x_s, y_s), m
     window: jnp.ndarray  # samples of the saturation window (`batch.window_steps`), traced
-    solution: ilqr.ILQRSolution  # the design behind the run's law
+    solution: ilqr.ILQRSolution  # the run's iLQR design (the law of the "ilqr" controller)
+    wind: Any = None  # the run's wind profile (`wind.TabulatedWind`), or None: still air
+    dt: float = 0.01  # the sampling time, s
 
 
 class Table6Columns(NamedTuple):
@@ -76,9 +80,18 @@ class Metric(NamedTuple):
     table6: Table6Columns | None = None  # needs per_mass = statistics
 
 
+QUANTILES = (0.05, 0.5, 0.95)
+
+
 def _statistics(values) -> dict:
-    """Mean, std, 95 % CI, count and excluded (non-finite) of a mass's runs (`metrics.summary_statistics`)."""
-    return metrics.summary_statistics(values)._asdict()
+    """Mean, std, 95 % CI, count and excluded (non-finite) of a mass's runs (`metrics.summary_statistics`),
+    and the smallest, the largest and the `QUANTILES` (q05, q50, q95) of the finite ones (None if none)."""
+    values = np.asarray(values, dtype=float)
+    finite = values[np.isfinite(values)]
+    spread = dict.fromkeys(["min", *(f"q{round(100 * q):02d}" for q in QUANTILES), "max"])
+    if finite.size:
+        spread = dict(zip(spread, [float(v) for v in np.quantile(finite, (0.0, *QUANTILES, 1.0))]))
+    return metrics.summary_statistics(values)._asdict() | spread
 
 
 def _finite_max(values) -> float:
@@ -106,6 +119,22 @@ def _saturation_fraction(run: FlownRun) -> jnp.ndarray:
     in_window = jnp.arange(thrusts.shape[0]) >= thrusts.shape[0] - run.window
     late_at_max = (at_max & in_window).astype(thrusts.dtype)
     return jnp.sum(late_at_max) / jnp.asarray(run.window, thrusts.dtype)
+
+
+def _min_tension(run: FlownRun) -> jnp.ndarray:
+    return jnp.min(tension_history(run.states, run.controls, run.params, run.wind, run.dt))
+
+
+def _plant(run: FlownRun) -> jnp.ndarray:
+    dtype = run.states.dtype
+    return jnp.stack([jnp.asarray(getattr(run.params, name), dtype) for name in PHYSICAL_PARAMETERS])
+
+
+def _mean_wind(run: FlownRun) -> jnp.ndarray:
+    if run.wind is None:
+        return jnp.zeros((), run.states.dtype)
+    times = run.dt * jnp.arange(run.controls.shape[0], dtype=run.states.dtype)
+    return jnp.mean(run.wind(times)).astype(run.states.dtype)
 
 
 def _saturated(run: FlownRun) -> jnp.ndarray:
@@ -154,6 +183,12 @@ METRICS = (
            csv=("solver_status",), csv_format=_status_label),
     Metric("solver_iterations", "1", "its accepted iterations", lambda run: run.solution.iterations,
            csv=("solver_iterations",), csv_format=_whole),
+    Metric("min_tension_N", "N", "smallest tension of either cable over the run (`model.tension`)",
+           _min_tension, csv=("min_tension_N",), per_mass=_statistics),
+    Metric("plant", "SI", f"(.., {len(PHYSICAL_PARAMETERS)}) the flown plant's physical parameters",
+           _plant, csv=tuple(f"plant_{name}" for name in PHYSICAL_PARAMETERS)),
+    Metric("mean_wind_m_s", "m/s", "mean V_air over the run (drawn mean wind plus turbulence)", _mean_wind,
+           csv=("mean_wind_m_s",)),
 )
 
 RunMetrics = NamedTuple("RunMetrics", [(metric.name, jnp.ndarray) for metric in METRICS])
@@ -166,15 +201,15 @@ def run_metrics(run: FlownRun) -> RunMetrics:
     return RunMetrics(*(metric.compute(run) for metric in METRICS))
 
 
-VERDICTS = ("stable", "offset", "marginally stable", "unstable")  # in order of severity
-STABLE, OFFSET, MARGINAL, UNSTABLE = range(4)
+VERDICTS = ("stable", "offset", "marginally stable", "unstable", "model invalid")  # in order of severity
+STABLE, OFFSET, MARGINAL, UNSTABLE, INVALID = range(5)
 
 
 class Rule(NamedTuple):
     """A verdict rule: a run gets the verdict of the first rule in `RULES` that applies to it."""
 
     name: str  # as written in the outputs (verdict_rule, rules, montecarlo_runs.csv)
-    verdict: int  # STABLE, OFFSET, MARGINAL or UNSTABLE
+    verdict: int  # STABLE, OFFSET, MARGINAL, UNSTABLE or INVALID
     describe: Callable[[SweepConfig], str]  # what the rule means with a sweep's thresholds
     applies: Callable[[dict, VerdictThresholds], np.ndarray]  # (per-run metrics, NumPy; thresholds) -> bool
 
@@ -212,7 +247,13 @@ def _every_run(runs: dict, _) -> np.ndarray:
 
 _TERMINAL_ERROR = "terminal position error above {} m"
 
+def _slack_text(config: SweepConfig) -> str:
+    return (f"model invalid: a cable tension below {config.verdict.slack_tension_N:g} N at some sample "
+            "(a real cable goes slack; the rigid-cable model does not hold)")
+
+
 RULES = (
+    Rule("slack", INVALID, _slack_text, lambda r, t: r["min_tension_N"] < t.slack_tension_N),
     Rule("diverged", UNSTABLE, lambda c: "unstable: a non-finite state",
          lambda r, t: r["diverged"] | ~np.isfinite(r["position_error_m"])),
     _above("tumbled", UNSTABLE, "max_angle_deg", "unstable_angle_deg",
