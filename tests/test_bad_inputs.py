@@ -89,7 +89,26 @@ CLI = [
     ("runs per mass 0", ["reproduce", "--montecarlo-runs-per-mass", "0"], 2,
      "argument --montecarlo-runs-per-mass: '0' must be a whole number >= 1"),
     ("tune steps 1.5", ["tune", "--steps", "1.5"], 2, "argument --steps: '1.5' must be a whole number >= 1"),
+    ("parameter spread negative", ["montecarlo", "--param-spread", "-0.1"], 2,
+     "argument --param-spread: '-0.1' must be a finite number >= 0"),
+    ("parameter spread NaN", ["montecarlo", "--param-spread", "nan"], 2,
+     "argument --param-spread: 'nan' must be a finite number >= 0"),
+    ("unknown uncertainty preset", ["montecarlo", "--uncertainty", "robustest"], 2,
+     "argument --uncertainty: uncertainty 'robustest' is neither a preset (none, standard) nor a file"),
+    ("controller twice", ["montecarlo", "--controllers", "ilqr,lqr,ilqr"], 2,
+     "argument --controllers: 'ilqr,lqr,ilqr': ['ilqr'] given more than once"),
+    ("unknown controller", ["montecarlo", "--controllers", "ilqr,pid"], 2,
+     "argument --controllers: 'ilqr,pid': use one or more of ['ilqr', 'lqr', 'lmc'] (['pid'] unknown)"),
 ]
+
+
+def test_cli_refuses_a_malformed_uncertainty_file_naming_it_and_the_field(tmp_path, capsys):
+    model = tmp_path / "model.json"
+    model.write_text(json.dumps({"parameters": {"m1": {"relative": -0.05}}}))
+    assert cli.main(["montecarlo", "--uncertainty", str(model), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert f"argument --uncertainty: {model}: parameters.m1.relative = -0.05 must be finite and >= 0" in err
+    assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.parametrize("argv, code, message", [case[1:] for case in CLI], ids=[case[0] for case in CLI])

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import math
 
-from .common import OK, positive, say
+from .common import OK, non_negative, positive, say
 
 
 def parse_masses(text: str) -> tuple[float, ...]:
@@ -18,9 +20,30 @@ def parse_masses(text: str) -> tuple[float, ...]:
     return tuple(float(v) for v in text.split(",") if v.strip())
 
 
+def parse_controllers(text: str) -> tuple[str, ...]:
+    """argparse type of --controllers: a comma list of `montecarlo.CONTROLLERS` names, each once."""
+    from ..studies.montecarlo.controllers import check_controllers
+
+    try:
+        return check_controllers([name.strip() for name in text.split(",") if name.strip()], repr(text))
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def parse_uncertainty(text: str):
+    """argparse type of --uncertainty: a preset name or a JSON file, loaded and checked (no JAX work)."""
+    from ..model.uncertainty import load_uncertainty
+
+    try:
+        return load_uncertainty(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
 def add_parser(sub) -> None:
     from ..control import ilqr
-    from ..studies.montecarlo import MODES, REDESIGN_INITS, SweepConfig
+    from ..model.uncertainty import PRESETS
+    from ..studies.montecarlo import CONTROLLERS, MODES, REDESIGN_INITS, SweepConfig
 
     parser = sub.add_parser("montecarlo",
                             help="the payload sweep of Table 6 / Figure 12 (batched, resumable)")
@@ -63,6 +86,16 @@ def add_parser(sub) -> None:
                         help="designs by the paper's Gauss-Newton iLQR and Step 5 stop (see ILQRConfig)")
     parser.add_argument("--integrator", choices=("rk4", "euler"), default=d.integrator,
                         help="discretisation of the designs, the solves and the flights")
+    parser.add_argument("--uncertainty", type=parse_uncertainty, default=None, metavar="NAME|FILE",
+                        help=f"the plants' distributions: a preset ({', '.join(PRESETS)}; default none: the "
+                             "exact model) or a JSON file (docs/montecarlo.md, 'The uncertainty model')")
+    parser.add_argument("--param-spread", type=non_negative, default=None, metavar="REL",
+                        help="uniform +-REL (a fraction, 0.02 = 2 %%) on every physical parameter of the "
+                             "plant (replaces the parameter spreads of --uncertainty)")
+    parser.add_argument("--controllers", type=parse_controllers, default=d.controllers,
+                        metavar=",".join(CONTROLLERS),
+                        help="the laws flown on the same plants, a comma list of "
+                             f"{', '.join(CONTROLLERS)} (default {','.join(d.controllers)})")
     cluster = parser.add_argument_group(
         "cluster", "one process per host (jax.distributed), all three flags together; every process runs "
                    "the same command with the same --out on a shared file system, and process 0 writes")
@@ -82,7 +115,9 @@ def run(args, progress) -> int:
     """Run or resume the sweep, print Table 6 (process 0 only, under jax.distributed)."""
     import jax
 
+    from ..model.uncertainty import PlantUncertainty, parameter_spread
     from ..studies.montecarlo import SweepConfig, run_sweep, table6_markdown
+    from ..studies.montecarlo.report import controllers_markdown
 
     cluster = (args.coordinator, args.num_processes, args.process_id)
     if any(v is not None for v in cluster):
@@ -91,6 +126,10 @@ def run(args, progress) -> int:
         jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
                                    process_id=args.process_id)
 
+    uncertainty = args.uncertainty or PlantUncertainty()
+    if args.param_spread is not None:
+        spread = parameter_spread(args.param_spread)
+        uncertainty = dataclasses.replace(uncertainty, parameters=spread.parameters)
     config = SweepConfig(
         masses=parse_masses(args.masses), runs_per_mass=args.runs_per_mass, seed=args.seed,
         duration=args.duration, ts=args.ts, mode=args.mode, chunk_size=args.chunk_size,
@@ -98,7 +137,8 @@ def run(args, progress) -> int:
         design_init=args.design_init, redesign_init=args.redesign_init,
         redesign_batch_size=args.redesign_batch_size, max_iterations=args.max_iterations,
         gauss_newton=args.gauss_newton, tolerance=args.tolerance, redesign_tolerance=args.redesign_tolerance,
-        design_chains=args.design_chains, integrator=args.integrator,
+        design_chains=args.design_chains, integrator=args.integrator, uncertainty=uncertainty,
+        controllers=args.controllers,
     )
     report = run_sweep(config, args.out, progress=progress, overwrite=args.overwrite,
                        recompute_corrupt=args.recompute_corrupt)
@@ -113,5 +153,7 @@ def run(args, progress) -> int:
             f"mean {s['iterations']['mean'] or 0:.1f}, max {s['iterations']['max'] or 0}, "
             f"{s['iterations']['at_cap']} at the cap")
     print(table6_markdown(report))
+    if "controllers" in report:
+        print("\n" + controllers_markdown(report))
     return OK
 

@@ -72,16 +72,18 @@ CONTROLLERS = {
 }
 
 
-def check_controllers(names, what: str = "controllers") -> tuple[str, ...]:
-    """`names` as a tuple, refused (ValueError naming `what`) when empty, unknown or repeated."""
+def check_controllers(names, what: str | None = None) -> tuple[str, ...]:
+    """`names` as a tuple, refused when empty, unknown or repeated (ValueError naming `what`, default
+    "controllers [names]")."""
     names = tuple(names)
+    what = f"controllers {list(names)}" if what is None else what
     unknown = [name for name in names if name not in CONTROLLERS]
     if not names or unknown:
-        raise ValueError(f"{what} {list(names)}: use one or more of {list(CONTROLLERS)}"
+        raise ValueError(f"{what}: use one or more of {list(CONTROLLERS)}"
                          + (f" ({unknown} unknown)" if unknown else ""))
     repeated = sorted({name for name in names if names.count(name) > 1})
     if repeated:
-        raise ValueError(f"{what} {list(names)}: {repeated} given more than once")
+        raise ValueError(f"{what}: {repeated} given more than once")
     return names
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ...model.uncertainty import PlantUncertainty, uncertainty_to_dict
 from .. import metrics
 from ..files import strict_json, write_bytes, write_json, write_text
 from ..metrics import failure_upper_bound
@@ -192,7 +193,10 @@ def write_outputs(out: Path, config, runs, states0, masses, report) -> None:
     write_json(out / "montecarlo.json", report)
     write_text(out / "montecarlo_runs.csv", runs_csv(config, runs, states0, masses, report))
     figure12(report, out / "figure12.png")
-    write_text(out / "table6.md", table6_markdown(report) + "\n")
+    table = table6_markdown(report)
+    if "controllers" in report:
+        table += "\n\n" + controllers_markdown(report)
+    write_text(out / "table6.md", table + "\n")
 
 
 def _per_mass_series(report, *path):
@@ -318,4 +322,43 @@ def table6_markdown(report: dict, masses=TABLE6_MASSES) -> str:
                  f"Ts = {s['ts']:g} s ({s['integrator']}), uniform initial offsets "
                  f"+-{s['position_disturbance_m']:g} m on x_s, y_s and +-{s['angle_disturbance_deg']:g} deg "
                  f"on eps, theta, eta (seed {s['seed']}).")
+    if s.get("uncertainty", _NO_UNCERTAINTY) != _NO_UNCERTAINTY:
+        lines.append("\nPlants: each run's drawn from montecarlo.json's settings.uncertainty (parameters "
+                     f"{', '.join(s['uncertainty']['parameters']) or 'exact'}); a row per run and controller "
+                     "in montecarlo_runs.csv.")
+    return "\n".join(lines)
+
+
+_NO_UNCERTAINTY = uncertainty_to_dict(PlantUncertainty())
+
+
+def controllers_markdown(report: dict) -> str:
+    """The controllers flown on the same plants, per mass (montecarlo.json's "controllers" and "paired").
+
+    Per mass and controller: e_p's mean ± std, 95 % CI and 95 % quantile,
+    the smallest cable tension, the status, and the runs that were not
+    stable with the exact 95 % upper bound on that probability; then each
+    pair's mean difference of e_p with its 95 % CI over the paired runs.
+    """
+    headers = ["m3 (kg)", "controller", "e_p (m)", "95 % CI", "e_p q95 (m)", "min tension (N)", "status",
+               "not stable (95 % bound)"]
+    lines = ["| " + " | ".join(headers) + " |", "|---" * len(headers) + "|"]
+    for mass in sorted(report["masses"], key=float):
+        for name, per_mass in report["controllers"].items():
+            row = per_mass[mass]
+            e_p, failed = row["position_error_m"], row["failures"]["not_stable"]
+            tension = row["min_tension_N"]["min"]
+            lines.append("| " + " | ".join([
+                mass, name, _pm(e_p["mean"], e_p["std"]), _ci(e_p["ci95_low"], e_p["ci95_high"]),
+                "n/a" if e_p["q95"] is None else f"{e_p['q95']:.3g}",
+                "n/a" if tension is None else f"{tension:.4g}", row["status"],
+                f"{failed['count']} of {row['runs']} (<= {100 * failed['upper_bound_95']:.3g} %)"]) + " |")
+    lines += ["", "| m3 (kg) | pair | mean e_p difference (m) | 95 % CI |", "|---|---|---|---|"]
+    for pair, per_mass in report["paired"].items():
+        for mass in sorted(per_mass, key=float):
+            d = per_mass[mass]["position_error_m"]
+            cells = [mass, pair, _pm(d["mean"], d["std"]), _ci(d["ci95_low"], d["ci95_high"])]
+            lines.append("| " + " | ".join(cells) + " |")
+    lines.append("\nSame plants, winds, noise and starts for every controller (common random numbers); a "
+                 "difference's CI that excludes 0 says which law does better there.")
     return "\n".join(lines)
