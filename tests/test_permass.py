@@ -157,7 +157,8 @@ def _made_runs(error, theta1, angle, saturation, diverged=False):
     return dict(position_error_m=np.array(error, float), theta1_error_deg=np.array(theta1, float),
                 max_angle_deg=np.array(angle, float), saturation_fraction=np.array(saturation, float),
                 diverged=np.array(diverged, bool), max_thrust_N=np.full((len(error), 2), 5000.0),
-                converged=np.ones(len(error), bool), saturated=np.zeros(len(error), bool))
+                converged=np.ones(len(error), bool), saturated=np.zeros(len(error), bool),
+                min_tension_N=np.full(len(error), 1400.0))
 
 
 def test_verdict_rules_on_made_runs(config):
@@ -173,7 +174,7 @@ def test_verdict_rules_on_made_runs(config):
     assert [mc.VERDICTS[v] for v in mc.classify_runs(config, runs)] == [
         "stable", "offset", "offset", "marginally stable", "marginally stable", "unstable", "unstable",
         "unstable"]
-    assert mc.VERDICTS == ("stable", "offset", "marginally stable", "unstable")
+    assert mc.VERDICTS == ("stable", "offset", "marginally stable", "unstable", "model invalid")
     # A mass's verdict is its worst run's, and the report names the rule that gave it.
     one = dataclasses.replace(config, masses=(300.0,), runs_per_mass=2)
     two = _made_runs([0.1, 0.7], [0.5, 0.5], [20.0, 20.0], [0.0, 0.0], [False, False])

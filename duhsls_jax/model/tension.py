@@ -22,13 +22,22 @@ import jax
 import jax.numpy as jnp
 
 from . import geometry
-from .dynamics import closed_form_state_derivative, point_forces, point_kinematics
+from .dynamics import closed_form_state_derivative, thrust_vectors
 from .geometry import NUM_COORDINATES
 from .params import Params
+from .wind import airspeed, drag_force
 
 
 def cable_tensions(state, control, params: Params, wind_speed=None):
     """Tensions [T1, T2] (2,), N, in the two cables at one state and control.
+
+    Newton's law for each helicopter along its cable: the point forces on its
+    centroid (gravity, drag) and hub (thrust) less m_i a_i, projected on
+    d r / d l_i = (-sin theta_i, cos theta_i). The accelerations come from
+    one nested jvp of the two centroids' positions (J qddot + Jdot qdot in
+    one tangent): against the Jacobians of all five points (`jax.jacfwd`) a
+    Monte Carlo run's tension history ran about 3x faster (measured, 70 runs
+    of 5000 samples on one CPU core).
 
     Args:
         state: (14,); control: (4,) as applied (after saturation).
@@ -37,17 +46,24 @@ def cable_tensions(state, control, params: Params, wind_speed=None):
     """
     q, qdot = state[:NUM_COORDINATES], state[NUM_COORDINATES:]
     qddot = closed_form_state_derivative(state, control, params, wind_speed)[NUM_COORDINATES:]
-    jacobians, _, bias = point_kinematics(q, qdot, params)
-    accelerations = jnp.einsum("iaj,j->ia", jacobians, qddot) + bias  # (5, 2)
-    masses = jnp.concatenate([jnp.stack([params.m1, params.m2, params.m3]),
-                              jnp.zeros(2, accelerations.dtype)])
-    unbalanced = point_forces(state, control, params, wind_speed) - masses[:, None] * accelerations
 
-    def positions(lengths):
-        return jnp.stack(geometry.body_positions(q, params.replace(l1=lengths[0], l2=lengths[1])))
+    def centroids(q_):
+        points = geometry.body_positions(q_, params)
+        return jnp.stack([points.uah1, points.uah2])  # (2, 2)
 
-    along_length = jax.jacfwd(positions)(jnp.stack([params.l1, params.l2]).astype(state.dtype))  # (5, 2, 2)
-    return jnp.einsum("ia,iak->k", unbalanced, along_length)
+    def velocities(q_, qdot_):
+        return jax.jvp(centroids, (q_,), (qdot_,))[1]
+
+    velocity, acceleration = jax.jvp(velocities, (q, qdot), (qdot, qddot))  # (2, 2) each
+    c = geometry.unpack(q)
+    masses = jnp.stack([params.m1, params.m2]).astype(state.dtype)
+    forces = jnp.stack(thrust_vectors(control, c.eta1, c.eta2)) + jnp.stack(
+        [jnp.zeros_like(masses), -params.g * masses], axis=1)
+    if wind_speed is not None:
+        forces = forces + jnp.stack([drag_force(airspeed(v, wind_speed), params.Cd, params.rho, area)
+                                     for v, area in zip(velocity, (params.S1, params.S2))])
+    along_cable = jnp.stack([jnp.stack([-jnp.sin(theta), jnp.cos(theta)]) for theta in (c.theta1, c.theta2)])
+    return jnp.sum((forces - masses[:, None] * acceleration) * along_cable, axis=1)
 
 
 def tension_history(states, controls, params: Params, wind=None, dt: float | None = None):
