@@ -257,3 +257,23 @@ def test_cli_flies_the_controllers_on_spread_plants(tmp_path, capsys):
     assert set(report["controllers"]) == set(CONTROLLERS)
     printed = capsys.readouterr().out
     assert "| 300 | lqr |" in printed and "| 300 | ilqr - lmc |" in printed
+
+
+def test_a_new_spread_runs_the_compiled_batch_again():
+    # The spreads are traced: another level reuses the program; another distribution is another program.
+    from duhsls_jax.studies.montecarlo import batch
+
+    config = mc.SweepConfig(**TINY, uncertainty=U.parameter_spread(0.01))
+    design = mc.design_nominal(config)
+    states, masses = mc.initial_states(config), mc.run_masses(config)
+    small = mc.evaluate_runs(config, states, masses, design=design)
+    programs = len(batch.COMPILED_BATCHES)
+    wider = dataclasses.replace(config, uncertainty=U.parameter_spread(0.05))
+    large = mc.evaluate_runs(wider, states, masses, design=design)
+    assert len(batch.COMPILED_BATCHES) == programs
+    np.testing.assert_allclose((large["plant"] - 400.0)[:, 0], 5.0 * (small["plant"] - 400.0)[:, 0],
+                               rtol=1e-9)
+    normal = U.PlantUncertainty(parameters={name: U.Spread(0.01, distribution="normal")
+                                            for name in U.PHYSICAL_PARAMETERS})
+    mc.evaluate_runs(dataclasses.replace(config, uncertainty=normal), states, masses, design=design)
+    assert len(batch.COMPILED_BATCHES) == programs + 1

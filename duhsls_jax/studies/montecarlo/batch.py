@@ -182,8 +182,10 @@ def _compiled_batch(config, mesh, args):
     # The fields `run_batch` reads; the others leave the compiled code alone.
     traced = ("mode", "scenario", "duration", "ts", "integrator", "redesign_init", "redesign_batch_size",
               "max_iterations", "tolerance", "redesign_tolerance", "gauss_newton", "controllers")
-    key = (tuple(getattr(config, name) for name in traced), drawn(config.uncertainty), devices,
-           str(jax.tree.structure(args)), str(shapes))
+    # The uncertainty's structure (which parameters, each distribution, the delay) and what it draws shape
+    # the trace; its numbers are arguments.
+    key = (tuple(getattr(config, name) for name in traced), drawn(config.uncertainty),
+           str(jax.tree.structure(config.uncertainty)), devices, str(jax.tree.structure(args)), str(shapes))
     if key in COMPILED_BATCHES:
         return COMPILED_BATCHES[key], 0.0
     start = time.perf_counter()
