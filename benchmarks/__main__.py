@@ -25,15 +25,16 @@ jax.config.update("jax_enable_x64", True)
 from duhsls_jax import provenance  # noqa: E402
 from duhsls_jax.studies import scenarios  # noqa: E402
 
-from . import bench_batch, bench_ilqr, bench_limits, bench_peers, bench_sweeps  # noqa: E402
+from . import bench_batch, bench_ilqr, bench_limits, bench_peers, bench_sweeps, bench_uncertain  # noqa: E402
 from .common import RESULTS_DIR, machine_info, plot_iteration_times, write_json  # noqa: E402
 
 SECTIONS = ("iteration", "solve", "throughput", "baselines", "batch_solve", "monte_carlo", "tuning", "peers",
-            "limits", "sweeps")
+            "limits", "sweeps", "uncertain")
 # Run only when named in --sections: minutes of compilation ("tuning"), an extra package ("peers":
 # diffilqrax, `pip install -e ".[peers]"`, and about half an hour at full size), whole Monte Carlo sweeps
-# ("sweeps": `bench_sweeps` at its small size, or `--sweeps-paper` at the paper's: about 20 minutes).
-OPT_IN = ("tuning", "peers", "sweeps")
+# ("sweeps": `bench_sweeps` at its small size, or `--sweeps-paper` at the paper's: about 20 minutes), the
+# Monte Carlo on sampled plants ("uncertain": `bench_uncertain`, `--uncertain-paper` at the size).
+OPT_IN = ("tuning", "peers", "sweeps", "uncertain")
 
 
 def _ints(text: str) -> list[int]:
@@ -91,6 +92,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="limits: bandwidth probe array, MB (default 256)")
     parser.add_argument("--sweeps-paper", action="store_true",
                         help="sweeps: the paper's size (35 masses x 20 runs, 50 s) instead of the small one")
+    parser.add_argument("--uncertain-paper", action="store_true",
+                        help="uncertain: 700 runs x 3 controllers and 20 000 runs at one mass, 50 s")
     parser.add_argument("--sections", type=_names, default=[s for s in SECTIONS if s not in OPT_IN],
                         help=f"comma-separated subset of {','.join(SECTIONS)} (default all but "
                              f"{','.join(OPT_IN)})")
@@ -236,6 +239,10 @@ def main(argv=None) -> dict:
         t = start()
         finish("sweeps", bench_sweeps.run(bench_sweeps.parse_args(["--paper"] if args.sweeps_paper else []),
                                           log=log), t)
+    if "uncertain" in args.sections:
+        t = start()
+        finish("uncertain", bench_uncertain.run(
+            bench_uncertain.parse_args(["--paper"] if args.uncertain_paper else []), log=log), t)
     if not args.no_plot and results.get("iteration"):
         png = args.output_dir / "iteration.png"
         plot_iteration_times(png, results["iteration"],

@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import shlex
 import tempfile
 import time
 from pathlib import Path
@@ -38,9 +37,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from duhsls_jax import provenance  # noqa: E402
-
-from .common import RESULTS_DIR, machine_info, write_json  # noqa: E402
+from .common import RESULTS_DIR, run_study  # noqa: E402
 
 PAPER = dict(masses="200:540:10", runs_per_mass=20, duration=50.0, ts=0.01)
 SMALL = dict(masses="200,300,400,500,510,540", runs_per_mass=4, duration=10.0, ts=0.01)
@@ -148,25 +145,10 @@ def main(argv=None) -> dict:
     if args.cache:
         jax.config.update("jax_compilation_cache_dir", args.cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    log = lambda text: print(text, flush=True)  # noqa: E731
-    started = provenance.start()
-    command = (provenance.command_line(output_dir=args.output.parent) if argv is None
-               else shlex.join(["python", "-m", "benchmarks.bench_sweeps", *argv]))
-    header = {
-        "suite": "duhsls_jax benchmarks", "section": "sweeps",
-        "command": command,
-        "date_utc": started.date_utc,
-        "machine": {**machine_info(), "jax_num_cpu_devices_requested": args.devices},
-        "notes": "wall_s: one run_sweep call into a fresh folder; timing_s as in montecarlo.json (compile "
-                 "apart); iterations over the solved designs and runs; the machine is shared: compare "
-                 "figures of one run only.",
-    }
-    start = time.perf_counter()
-    payload = header | {"sweeps": run(args, log)}
-    payload["wall_s"] = time.perf_counter() - start
-    write_json(args.output, payload, started, command=command)
-    log(f"wrote {args.output}")
-    return payload
+    return run_study("sweeps", "bench_sweeps", argv, args,
+                     "wall_s: one run_sweep call into a fresh folder; timing_s as in montecarlo.json "
+                     "(compile apart); iterations over the solved designs and runs; the machine is shared: "
+                     "compare figures of one run only.", run)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,6 @@ import argparse
 import dataclasses
 import os
 import resource
-import shlex
 import tempfile
 import time
 from pathlib import Path
@@ -39,9 +38,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from duhsls_jax import provenance  # noqa: E402
-
-from .common import RESULTS_DIR, machine_info, write_json  # noqa: E402
+from .common import RESULTS_DIR, run_study  # noqa: E402
 
 PAPER = dict(masses="200:540:10", runs_per_mass=20, duration=50.0, ts=0.01, many_runs=20000)
 SMALL = dict(masses="200,300,400,500,510,540", runs_per_mass=4, duration=10.0, ts=0.01, many_runs=2000)
@@ -124,25 +121,11 @@ def run(args, log=print) -> dict:
 def main(argv=None) -> dict:
     args = parse_args(argv)
     jax.config.update("jax_num_cpu_devices", args.devices)
-    log = lambda text: print(text, flush=True)  # noqa: E731
-    started = provenance.start()
-    command = (provenance.command_line(output_dir=args.output.parent) if argv is None
-               else shlex.join(["python", "-m", "benchmarks.bench_uncertain", *argv]))
-    header = {
-        "suite": "duhsls_jax benchmarks", "section": "uncertain", "command": command,
-        "date_utc": started.date_utc,
-        "machine": {**machine_info(), "jax_num_cpu_devices_requested": args.devices},
-        "notes": "wall_s: one run_sweep call into a fresh folder; timing_s as in montecarlo.json (compile "
-                 "apart); simulate_over_baseline: the sampled 3-controller sweep's simulate seconds over the "
-                 "exact-model iLQR sweep's, same runs, same process; the machine is shared: compare figures "
-                 "of one run only.",
-    }
-    start = time.perf_counter()
-    payload = header | {"uncertain": run(args, log)}
-    payload["wall_s"] = time.perf_counter() - start
-    write_json(args.output, payload, started, command=command)
-    log(f"wrote {args.output}")
-    return payload
+    return run_study("uncertain", "bench_uncertain", argv, args,
+                     "wall_s: one run_sweep call into a fresh folder; timing_s as in montecarlo.json "
+                     "(compile apart); simulate_over_baseline: the sampled sweep's simulate seconds over the "
+                     "exact-model iLQR sweep's, same runs, same process; the machine is shared: compare "
+                     "figures of one run only.", run)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ import argparse
 import json
 import os
 import platform
+import shlex
 import statistics
 import time
 from collections.abc import Callable
@@ -129,6 +130,28 @@ def write_json(path: Path, payload: dict[str, Any], started: provenance.Started 
     partial = path.with_name(path.name + ".partial")
     partial.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
     os.replace(partial, path)
+
+
+def run_study(section: str, module: str, argv, args, notes: str, body: Callable[..., dict]) -> dict:
+    """A study run on its own (`python -m benchmarks.<module>`): `body(args, log)`'s figures under
+    `section`, with the header (command, date, machine, notes) and provenance, written to `args.output`."""
+    log = lambda text: print(text, flush=True)  # noqa: E731
+    started = provenance.start()
+    command = (provenance.command_line(output_dir=args.output.parent) if argv is None
+               else shlex.join(["python", "-m", f"benchmarks.{module}", *argv]))
+    header = {
+        "suite": "duhsls_jax benchmarks", "section": section,
+        "command": command,
+        "date_utc": started.date_utc,
+        "machine": {**machine_info(), "jax_num_cpu_devices_requested": args.devices},
+        "notes": notes,
+    }
+    start = time.perf_counter()
+    payload = header | {section: body(args, log)}
+    payload["wall_s"] = time.perf_counter() - start
+    write_json(args.output, payload, started, command=command)
+    log(f"wrote {args.output}")
+    return payload
 
 
 def _plain(value):
