@@ -173,7 +173,7 @@ def test_a_cable_that_would_push_makes_the_run_model_invalid(params):
     assert record["status"] == "model invalid" and record["counts"]["invalid"] == 1
     lenient = dataclasses.replace(config, verdict=mc.VerdictThresholds(slack_tension_N=-1e6))
     assert mc.RULES[sweep_report.verdict_rules(lenient, values)[0]].name != "slack"
-    assert "below -1e+06 N" in mc.rule_descriptions(lenient)["slack"]
+    assert "below -1e+06 N" in sweep_report.rule_descriptions(lenient)["slack"]
 
 
 def test_failure_bounds_are_clopper_pearson():
