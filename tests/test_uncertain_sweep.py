@@ -85,6 +85,7 @@ def test_sampled_sweep_equals_a_python_loop_of_sampled_flights(uncertain, sweep)
     assert np.all(plants == plants[:, :1]) and np.ptp(plants[:, 0, 0]) > 1.0
 
 
+@pytest.mark.extended  # the sampler's own chunking test (tests/test_uncertainty.py) runs by default
 def test_draws_do_not_depend_on_the_chunking(uncertain, sweep, tmp_path):
     _, out = sweep
     rechunked = mc.run_sweep(dataclasses.replace(uncertain, chunk_size=3), tmp_path)

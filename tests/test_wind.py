@@ -155,9 +155,12 @@ def test_tabulated_wind_step_and_jacobians_equal_the_profile_models(moving_state
     exact = dj.with_wind(params, profile)
     step = dj.model_step(dt)
     x, u = jnp.asarray(moving_state), jnp.asarray(generic_control)
+    value_and_jacobians = jax.jit(lambda t, params: (step(x, u, t, params), step.jacobians(x, u, t, params)))
     for t in (0.0, 19.5, 20.0, 24.5):
-        np.testing.assert_allclose(step(x, u, t, tabulated), step(x, u, t, exact), rtol=1e-13, atol=1e-13)
-        for a, b in zip(step.jacobians(x, u, t, tabulated), step.jacobians(x, u, t, exact)):
+        value, jacobians = value_and_jacobians(t, tabulated)
+        exact_value, exact_jacobians = value_and_jacobians(t, exact)
+        np.testing.assert_allclose(value, exact_value, rtol=1e-13, atol=1e-13)
+        for a, b in zip(jacobians, exact_jacobians):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
 
 
