@@ -54,7 +54,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--dtypes", type=_names, help="float64,float32 (default both)")
     parser.add_argument("--integrators", type=_names, help="rk4,euler (default both)")
     parser.add_argument("--solve-horizons", type=_ints, help="whole-solve horizons (default 500,1000,5000)")
-    parser.add_argument("--solve-repeats", type=int, help="timed solves per horizon (default 3)")
+    parser.add_argument("--solve-repeats", type=int, help="timed solves per horizon (default 5)")
     parser.add_argument("--solve-scenarios", type=lambda s: s.split(","), default=["hover"],
                         help="whole-solve scenarios: hover,tracking1,tracking2 (default hover)")
     parser.add_argument("--sim-horizon", type=int, help="closed-loop simulation horizon (default 1000)")
@@ -63,8 +63,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--baseline-solve", action="store_true", help="also time a whole NumPy iLQR solve")
     parser.add_argument("--no-casadi", action="store_true", help="skip the CasADi/Ipopt baseline")
     parser.add_argument("--devices", type=int, default=None,
-                        help="number of CPU devices (sets jax_num_cpu_devices before any JAX computation); "
-                             "the default result name gets a _devicesN suffix")
+                        help="number of CPU devices (sets jax_num_cpu_devices before any JAX computation)")
     parser.add_argument("--batch-solve-horizon", type=int, help="batched full-solve horizon (default 200)")
     parser.add_argument("--batch-solve-ts", type=float, help="batched full-solve step, s (default 0.05)")
     parser.add_argument("--batch-solve-sizes", type=_ints, help="batched solve batch sizes (default 1,70)")
@@ -108,7 +107,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         dtypes=["float64", "float32"],
         integrators=["rk4", "euler"],
         solve_horizons=[20] if quick else [500, 1000, 5000],
-        solve_repeats=2 if quick else 3,
+        solve_repeats=2 if quick else 5,
         sim_horizon=20 if quick else 1000,
         batch_sizes=[1, 4] if quick else [1, 70, 700],
         baseline_horizon=10 if quick else 500,
