@@ -35,6 +35,7 @@ solver's L, along seeded directions (`diffilqrax_peer.gradient_directions`).
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -260,6 +261,11 @@ def _compare(client, workdir, scenario, n, rounds, repeats, max_iter, gn_max_ite
     log(f"peers {key}: minima ours {minima['ours']:.7e}, Gauss-Newton {minima['ours_gauss_newton']:.7e}, "
         f"diffilqrax {minima['diffilqrax']:.7e}; final max|hu| "
         + ", ".join(f"{k} {v:.2e}" for k, v in minima["final_hu_max"].items()))
+    equal = _equal_cost(client, (key, scenario, n, controls_path), problem, guess, config, ours_history,
+                        theirs_history, rounds, repeats)
+    log(f"peers {key}: to J <= {equal['level']:.7e}: ours {equal['ours']['iterations']} it. "
+        f"{equal['ours']['solve']['median_s']:.3f} s, diffilqrax {equal['diffilqrax']['iterations']} it. "
+        f"{equal['diffilqrax']['solve']['median_s']:.2f} s")
     theirs_record = {k: v for k, v in theirs.items() if k != "cost_history"}
     return {
         "benchmark": "peers", "scenario": scenario, "horizon": n, "ts": TS, "dtype": "float64",
@@ -275,7 +281,55 @@ def _compare(client, workdir, scenario, n, rounds, repeats, max_iter, gn_max_ite
                          "histories": histories, "iterations_to_hu_max_below": reach,
                          "common_level": common, "iterations_to_common_level": reach_common},
         "minima": minima,
+        "equal_cost": equal,
     }
+
+
+def _first_at_or_below(iterations, costs, level):
+    return next((i for i, c in zip(iterations, costs) if c <= level), None)
+
+
+def _equal_cost(client, peer_problem, problem, guess, config, ours_history, theirs_history, rounds, repeats):
+    """Each solver timed to the worse of the two final costs: its solve capped where its history reaches it.
+
+    The cap is the first iterate of its cost history at or below the level
+    (ours counts attempts, as `ILQRConfig.max_iterations` does); each capped
+    solve is compiled apart, timed in alternating rounds of `repeats` calls,
+    and its final cost recorded, so that a reader sees it reached the level.
+    """
+    level = max(ours_history["cost"][-1], theirs_history["cost"][-1])
+    k_ours = _first_at_or_below(ours_history["iteration"], ours_history["cost"], level)
+    k_theirs = _first_at_or_below(theirs_history["iteration"], theirs_history["cost"], level)
+    capped = dataclasses.replace(config, max_iterations=max(k_ours, 1))
+    start = time.perf_counter()
+    ours_solve = ilqr.solve_unchecked.lower(problem, guess, capped).compile()
+    ours = {"iterations": k_ours, "compile_s": time.perf_counter() - start,
+            "cost": float(jax.block_until_ready(ours_solve(problem, guess)).cost)}
+    key, scenario, n, controls_path = peer_problem
+    capped_key = f"{key}_to_level"
+    prepared = client.call("prepare", key=capped_key, scenario=scenario, horizon=n,
+                           controls=str(controls_path), max_iter=max(k_theirs, 1), ts=TS, programs=["solve"])
+    theirs = {"iterations": k_theirs, "compile_s": prepared["compile_s"]["solve"], "cost": prepared["cost"]}
+    samples = {"ours": [], "theirs": []}
+
+    def run_ours():
+        for _ in range(repeats):
+            start = time.perf_counter()
+            jax.block_until_ready(ours_solve(problem, guess))
+            samples["ours"].append(time.perf_counter() - start)
+
+    def run_theirs():
+        reply = client.call("time", key=capped_key, program="solve", repeats=repeats)
+        samples["theirs"] += reply["samples_s"]
+
+    for r in range(rounds):
+        for run in ((run_ours, run_theirs) if r % 2 == 0 else (run_theirs, run_ours)):
+            run()
+    ours["solve"], theirs["solve"] = summary(samples["ours"]), summary(samples["theirs"])
+    return {"level": level, "rule": "each solve capped at the first iterate of its own cost history at or "
+                                    "below the worse of the two final costs, then timed",
+            "ours": ours, "diffilqrax": theirs,
+            "ratio_median": theirs["solve"]["median_s"] / ours["solve"]["median_s"]}
 
 
 def _angles(controls) -> dict[str, Any]:

@@ -425,12 +425,19 @@ def _first_at_or_below(costs, level) -> int | None:
 
 
 def equal_cost(record) -> dict[str, Any]:
-    """Each solver's time to the worse of the two final costs (ours, diffilqrax), estimated from one file.
+    """Each solver's time to the worse of the two final costs (ours, diffilqrax), from one file.
 
-    The iterations each needs to reach that cost (its cost history) times its
-    time per iteration inside its whole solve (its solve's median over its
-    iterations).
+    Timed where the file holds `equal_cost` (each solve capped where its cost
+    history reaches that cost, then timed: `bench_peers._equal_cost`);
+    otherwise estimated: the iterations each needs to reach that cost times
+    its time per iteration inside its whole solve.
     """
+    if "equal_cost" in record:
+        timed = record["equal_cost"]
+        ours, theirs = timed["ours"], timed["diffilqrax"]
+        return {"level": timed["level"], "timed": True,
+                "ours_iterations": ours["iterations"], "theirs_iterations": theirs["iterations"],
+                "ours_s": ours["solve"]["median_s"], "theirs_s": theirs["solve"]["median_s"]}
     histories = record["stationarity"]["histories"]
     ours_costs, theirs_costs = histories["ours"]["cost"], histories["diffilqrax"]["cost"]
     level = max(ours_costs[-1], theirs_costs[-1])
@@ -439,11 +446,16 @@ def equal_cost(record) -> dict[str, Any]:
     theirs_per_iteration = record["diffilqrax"]["time_per_iteration_in_solve_s"]
     return {
         "level": level,
+        "timed": False,
         "ours_iterations": k_ours,
         "theirs_iterations": k_theirs,
         "ours_s": k_ours * ours_per_iteration,
         "theirs_s": k_theirs * theirs_per_iteration,
     }
+
+
+def _how(estimates) -> str:
+    return "timed" if all(e["timed"] for e in estimates) else "estimate"
 
 
 def _name(record) -> str:
@@ -452,11 +464,12 @@ def _name(record) -> str:
 
 def performance_peers() -> str:
     data = load(PEERS)
-    rows = []
+    rows, estimates = [], []
     for r in data["peers"]["comparison"]:
         ours, theirs = r["ours"], r["diffilqrax"]
         it_ratio = theirs["iteration_derived_median_s"] / ours["iteration"]["median_s"]
         eq = equal_cost(r)
+        estimates.append(eq)
         rows.append(
             [
                 _name(r),
@@ -474,17 +487,20 @@ def performance_peers() -> str:
             "problem, N",
             "one iteration, ms: ours / diffilqrax",
             "whole solve: ours / diffilqrax",
-            "to the worse final cost: ours / diffilqrax (estimate)",
+            f"to the worse final cost: ours / diffilqrax ({_how(estimates)})",
         ],
         rows,
     )
+    how = ("each solve capped at the first iterate of its own cost history at or below that cost, timed "
+           "in the same alternating rounds (`equal_cost`)" if _how(estimates) == "timed" else
+           "the iterations its cost history needs to reach it times its time per iteration within its solve "
+           "(an estimate: this file predates the timed capped solves)")
     lines += [
         "",
         "diffilqrax's iteration is the median of its solve capped at 2 iterations minus capped at 1 "
         "(`iteration_derived_median_s`: one median, no spread). The whole-solve ratio sets our converged "
         "solve against its 200 iterations at its cap, which end at a lower cost than ours on tracking 1; "
-        "the last column is each solver's time to the worse of the two final costs: the iterations its "
-        "cost history needs to reach it times its time per iteration within its solve.",
+        f"the last column is each solver's time to the worse of the two final costs: {how}.",
         "",
         source(
             [
@@ -626,7 +642,7 @@ def readme_speed() -> str:
             f"{ratio(it['hover'])} / {ratio(it['tracking1'])}",
         ],
         [
-            "diffilqrax's time to the worse final cost over ours, same (estimate)",
+            f"diffilqrax's time to the worse final cost over ours, same ({_how(eq.values())})",
             f"{ratio(eq['hover']['theirs_s'] / eq['hover']['ours_s'])} / "
             f"{ratio(eq['tracking1']['theirs_s'] / eq['tracking1']['ours_s'])}",
         ],

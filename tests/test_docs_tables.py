@@ -51,7 +51,8 @@ def test_equal_cost_reads_the_histories():
     }
     eq = docs_tables.equal_cost(record)
     # The worse final cost is ours (5.0): diffilqrax reaches it at its iteration 4.
-    assert eq == {"level": 5.0, "ours_iterations": 2, "theirs_iterations": 4, "ours_s": 3.0, "theirs_s": 2.0}
+    assert eq == {"level": 5.0, "timed": False, "ours_iterations": 2, "theirs_iterations": 4, "ours_s": 3.0,
+                  "theirs_s": 2.0}
 
 
 def test_formatting():
@@ -60,3 +61,12 @@ def test_formatting():
         == "9.70 [8.80, 13.0] (5)"
     )
     assert docs_tables.ratio(176.98) == "177x" and docs_tables.ratio(1.44) == "1.4x"
+
+
+
+def test_equal_cost_reads_the_timed_capped_solves_where_the_file_has_them():
+    record = {"equal_cost": {"level": 5.2, "ours": {"iterations": 2, "solve": {"median_s": 1.5}},
+                             "diffilqrax": {"iterations": 3, "solve": {"median_s": 2.5}}}}
+    eq = docs_tables.equal_cost(record)
+    assert eq == {"level": 5.2, "timed": True, "ours_iterations": 2, "theirs_iterations": 3, "ours_s": 1.5,
+                  "theirs_s": 2.5}
