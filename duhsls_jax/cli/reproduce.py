@@ -6,7 +6,7 @@ from .common import FAILED, OK, count, positive, say
 
 
 def add_parser(sub) -> None:
-    from ..studies.montecarlo import SweepConfig
+    from ..model.uncertainty import PRESETS
     from ..studies.reproduce import QUICK, ReproduceConfig
 
     d = ReproduceConfig()
@@ -18,9 +18,12 @@ def add_parser(sub) -> None:
                      help=f"override the horizon, s (default {d.duration:g})")
     rep.add_argument("--ts", type=positive, default=None,
                      help=f"override the sampling time, s (default {d.ts:g})")
-    rep.add_argument("--skip-montecarlo", action="store_true", help="leave out the Monte Carlo sweep")
-    rep.add_argument("--montecarlo-runs-per-mass", type=count, default=SweepConfig().runs_per_mass,
-                     help="runs per payload (default %(default)s)")
+    rep.add_argument("--skip-montecarlo", action="store_true", help="leave out the Monte Carlo stages")
+    rep.add_argument("--montecarlo-runs-per-mass", type=count, default=d.montecarlo_runs_per_mass,
+                     help="runs per payload of every Monte Carlo sweep (default %(default)s)")
+    rep.add_argument("--montecarlo-uncertainty", default=d.montecarlo_uncertainty, metavar="NAME|FILE",
+                     help="the sampled plants of the Monte Carlo experiments 2 and 3: a preset "
+                          f"({', '.join(PRESETS)}) or a model file (default %(default)s)")
     rep.add_argument("--devices", type=count, default=2, help="CPU cores exposed as XLA devices")
     rep.add_argument("--weights", default=None, metavar="TUNING_JSON",
                      help="design with the weights of a `duhsls tune` result (its tuning.json) instead of "
@@ -49,34 +52,29 @@ def run(args, progress) -> int:
                       "weights_source": f"tuned, from {args.weights}"}
     try:
         config = dataclasses.replace(config, montecarlo=not args.skip_montecarlo,
-                                     memory_limit_gb=args.memory_limit_gb, **overrides)
+                                     memory_limit_gb=args.memory_limit_gb,
+                                     montecarlo_runs_per_mass=args.montecarlo_runs_per_mass,
+                                     montecarlo_uncertainty=args.montecarlo_uncertainty, **overrides)
     except ValueError as error:
-        raise ValueError(f"--duration {config.duration:g} s, --ts {config.ts:g} s: {error}") from None
+        raise ValueError(f"--duration {config.duration:g} s, --ts {config.ts:g} s, --montecarlo-uncertainty "
+                         f"{args.montecarlo_uncertainty}: {error}") from None
     # Checked before any stage runs, from the settings alone: a bad setting fails in the first second.
     horizon = f"--duration {config.duration:g} s at --ts {config.ts:g} s: "
     check_solve_memory(config.steps, np.float64, args.memory_limit_gb, what=horizon)
-    sweeps = {mode: montecarlo.SweepConfig(mode=mode, duration=config.duration, ts=config.ts,
-                                           runs_per_mass=args.montecarlo_runs_per_mass)
-              for mode in ("per-mass", "robust")}
-    if config.montecarlo:
-        for sweep in sweeps.values():
-            montecarlo.check_sweep_memory(sweep, np.float64, args.devices, args.memory_limit_gb)
-
-    folders = {mode: Path(args.out) / "montecarlo" / mode.replace("-", "_") for mode in sweeps}
-    if config.montecarlo:  # a folder of other sweeps is refused now, not after the other stages
-        for mode, sweep in sweeps.items():
-            montecarlo.claim_folder(folders[mode], sweep, montecarlo.settings_hash(sweep, np.float64),
-                                    args.overwrite)
+    sweeps = config.montecarlo_sweeps() if config.montecarlo else {}
+    for sweep in sweeps.values():
+        montecarlo.check_sweep_memory(sweep.config, np.float64, args.devices, args.memory_limit_gb)
+    for sweep in sweeps.values():  # a folder of other sweeps is refused now, not after the other stages
+        montecarlo.claim_folder(Path(args.out) / sweep.folder, sweep.config,
+                                montecarlo.settings_hash(sweep.config, np.float64), args.overwrite)
 
     started = provenance.start()  # the checkout as this command found it, before it writes anything
 
-    def run_montecarlo(out_dir):
-        return reproduce.montecarlo_results({
-            mode: montecarlo.run_sweep(sweep, out_dir / mode.replace("-", "_"), progress=progress,
-                                       overwrite=args.overwrite, recompute_corrupt=args.recompute_corrupt,
-                                       memory_limit_gb=args.memory_limit_gb,
-                                       started=provenance.start(git=started.git))
-            for mode, sweep in sweeps.items()})
+    def run_montecarlo(sweep, folder, design_source):
+        return montecarlo.run_sweep(sweep, folder, progress=progress, overwrite=args.overwrite,
+                                    recompute_corrupt=args.recompute_corrupt,
+                                    memory_limit_gb=args.memory_limit_gb,
+                                    started=provenance.start(git=started.git), design_source=design_source)
 
     try:
         results = reproduce.run_reproduce(args.out, config, montecarlo_runner=run_montecarlo,

@@ -208,6 +208,24 @@ class SweepConfig:
         del settings["verdict"]
         return settings
 
+    def design_settings(self) -> dict:
+        """The settings that shape the sweep's designs, as plain data: sweeps that agree on them fly
+        the same designs (a design file's `design_hash`, `run.run_sweep`'s `design_source`).
+
+        Robust mode: the one nominal design; per-mass and redesign modes: the
+        per-mass designs. The plants' uncertainty, the runs, their starts and
+        the controllers shape no design.
+        """
+        settings = self.hashed_settings()
+        shared = ("scenario", "duration", "ts", "steps", "integrator", "design_init", "max_iterations",
+                  "tolerance", "gauss_newton", "params")
+        if self.mode == "robust":
+            designs = {"designs": "nominal", "nominal_mass": self.nominal_mass}
+        else:
+            designs = {"designs": "per-mass", "masses": sorted(self.masses),
+                       "design_chains": self.design_chains}
+        return designs | {k: settings[k] for k in shared}
+
     def to_dict(self) -> dict:
         """Every setting as plain data, flat (montecarlo.json's "settings"): the thresholds after the rest."""
         return self.hashed_settings() | dataclasses.asdict(self.verdict)

@@ -38,6 +38,7 @@ from __future__ import annotations
 import contextlib
 import json
 import time
+import zipfile
 from pathlib import Path
 from typing import NamedTuple
 
@@ -83,6 +84,16 @@ def settings_hash(config: SweepConfig, dtype) -> str:
     return run_folder.settings_hash({"config": settings, "dtype": str(np.dtype(dtype))})
 
 
+def design_hash(config: SweepConfig, dtype) -> str:
+    """Hash of what shapes the sweep's designs (`SweepConfig.design_settings`), stored in its design file.
+
+    Two sweeps with the same design hash fly the same designs, whatever
+    their plants' uncertainty, runs or controllers: one may take the
+    other's design file (`run_sweep`'s `design_source`) instead of solving.
+    """
+    return run_folder.settings_hash({"design": config.design_settings(), "dtype": str(np.dtype(dtype))})
+
+
 # The sweep's result files; montecarlo.json's settings say what differs from another sweep.
 _RESULT_FILES = ("montecarlo.json", "design.npz", "designs.npz", "chunks/chunk_*.npz")
 
@@ -123,11 +134,39 @@ def _solution(arrays: dict, prefix: str = "") -> ilqr.ILQRSolution:
     return ilqr.ILQRSolution(**{name: jnp.asarray(arrays[prefix + name]) for name in fields})
 
 
+def _borrowed(path: Path, names, digest: str) -> dict | None:
+    """The arrays `names` of another sweep's design file whose `design_hash` is `digest`, else None.
+
+    A missing, unreadable or other file is no error: the sweep solves its own designs.
+    """
+    try:
+        with np.load(path) as data:
+            if "design_hash" not in data.files or str(data["design_hash"]) != digest:
+                return None
+            return {name: data[name] for name in names}
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):  # absent or unreadable
+        return None
+
+
+def _stored_designs(config, folder, name, names, dtype, writer, source, recompute_corrupt) -> dict | None:
+    """A design file's arrays: this sweep's own (`name` in `folder`), else a copy of `source`'s one with
+    the same design hash (written into `folder`, so a resume needs no source), else None (solve)."""
+    stored = folder.read_npz(folder.path / name, names, recompute_corrupt)
+    if stored is not None or source is None:
+        return stored
+    digest = design_hash(config, dtype)
+    stored = _borrowed(Path(source) / name, names, digest)
+    if stored is not None and writer:
+        folder.save_npz(folder.path / name, design_hash=digest, **stored)
+    return stored
+
+
 def _robust_design(config, folder, dtype, writer, progress, recompute_corrupt=False,
-                   memory_limit_gb=None) -> _Designs:
-    """The robust design, loaded from design.npz in `folder` when it matches, else solved (and saved)."""
-    path = folder.path / "design.npz"
-    stored = folder.read_npz(path, ilqr.ILQRSolution._fields, recompute_corrupt)
+                   memory_limit_gb=None, source=None) -> _Designs:
+    """The robust design, loaded from design.npz in `folder` (or `source`, `_stored_designs`) when it
+    matches, else solved (and saved)."""
+    stored = _stored_designs(config, folder, "design.npz", ilqr.ILQRSolution._fields, dtype, writer, source,
+                             recompute_corrupt)
     elapsed = 0.0
     if stored is not None:
         solution = _solution(stored)
@@ -138,7 +177,8 @@ def _robust_design(config, folder, dtype, writer, progress, recompute_corrupt=Fa
         solution = jax.block_until_ready(design_nominal(config, dtype, memory_limit_gb))
         elapsed = time.perf_counter() - start
         if writer:
-            folder.save_npz(path, **{k: np.asarray(v) for k, v in solution._asdict().items()})
+            folder.save_npz(folder.path / "design.npz", design_hash=design_hash(config, dtype),
+                            **{k: np.asarray(v) for k, v in solution._asdict().items()})
     summary = {"status": ilqr.status_name(solution.status), "iterations": int(solution.iterations),
                "cost": float(solution.cost), "payload_mass_kg": config.nominal_mass}
     return _Designs(solution, summary, {}, elapsed, 0.0)
@@ -148,15 +188,17 @@ _SOLUTION_KEYS = tuple("solution_" + name for name in ilqr.ILQRSolution._fields)
 
 
 def _mass_designs(config, folder, dtype, writer, progress, recompute_corrupt=False,
-                  memory_limit_gb=None) -> _Designs:
-    """The per-mass designs, loaded from designs.npz in `folder` when it matches, else solved (and saved).
+                  memory_limit_gb=None, source=None) -> _Designs:
+    """The per-mass designs, loaded from designs.npz in `folder` (or `source`, `_stored_designs`) when it
+    matches, else solved (and saved).
 
     Under `jax.distributed` every process solves them (or loads them) on its
     own devices and then takes process 0's, so every device flies the
     designs that process 0 writes.
     """
     path = folder.path / "designs.npz"
-    stored = folder.read_npz(path, ("masses", "records") + _SOLUTION_KEYS, recompute_corrupt)
+    stored = _stored_designs(config, folder, "designs.npz", ("masses", "records") + _SOLUTION_KEYS, dtype,
+                             writer, source, recompute_corrupt)
     if stored is not None:
         designs = MassDesigns(jnp.asarray(stored["masses"]), _solution(stored, "solution_"))
         records, compile_s = json.loads(str(stored["records"])), 0.0
@@ -166,7 +208,8 @@ def _mass_designs(config, folder, dtype, writer, progress, recompute_corrupt=Fal
         designs, records, compile_s = solve_designs(config, dtype, progress, memory_limit_gb=memory_limit_gb)
         solve_s = time.perf_counter() - start - compile_s
         if writer:
-            folder.save_npz(path, masses=np.asarray(designs.masses), records=json.dumps(records),
+            folder.save_npz(path, design_hash=design_hash(config, dtype), masses=np.asarray(designs.masses),
+                            records=json.dumps(records),
                             **{key: np.asarray(v) for key, v in zip(_SOLUTION_KEYS, designs.solutions)})
     if jax.process_count() > 1:  # process 0's designs, bit for bit (an all-gather copies, a psum would not)
         from jax.experimental import multihost_utils
@@ -198,7 +241,8 @@ def solve_summary(runs: dict) -> dict:
 
 def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None = None, devices=None,
               dtype=None, after_chunk=None, overwrite: bool = False, recompute_corrupt: bool = False,
-              started: provenance.Started | None = None, memory_limit_gb: float | None = None) -> dict:
+              started: provenance.Started | None = None, memory_limit_gb: float | None = None,
+              design_source=None) -> dict:
     """Run (or resume) the sweep, write its files to `out_dir` and return the montecarlo.json content.
 
     Args:
@@ -219,6 +263,11 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
             settings before anything is built.
         started: `provenance.start()` of the command this sweep is part of
             (its git state is recorded); default: now.
+        design_source: the folder of another sweep whose design file
+            (design.npz, designs.npz) this one may fly instead of solving
+            its own: taken when its `design_hash` is this sweep's (the same
+            designs: only the plants' uncertainty, the runs or the
+            controllers differ), and copied into `out_dir`; else ignored.
 
     The output folder is locked while the sweep runs (by the writing
     process, `run_folder.lock`): a second sweep into it raises ValueError.
@@ -261,7 +310,8 @@ def run_sweep(config: SweepConfig, out_dir, *, progress: ProgressCallback | None
         padded = -(-chunk // len(devices)) * len(devices)
         n_chunks = -(-config.num_runs // chunk)
         solve = _robust_design if config.mode == "robust" else _mass_designs
-        designs = solve(config, folder, dtype, writer, progress, recompute_corrupt, memory_limit_gb)
+        designs = solve(config, folder, dtype, writer, progress, recompute_corrupt, memory_limit_gb,
+                        design_source)
         laws = design_controllers(config, dtype)
         names = np.asarray(config.controllers)
         run_in_mass = np.arange(config.num_runs) % config.runs_per_mass

@@ -75,6 +75,49 @@ def _resembles(rows: dict, field: str, aware_key: str, aware: str, unaware: str)
             f"{_fmt(aware_spread, 3)} m for {aware}: the paper's figure resembles {closer}")
 
 
+def _montecarlo_sections(results: dict) -> list[str]:
+    """The Monte Carlo experiments and the robustness curve (`table6.sections_markdown`)."""
+    from .table6 import sections_markdown
+
+    body = sections_markdown(results, "###")
+    if not body:
+        return []
+    return ["## Monte Carlo over payloads (Section 4.1, Table 6, Figure 12)", "",
+            "Three experiments, each beside the paper's numbers; none is the paper's own, which does not say "
+            "what it perturbed (docs/montecarlo.md, \"Table 6: what the paper states\"). table6.md holds "
+            "them with the robustness curve.", "", *body]
+
+
+def _tensions(tree, path=()):
+    """(flight path, smallest tension) of every flight record in a stage's results."""
+    if not isinstance(tree, dict):
+        return
+    if "min_tension_N" in tree and not isinstance(tree["min_tension_N"], dict):
+        yield "/".join(path), tree["min_tension_N"]
+        return
+    for key, value in tree.items():
+        yield from _tensions(value, (*path, key))
+
+
+def _tension_section(results: dict) -> list[str]:
+    """Each flight's smallest cable tension (the rigid-cable model holds while both cables pull)."""
+    rows = [(stage, flight, value) for stage in ("hover", "payload", "wind", "tracking")
+            for flight, value in _tensions(results.get(stage))]
+    if not rows:
+        return []
+    slack = [f"{stage}/{flight}" for stage, flight, value in rows if value is not None and value < 0]
+    lines = ["## Cable tension", "",
+             "The smaller cable's smallest tension over each flight, from the flown plant and wind "
+             "(`model.tension`): the model holds the cables rigid, valid only while both pull (> 0 N).", "",
+             "| stage | flight | min tension (N) |", "|---|---|---|"]
+    lines += [f"| {stage} | {flight} | {_fmt(value, 0)} |" for stage, flight, value in rows]
+    lowest = min(rows, key=lambda row: math.inf if row[2] is None else row[2])
+    verdict = (f"Slack (a cable would push): {', '.join(slack)}." if slack else
+               f"No cable goes slack; the lowest is {_fmt(lowest[2], 0)} N ({lowest[0]}/{lowest[1]}).")
+    lines += ["", verdict, ""]
+    return lines
+
+
 def report_markdown(results: dict) -> str:
     """report.md: every table and figure, ours beside the paper's, with the settings stated."""
     s = results["settings"]
@@ -186,17 +229,8 @@ def report_markdown(results: dict) -> str:
         paper_var = PAPER_TRACKING_VAR_LMC
         lines += ["", f"Paper: LMC variance {paper_var['condition1']} (condition 1) and "
                   f"{paper_var['condition2']} (condition 2); iLQR near zero.", ""]
-    if isinstance(results.get("montecarlo"), dict):
-        sweeps = results["montecarlo"]
-        titles = (("per_mass", "a design per payload (Table 6 as the paper computes it)",
-                   "montecarlo/per_mass/figure12.png"),
-                  ("robust", "one 300 kg design flown on every payload (the robustness study)",
-                   "montecarlo/robust/figure12.png"))
-        for key, title, figure in titles:
-            table = (sweeps.get(key) or {}).get("table6_markdown")
-            if table:
-                lines += [f"## Monte Carlo (Table 6, Figure 12): {title}", "", table, "",
-                          f"Figure 12: {figure}", ""]
+    lines += _montecarlo_sections(results)
+    lines += _tension_section(results)
     if results.get("failed_stages"):
         lines += ["## Failed stages", ""] + [
             f"- {name}: {results.get('errors', {}).get(name, 'skipped')}" for name in results["failed_stages"]

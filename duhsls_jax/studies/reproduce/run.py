@@ -2,14 +2,17 @@
 
 Stages (each timed, each written as soon as it is done): hover (Figures 8-10,
 Table 5), payload robustness (Figure 11), wind (Figures 13-14), trajectory
-tracking (Figures 15-19, Eq. 44), and the Monte Carlo sweep (Table 6,
-Figure 12) when requested. Settings the paper leaves open are in
+tracking (Figures 15-19, Eq. 44), each flight with its smallest cable
+tension, and, when requested, the Monte Carlo stages (`table6`: the
+exact-model sweeps, the sweeps on sampled plants, the robustness curve;
+Table 6, Figure 12). Settings the paper leaves open are in
 `ReproduceConfig` and are written into `results.json` and `report.md`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 import traceback
 from pathlib import Path
@@ -27,12 +30,15 @@ from ...model.dynamics import hover_control, hover_state
 from ...model.geometry import State
 from ...model.params import Params
 from ...model.simulation import simulate
+from ...model.tension import tension_history
+from ...model.uncertainty import load_uncertainty
 from ...model.wind import paper_wind_profiles, tabulate, with_wind
-from ...validation import horizon_steps
+from ...validation import check_count, horizon_steps
 from .. import metrics, plotting, scenarios
 from ..files import write_json, write_text
 from ..montecarlo.permass import continuation_guess
 from ..progress import ProgressCallback, notify
+from . import table6
 from .report import ANGLES, report_markdown
 
 _ANGLE_INDEX = {"eps": 2, "theta1": 3, "theta2": 4, "eta1": 5, "eta2": 6}
@@ -54,7 +60,13 @@ class ReproduceConfig:
             t >= t_s (the printed t in [0, 50] would average the 12 m start-up
             transient too; that whole-run value is reported beside it).
         gust_reading: "literal" or "smooth" (model.md).
-        montecarlo: also run the Monte Carlo sweep (Table 6).
+        montecarlo: also run the Monte Carlo stages (`table6.STAGES`).
+        montecarlo_runs_per_mass: runs per payload of every Monte Carlo sweep.
+        montecarlo_uncertainty: the sampled plants of the Monte Carlo
+            experiments 2 and 3: a preset name or a model file
+            (`model.uncertainty.load_uncertainty`).
+        robustness_spreads: the robustness curve's uniform spreads on every
+            physical parameter (fractions).
         weights: None for the paper's Q and R (F = terminal_scale * Q), or
             the diagonals {"Q": 14, "R": 4, "F": 14 floats} of other weights
             (e.g. `duhsls tune`'s tuning.json), used by the iLQR and LQR
@@ -76,6 +88,9 @@ class ReproduceConfig:
     tracking_steady_s: float = 10.0
     gust_reading: str = "literal"
     montecarlo: bool = True
+    montecarlo_runs_per_mass: int = 20
+    montecarlo_uncertainty: str = "standard"
+    robustness_spreads: tuple[float, ...] = table6.SPREADS
     weights: dict | None = None
     weights_source: str = "the paper's Q and R"
     memory_limit_gb: float | None = None
@@ -84,6 +99,15 @@ class ReproduceConfig:
         if self.weights is not None:
             check_weight_diagonals(self.weights)
         horizon_steps(self.duration, self.ts)
+        check_count("montecarlo_runs_per_mass", self.montecarlo_runs_per_mass)
+        load_uncertainty(self.montecarlo_uncertainty)  # an unknown preset or a bad file fails here
+        object.__setattr__(self, "robustness_spreads", tuple(self.robustness_spreads))
+        for spread in self.robustness_spreads:
+            if isinstance(spread, bool) or not 0 <= spread < math.inf:
+                raise ValueError(f"robustness_spreads = {self.robustness_spreads!r}: each spread must be a "
+                                 "finite fraction >= 0")
+        if len(set(self.robustness_spreads)) < len(self.robustness_spreads):
+            raise ValueError(f"robustness_spreads = {self.robustness_spreads!r} repeat a spread")
         for name in ("tracking_steady_s", "wind_window_s"):
             if not 0 <= getattr(self, name) < self.duration:
                 raise ValueError(
@@ -93,6 +117,11 @@ class ReproduceConfig:
     @property
     def steps(self) -> int:
         return horizon_steps(self.duration, self.ts)
+
+    def montecarlo_sweeps(self) -> dict[str, table6.Sweep]:
+        """Every Monte Carlo sweep of the stages, by name (`table6.sweeps` with these settings)."""
+        return table6.sweeps(duration=self.duration, ts=self.ts, runs_per_mass=self.montecarlo_runs_per_mass,
+                             uncertainty=self.montecarlo_uncertainty, spreads=self.robustness_spreads)
 
     def cost_weights(self) -> CostWeights:
         """The designs' weights: the paper's (F = terminal_scale * Q) or `weights`."""
@@ -166,10 +195,25 @@ def _policies(problem, solution, controller, params):
     }
 
 
+@jax.jit
+def _cable_minima(states, controls, params, wind, dt):
+    """Each cable's smallest tension over a flight (2,), N (`model.tension.tension_history`)."""
+    return jnp.min(tension_history(states, controls, params, wind, dt), axis=0)
+
+
 def _run(policy, x0, params, config, wind=None):
+    """A flight's arrays (`SimulationResult` fields, NumPy) and its cables' smallest tensions (2,), N."""
     run = simulate(policy, x0, params, steps=config.steps, dt=config.ts, wind=wind, method=config.integrator,
                    memory_limit_gb=config.memory_limit_gb)
-    return {key: np.asarray(value) for key, value in run._asdict().items()}
+    flight = {key: np.asarray(value) for key, value in run._asdict().items()}
+    flight["cable_minima"] = np.asarray(_cable_minima(run.states, run.controls, params, wind, config.ts))
+    return flight
+
+
+def _tension(run) -> dict:
+    """A flight's record of its cable tensions: the smallest of either cable, and each cable's, N."""
+    minima = run["cable_minima"]
+    return {"min_tension_N": float(np.min(minima)), "min_tension_per_cable_N": [float(v) for v in minima]}
 
 
 def _terminal_error(run, command):
@@ -205,7 +249,7 @@ def stage_hover(config, out, params):
             "peak_control": {"P1": u.P1, "P2": u.P2, "lambda1_deg": u.lambda1, "lambda2_deg": u.lambda2},
             "terminal_position_error_m": _terminal_error(run, command),
             "finite": bool(np.all(np.isfinite(run["states"]))),
-        }
+        } | _tension(run)
     labelled = {name.upper(): (run["times"], run["states"]) for name, run in runs.items()}
     reference = (runs["ilqr"]["times"], np.asarray(problem.reference))
     plotting.compare_states_figure(
@@ -267,7 +311,7 @@ def stage_payload(config, out, design):
             name: {
                 "terminal_position_error_m": _terminal_error(r, scenarios.HOVER_COMMAND),
                 "finite": bool(np.all(np.isfinite(r["states"]))),
-            }
+            } | _tension(r)
             for name, r in (("ilqr", run), ("ilqr_aware", aware_run))
         }
         result[str(mass)]["ilqr_aware"]["design"] = _design_summary(aware)
@@ -298,7 +342,7 @@ def _wind_errors(config, run) -> dict:
         "theta1_ss_error_percent": th.relative_percent,
         "terminal_position_error_m": _terminal_error(run, scenarios.HOVER_COMMAND),
         "finite": bool(np.all(np.isfinite(run["states"]))),
-    }
+    } | _tension(run)
 
 
 def stage_wind(config, out, design):
@@ -362,7 +406,7 @@ def stage_tracking(config, out, params):
                 "e_ss_whole_run_m": whole.mean,
                 "var_ss_whole_run_m2": whole.variance,
                 "finite": bool(np.all(np.isfinite(run["states"]))),
-            }
+            } | _tension(run)
             errors[f"{c.upper()} {condition}"] = (run["times"], e)
         labelled = {c.upper(): (run["times"], run["states"]) for c, run in runs.items()}
         plotting.trajectory_figure(
@@ -418,22 +462,52 @@ def _settings(config: ReproduceConfig) -> dict:
         "table5_kappa": "metrics.table5_peaks: |angle| at the last significant peak of the deviation "
         "from the final value (10 % of the largest peak after the first crossing)",
         "tracking_e_ss": f"Eq. (44) over t >= t_s = {config.tracking_steady_s} s (whole run beside it)",
+        "min_tension_N": "the smaller cable's smallest tension over each flight, from the flown plant and "
+                         "wind (model.tension; < 0: a cable would have to push, the rigid-cable model fails)",
+        "montecarlo_runs_per_mass": config.montecarlo_runs_per_mass,
+        "montecarlo_uncertainty": config.montecarlo_uncertainty,
+        "robustness_spreads": list(config.robustness_spreads),
     }
 
 
 def montecarlo_results(reports: dict) -> dict:
-    """results.json's "montecarlo": {"per_mass", "robust"} sweep reports, each with its Table 6 markdown.
+    """results.json's "montecarlo": the exact-model sweeps' reports {"per_mass", "robust"}, each with its
+    Table 6 rows as markdown.
 
-    Table 6 as the paper computes it comes from the per-mass sweep (a design
-    that knows its payload); the robust sweep (one 300 kg design flown on
-    every payload) is the robustness study beside it. The robust report's
-    keys also stay at the top level, where they were before the per-mass
-    sweep existed (CHANGELOG: to be removed in the next version).
+    The per-mass sweep is experiment 1, the exact-model floor (`table6`);
+    the robust sweep (one 300 kg design flown on every payload's exact
+    plant) is the payload-only robustness study beside it. The robust
+    report's keys also stay at the top level, where they were before the
+    per-mass sweep existed (CHANGELOG: to be removed in the next version).
     """
-    from ..montecarlo import table6_markdown
-
-    tables = {mode: report | {"table6_markdown": table6_markdown(report)} for mode, report in reports.items()}
+    tables = {mode: table6.with_table6(report) for mode, report in reports.items()}
     return tables.get("robust", {}) | {"per_mass": tables.get("per-mass"), "robust": tables.get("robust")}
+
+
+def _montecarlo_stage(stage, planned, out, figures, runner, results) -> dict:
+    """One Monte Carlo stage: its sweeps (`table6.Sweep.stage`), each run or resumed by `runner`.
+
+    Records each sweep's folder, design source and plants in
+    results["montecarlo_sweeps"]; returns the stage's results.json entry.
+    """
+    reports = {}
+    for name in (name for name, sweep in planned.items() if sweep.stage == stage):
+        sweep = planned[name]
+        source = None if sweep.design_source is None else out / sweep.design_source
+        reports[name] = runner(sweep.config, out / sweep.folder, source)
+        results.setdefault("montecarlo_sweeps", {})[name] = {
+            "folder": sweep.folder, "design_source": sweep.design_source, "mode": sweep.config.mode,
+            "masses": len(sweep.config.masses), "runs": sweep.config.num_runs,
+            "timing_s": reports[name]["timing_s"]}
+    if stage == "montecarlo":
+        return montecarlo_results({"per-mass": reports["per_mass"], "robust": reports["robust"]})
+    if stage == "montecarlo_uncertain":
+        return {name: table6.with_table6(report) for name, report in reports.items()}
+    spreads = {planned[name].spread: name for name in reports}
+    curve = table6.robustness_curve({s: reports[n] for s, n in spreads.items()},
+                                    {s: planned[n].folder for s, n in spreads.items()})
+    table6.curve_figure(curve, figures / "robustness_curve.png")
+    return curve
 
 
 def run_reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, montecarlo_runner=None,
@@ -444,8 +518,11 @@ def run_reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, monte
     Args:
         out_dir: output folder (created); figures go to out_dir/figures.
         config: settings.
-        montecarlo_runner: `f(out_dir) -> dict` for the sweep stage (`montecarlo_results` of
-            the sweeps), or None.
+        montecarlo_runner: `f(sweep_config, folder, design_source) -> dict`, which runs
+            or resumes one Monte Carlo sweep in `folder` and returns its
+            montecarlo.json content (`montecarlo.run_sweep`, `design_source`
+            passed on), for the Monte Carlo stages (`table6`); None: no
+            Monte Carlo.
         progress: called with a `ProgressEvent` as each stage starts and ends.
         started: `provenance.start()` of the calling command (default: now);
             results.json's `provenance` block is finished at each save.
@@ -462,6 +539,9 @@ def run_reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, monte
 
     def save():
         results["provenance"] = provenance.finish(started, output_dir=out)
+        if any(stage in results for stage in table6.STAGES):
+            results["table6"] = table6.experiment_records(results)
+            write_text(out / "table6.md", table6.table6_document(results))
         write_json(out / "results.json", results)
         write_text(out / "report.md", report_markdown(results))
 
@@ -473,7 +553,10 @@ def run_reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, monte
         ("tracking", lambda: stage_tracking(config, figures, params)),
     ]
     if config.montecarlo and montecarlo_runner is not None:
-        stages.append(("montecarlo", lambda: montecarlo_runner(out / "montecarlo")))
+        planned = config.montecarlo_sweeps()
+        stages += [(stage, lambda stage=stage: _montecarlo_stage(stage, planned, out, figures,
+                                                                 montecarlo_runner, results))
+                   for stage in table6.STAGES if any(sweep.stage == stage for sweep in planned.values())]
     for index, (name, stage) in enumerate(stages):
         if name in ("payload", "wind") and design is None:
             results["failed_stages"].append(name)
