@@ -4,10 +4,12 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from duhsls_jax import cli
 from duhsls_jax.studies.reproduce import report as reproduce_report
+from duhsls_jax.studies.reproduce import table6
 
 DATA = Path(__file__).parent / "data"
 
@@ -62,3 +64,97 @@ def test_quick_reproduce_writes_every_key(tmp_path):
     assert {"fig08_hover_position_swing.png", "fig10_hover_controls.png", "fig11_payload.png",
             "fig11_payload_aware.png", "fig13_wind_aware.png", "fig19_tracking_error.png"} <= figures
     assert "the paper's figure resembles" in report and "wind-aware design" in report
+    # The Monte Carlo stages: the three experiments and the curve, each sweep in its folder, the sweeps on
+    # sampled plants flying the exact sweeps' designs; every flight's smallest cable tension.
+    assert {"montecarlo", "montecarlo_uncertain", "robustness_curve"} <= set(on_disk["timing_s"])
+    assert set(on_disk["table6"]) == {"exact_floor", "per_mass_uncertain", "nominal_uncertain"}
+    for name, sweep in on_disk["montecarlo_sweeps"].items():
+        assert (tmp_path / sweep["folder"] / "montecarlo.json").exists(), name
+        if sweep["design_source"] is not None:
+            assert sweep["timing_s"]["design"] == 0.0, name
+    assert [p["spread"] for p in on_disk["robustness_curve"]["points"]] == list(table6.SPREADS)
+    assert (tmp_path / "figures" / "robustness_curve.png").exists()
+    assert "Experiment 3: the one 300 kg design, sampled plants" in (tmp_path / "table6.md").read_text()
+    assert on_disk["hover"]["ilqr"]["min_tension_N"] > 0
+    assert on_disk["wind"]["gust"]["ilqr"]["min_tension_N"] > 0
+    assert "## Cable tension" in report and "Robustness curve" in report
+
+
+def _report(mass, mean, std, status="stable"):
+    """A sweep report holding one mass (the fields the reproduce tables read)."""
+    stats = {"mean": mean, "std": std, "ci95_low": mean - std, "ci95_high": mean + std}
+    return {"masses": {f"{mass:g}": {"position_error_m": stats, "theta1_error_deg": stats, "status": status,
+                                     "min_tension_N": {"min": 1000.0}, "runs": 20,
+                                     "failures": {"not_stable": {"count": 0, "upper_bound_95": 0.139}}}}}
+
+
+def test_the_robustness_curve_says_where_the_papers_error_appears():
+    means = {0.0: 1e-7, 0.001: 0.01, 0.002: 0.02, 0.005: 0.05, 0.01: 0.1}
+    reports = {s: _report(300.0, m, 0.5 * m) for s, m in means.items()}
+    folders = {s: f"montecarlo/spread/{table6.spread_label(s)}" for s in means}
+    curve = table6.robustness_curve(reports, folders)
+    assert [p["spread"] for p in curve["points"]] == sorted(means)
+    assert curve["paper"]["position_error_m"] == {"mean": 0.042, "std": 0.007, "ci95_low": 0.039,
+                                                  "ci95_high": 0.045}
+    assert curve["within_paper_ci"] == []  # 0.02 and 0.05 m straddle [0.039, 0.045]
+    assert curve["paper_mean_at_spread"] == pytest.approx(0.002 + 0.003 * 22 / 30)  # 0.02 -> 0.05 m
+    assert curve["points"][3]["over_paper"] == pytest.approx(0.05 / 0.042)
+    text = table6.curve_markdown(curve)
+    assert "| 0.5 % | 0.05 ± 0.025 | [0.025, 0.075] | 1.19 | 0.50 |" in text
+    assert "rises through the paper's 0.042 m at about 0.42 % spread" in text
+    above = table6.robustness_curve({0.0: _report(300.0, 11.0, 0.2), 0.01: _report(300.0, 0.04, 0.01)},
+                                    {0.0: "x", 0.01: "y"})
+    assert above["within_paper_ci"] == [0.01] and above["paper_mean_at_spread"] is None
+    assert "is around the paper's" in table6.curve_markdown(above)
+    below = table6.curve_markdown(table6.robustness_curve({0.0: _report(300.0, 1e-7, 1e-8)}, {0.0: "x"}))
+    assert "below the paper's 0.042 m at every spread; within the paper's 95 % CI at: no spread." in below
+
+
+def test_the_sweeps_on_sampled_plants_fly_the_exact_sweeps_designs():
+    # Every sweep with a design source shares its design hash (so it solves nothing), and the experiments'
+    # text never calls a sweep the paper's own Table 6.
+    from duhsls_jax.studies.montecarlo.run import design_hash
+
+    sweeps = table6.sweeps(duration=1.0, ts=0.1, runs_per_mass=2)
+    folders = {s.folder: s for s in sweeps.values()}
+    assert set(table6.STAGES) == {s.stage for s in sweeps.values()}
+    for name, sweep in sweeps.items():
+        if sweep.design_source is not None:
+            source = folders[sweep.design_source]
+            assert source.stage == "montecarlo", name
+            assert design_hash(sweep.config, np.float64) == design_hash(source.config, np.float64), name
+    assert [s.spread for s in sweeps.values() if s.stage == "robustness_curve"] == list(table6.SPREADS)
+    results = {"montecarlo": {"per_mass": {"table6_markdown": "rows 1"},
+                              "robust": {"table6_markdown": "rows 0"}},
+               "montecarlo_uncertain": {"per_mass_uncertain": {"table6_markdown": "rows 2"},
+                                        "nominal_uncertain": {"table6_markdown": "rows 3"}}}
+    document = table6.table6_document(results)
+    assert [line for line in document.splitlines() if line.startswith("rows")] == \
+        ["rows 1", "rows 0", "rows 2", "rows 3"]
+    for text in (document, reproduce_report.report_markdown(results | {"settings": {"drag": {
+            k: 1 for k in ("Cd", "rho", "S1", "S2", "S3")}}, "timing_s": {}})):
+        assert "the paper's table 6" not in text.lower().replace("beside the paper's table 6", "")
+
+
+@pytest.mark.slow
+def test_each_flight_records_its_smallest_cable_tension():
+    # The reproduce stages' flights against `tension_history` on the same flight, in a gust (a wind that
+    # `tension_history` samples at the step times; still air is the Monte Carlo's, tests/test_tension.py).
+    import jax.numpy as jnp
+
+    import duhsls_jax as dj
+    from duhsls_jax.model.simulation import zero_order_hold_policy
+    from duhsls_jax.model.tension import tension_history
+    from duhsls_jax.model.wind import gust_wind
+    from duhsls_jax.studies.reproduce import run as reproduce_run
+
+    config = reproduce_run.ReproduceConfig(duration=0.5, ts=0.05, wind_window_s=0.1, tracking_steady_s=0.1)
+    params = dj.Params()
+    policy = zero_order_hold_policy(jnp.tile(dj.hover_control(params), (config.steps, 1)))
+    wind = gust_wind()
+    flight = reproduce_run._run(policy, dj.hover_state().at[3].set(0.1), params, config, wind)
+    tension = tension_history(jnp.asarray(flight["states"]), jnp.asarray(flight["controls"]), params, wind,
+                              config.ts)
+    np.testing.assert_allclose(flight["cable_minima"], np.min(np.asarray(tension), axis=0), rtol=1e-12)
+    record = reproduce_run._tension(flight)
+    assert record["min_tension_N"] == min(record["min_tension_per_cable_N"]) > 0

@@ -3,6 +3,10 @@
 import dataclasses
 import json
 import math
+import os
+import subprocess
+import sys
+import textwrap
 
 import jax.numpy as jnp
 import numpy as np
@@ -278,3 +282,53 @@ def test_a_new_spread_runs_the_compiled_batch_again():
                                             for name in U.PHYSICAL_PARAMETERS})
     mc.evaluate_runs(dataclasses.replace(config, uncertainty=normal), states, masses, design=design)
     assert len(batch.COMPILED_BATCHES) == programs + 1
+
+
+def test_a_sweep_on_sampled_plants_flies_the_exact_sweeps_design(uncertain, sweep, tmp_path):
+    # The design hash leaves out the plants, the runs and the controllers, and keeps what shapes a design.
+    from duhsls_jax.studies.montecarlo.run import design_hash
+
+    exact = mc.SweepConfig(**TINY)
+    assert design_hash(uncertain, np.float64) == design_hash(dataclasses.replace(exact, runs_per_mass=9),
+                                                             np.float64)
+    for changed in (dict(tolerance=1e-8), dict(nominal_mass=310.0), dict(mode="per-mass")):
+        other = dataclasses.replace(exact, **changed)
+        assert design_hash(other, np.float64) != design_hash(exact, np.float64), changed
+    _, source = sweep  # its design.npz: the sampled sweep's own, solved
+    report = mc.run_sweep(dataclasses.replace(uncertain, seed=1), tmp_path, design_source=source)
+    assert report["timing_s"]["design"] == 0.0
+    mine, theirs = np.load(tmp_path / "design.npz"), np.load(source / "design.npz")
+    for name in ilqr.ILQRSolution._fields + ("design_hash",):
+        np.testing.assert_array_equal(mine[name], theirs[name], err_msg=name)
+    assert str(mine["settings_hash"]) != str(theirs["settings_hash"])  # copied under this sweep's own hash
+
+
+def test_the_draws_are_the_same_on_one_and_two_devices(tmp_path):
+    # A fresh process with 2 CPU devices flies 3 sampled runs (padded to 4 on two devices) on one device
+    # and on two: the draws bit for bit, the flights to rounding.
+    config = TINY | dict(runs_per_mass=3, chunk_size=3)
+    script = textwrap.dedent(f"""
+        import jax
+        jax.config.update("jax_enable_x64", True)
+        jax.config.update("jax_num_cpu_devices", 2)
+        import numpy as np
+        from duhsls_jax.model import uncertainty as U
+        from duhsls_jax.studies import montecarlo as mc
+        config = mc.SweepConfig(**{config!r}, uncertainty=U.load_uncertainty("standard"))
+        design = mc.design_nominal(config)
+        states, masses = mc.initial_states(config), mc.run_masses(config)
+        runs = [mc.evaluate_runs(config, states, masses, design=design, devices=jax.devices()[:n])
+                for n in (1, 2)]
+        np.savez({str(tmp_path / "runs.npz")!r}, **{{f"{{n}}_{{k}}": v for n, r in zip((1, 2), runs)
+                                                    for k, v in r.items()}})
+    """)
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,
+                            timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    runs = np.load(tmp_path / "runs.npz")
+    for key in ("plant", "mean_wind_m_s"):
+        np.testing.assert_array_equal(runs[f"1_{key}"], runs[f"2_{key}"], err_msg=key)
+    for key in mc.RunMetrics._fields:
+        np.testing.assert_allclose(np.asarray(runs[f"1_{key}"], float), np.asarray(runs[f"2_{key}"], float),
+                                   rtol=1e-12, atol=1e-12, err_msg=key)

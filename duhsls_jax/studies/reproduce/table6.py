@@ -159,19 +159,22 @@ def robustness_curve(reports: dict[float, dict], folders: dict[float, str], mass
         "theta1_error_deg"}: the paper's mean, std, CI at that mass), "points"
         (per spread, ascending: spread, sweep, the per-mass statistics of e_p
         and theta1, std_over_mean of e_p, min_tension_N, status, not_stable,
-        runs), "reaches_paper_ci" (the smallest spread whose mean e_p is at
-        least the paper's CI low, or None), "paper_mean_at_spread" (the
-        spread at which our mean e_p equals the paper's mean, linear between
-        the two spreads that bracket it, or None)}.
+        runs, over_paper: our mean e_p over the paper's), "within_paper_ci"
+        (the spreads whose mean e_p lies in the paper's 95 % CI),
+        "paper_mean_at_spread" (the spread at which our mean e_p rises
+        through the paper's mean, linear between the two spreads that
+        bracket it, or None)}.
     """
     points = [_point(s, reports[s], mass, folders[s]) for s in sorted(reports)]
     paper = {name: _paper(name, mass) for name in _PAPER}
     target = paper["position_error_m"]
     means = [p["position_error_m"]["mean"] for p in points]
-    reaches = crossing = None
+    within, crossing = [], None
     if target is not None:
-        reaches = next((p["spread"] for p, m in zip(points, means)
-                        if m is not None and m >= target["ci95_low"]), None)
+        for point, mean in zip(points, means):
+            point["over_paper"] = None if mean is None else mean / target["mean"]
+        within = [p["spread"] for p, m in zip(points, means)
+                  if m is not None and target["ci95_low"] <= m <= target["ci95_high"]]
         for a, b, ma, mb in zip(points, points[1:], means, means[1:]):
             if ma is not None and mb is not None and ma < target["mean"] <= mb:
                 share = (target["mean"] - ma) / (mb - ma)
@@ -181,7 +184,7 @@ def robustness_curve(reports: dict[float, dict], folders: dict[float, str], mass
             "model": "uniform +-spread on every physical parameter (model.uncertainty.parameter_spread, "
                      "duhsls montecarlo --param-spread), the one 300 kg design, initial offsets as in every "
                      "sweep",
-            "paper": paper, "points": points, "reaches_paper_ci": reaches, "paper_mean_at_spread": crossing}
+            "paper": paper, "points": points, "within_paper_ci": within, "paper_mean_at_spread": crossing}
 
 
 def _g(value, spec=".3g") -> str:
@@ -192,13 +195,14 @@ def _g(value, spec=".3g") -> str:
 def curve_markdown(curve: dict) -> str:
     """The robustness curve as a table, ours beside the paper's, and the spread where they meet."""
     paper = curve["paper"]["position_error_m"]
-    lines = ["| spread (uniform, every parameter) | e_p ours (m) | 95 % CI ours | sigma / mu "
+    lines = ["| spread (uniform, every parameter) | e_p ours (m) | 95 % CI ours | ours / paper | sigma / mu "
              "| theta1 ours (deg) | min tension (N) | status | not stable (95 % bound) |",
-             "|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|"]
     for p in curve["points"]:
         e, th, failed = p["position_error_m"], p["theta1_error_deg"], p["not_stable"]
         lines.append(f"| {100 * p['spread']:g} % | {_g(e['mean'])} ± {_g(e['std'])} | "
-                     f"[{_g(e['ci95_low'])}, {_g(e['ci95_high'])}] | {_g(p['std_over_mean'], '.2f')} | "
+                     f"[{_g(e['ci95_low'])}, {_g(e['ci95_high'])}] | {_g(p.get('over_paper'), '.3g')} | "
+                     f"{_g(p['std_over_mean'], '.2f')} | "
                      f"{_g(th['mean'])} | {_g(p['min_tension_N'], '.4g')} | {p['status']} | "
                      f"{failed['count']} of {p['runs']} (<= {100 * failed['upper_bound_95']:.3g} %) |")
     mass = curve["payload_mass_kg"]
@@ -206,12 +210,18 @@ def curve_markdown(curve: dict) -> str:
         lines.append(f"\nPaper at {mass:g} kg: e_p {paper['mean']:g} ± {paper['std']:g} m, CI "
                      f"[{paper['ci95_low']:g}, {paper['ci95_high']:g}] (sigma / mu "
                      f"{paper['std'] / paper['mean']:.2f}).")
-    reaches, crossing = curve["reaches_paper_ci"], curve["paper_mean_at_spread"]
-    lines.append("\n" + ("Our mean e_p stays below the paper's CI at every spread." if reaches is None else
-                         f"Our mean e_p first reaches the paper's CI at {100 * reaches:g} % spread")
-                 + ("" if crossing is None else
-                    f"; it equals the paper's mean at about {100 * crossing:.2g} % (linear between the "
-                    "bracketing spreads)") + ".")
+    within, crossing = curve["within_paper_ci"], curve["paper_mean_at_spread"]
+    means = [m for m in (p["position_error_m"]["mean"] for p in curve["points"]) if m is not None]
+    if paper is not None and crossing is not None:
+        said = (f"Our mean e_p rises through the paper's {paper['mean']:g} m at about {100 * crossing:.2g} % "
+                "spread (linear between the bracketing spreads)")
+    elif paper is not None and means:
+        side = "above" if min(means) > paper["mean"] else "below" if max(means) < paper["mean"] else "around"
+        said = f"Our mean e_p is {side} the paper's {paper['mean']:g} m at every spread"
+    else:
+        said = "No spread to compare"
+    inside = ", ".join(f"{100 * s:g} %" for s in within)
+    lines.append(f"\n{said}; within the paper's 95 % CI at: {inside or 'no spread'}.")
     lines.append(f"\nOurs: {curve['model']}; {mass:g} kg.")
     return "\n".join(lines)
 
@@ -276,7 +286,7 @@ def table6_document(results: dict) -> str:
     return "\n".join(["# Monte Carlo over payloads: experiments beside the paper's Table 6", "",
                       "The paper's numbers are in the 'paper' columns; no experiment is the paper's own "
                       "(what it states and leaves out: docs/montecarlo.md).", "",
-                      *sections_markdown(results)])
+                      *sections_markdown(results)]).rstrip("\n") + "\n"
 
 
 def _sweep_reports(results: dict) -> dict:
