@@ -820,19 +820,77 @@ def reproduce_results() -> str:
                        f"{PAPER_TRACKING_VAR_LMC['condition2']})" if c == "lmc" else "")
         rows.append([f"tracking e_ss, condition 1 / 2, {c}", f"{ours[0]:.3f} / {ours[1]:.3f} m{extra}",
                      f"{paper[0]} / {paper[1]} m{paper_extra}"])
-    table6 = (200.0, 300.0, 400.0, 500.0, 510.0)
-    for report, what in ((per_mass, "a design per payload (exact model)"),
-                         (robust, "one 300 kg design (exact model)")):
-        errors = [report["masses"][f"{m:g}"]["position_error_m"]["mean"] for m in table6]
-        statuses = " / ".join(report["masses"][f"{m:g}"]["status"] for m in table6)
+    sampled = results.get("montecarlo_uncertain") or {}
+    sweeps = [(per_mass, "experiment 1, a design per payload, exact plant"),
+              (robust, "one 300 kg design, exact plant")]
+    sweeps += [(sampled[key], what) for key, what in (
+        ("per_mass_uncertain", "experiment 2, a design per payload, sampled plants"),
+        ("nominal_uncertain", "experiment 3, one 300 kg design, sampled plants")) if key in sampled]
+    for report, what in sweeps:
+        errors = [report["masses"][f"{m:g}"]["position_error_m"]["mean"] for m in TABLE6_MASSES]
+        statuses = " / ".join(report["masses"][f"{m:g}"]["status"] for m in TABLE6_MASSES)
         rows.append([f"Table 6 e_p, {what}, 200 / 300 / 400 / 500 / 510 kg",
                      " / ".join(sig(e, 2) for e in errors) + f" m ({statuses})",
-                     " / ".join(f"{paper_table6[m][0]:g}" for m in table6)
+                     " / ".join(f"{paper_table6[m][0]:g}" for m in TABLE6_MASSES)
                      + " m, stable, marginal at 510 kg"])
+    curve = results.get("robustness_curve")
+    if curve:
+        crossing = curve["paper_mean_at_spread"]
+        rows.append(["robustness curve, 300 kg design at 300 kg: parameter spread where our mean e_p "
+                     "rises through the paper's",
+                     "not within the spreads flown" if crossing is None else f"about {100 * crossing:.2g} %",
+                     "0.042 m (a spread it does not state)"])
     lines = table(["result", "ours", "paper"], rows)
+    named = "{per_mass,robust" + (",per_mass_uncertain,nominal_uncertain" if sampled else "") + "}"
     lines += ["", "Source: `benchmarks/results/reproduce/results.json` (`hover`, `payload`, `wind`, "
-              "`tracking`) and `montecarlo/{per_mass,robust}/montecarlo.json` "
-              f"(`masses.*.position_error_m.mean`, `.status`). Run: {run_of(results)}."]
+              "`tracking`" + (", `robustness_curve`" if curve else "") + f") and `montecarlo/{named}/"
+              "montecarlo.json` (`masses.*.position_error_m.mean`, `.status`). "
+              f"Run: {run_of(results)}."]
+    return "\n".join(lines)
+
+
+TABLE6_MASSES = (200.0, 300.0, 400.0, 500.0, 510.0)
+
+
+def montecarlo_experiments() -> str:
+    """docs/montecarlo.md's experiments: e_p at Table 6's masses in each, and the robustness curve."""
+    from duhsls_jax.studies.montecarlo import METRICS
+
+    results = load(REPRODUCE_FILES[0])
+    if "montecarlo_uncertain" not in results or "robustness_curve" not in results:
+        raise Missing(f"{REPRODUCE_FILES[0]} holds no Monte Carlo experiments on sampled plants")
+    paper = next(m for m in METRICS if m.name == "position_error_m").table6.paper
+    exact, sampled = results["montecarlo"], results["montecarlo_uncertain"]
+    reports = {"1. a design per payload, exact plant": exact["per_mass"],
+               "beside 1: one 300 kg design, exact plant": exact["robust"],
+               "2. a design per payload, sampled plants": sampled["per_mass_uncertain"],
+               "3. one 300 kg design, sampled plants": sampled["nominal_uncertain"]}
+
+    def cell(row):
+        if row is None:
+            return "-"
+        e = row["position_error_m"]
+        return f"{sig(e['mean'], 2)} ± {sig(e['std'], 2)} ({row['status']})"
+
+    rows = [[name, *(cell(report["masses"].get(f"{m:g}")) for m in TABLE6_MASSES)]
+            for name, report in reports.items()]
+    rows.append(["the paper", *(f"{paper[m][0]:g} ± {paper[m][1]:g}" for m in TABLE6_MASSES)])
+    lines = ["e_p (m), mean ± std over the runs of each mass (status):", ""]
+    lines += table(["experiment", *(f"{m:g} kg" for m in TABLE6_MASSES)], rows)
+    curve = results["robustness_curve"]
+    rows = [[f"{100 * p['spread']:g} %", f"{sig(p['position_error_m']['mean'], 2)} ± "
+             f"{sig(p['position_error_m']['std'], 2)}", sig(p["over_paper"], 3),
+             sig(p["std_over_mean"], 2), p["status"]] for p in curve["points"]]
+    crossing = curve["paper_mean_at_spread"]
+    lines += ["", f"Robustness curve, the 300 kg design at {curve['payload_mass_kg']:g} kg, uniform spread "
+              "on every physical parameter (the paper: 0.042 ± 0.007 m, sigma / mu 0.17):", ""]
+    lines += table(["spread", "e_p (m)", "ours / paper", "sigma / mu", "status"], rows)
+    lines += ["", ("Our mean e_p rises through the paper's at about "
+                   f"{100 * crossing:.2g} % spread." if crossing is not None else
+                   "Our mean e_p does not rise through the paper's within the spreads flown."),
+              "", "Source: `benchmarks/results/reproduce/results.json` (`montecarlo.{per_mass,robust}`, "
+              "`montecarlo_uncertain.*`: `masses.*.position_error_m`, `.status`; `robustness_curve.points`, "
+              f"`.paper_mean_at_spread`). Run: {run_of(results)}."]
     return "\n".join(lines)
 
 
@@ -936,6 +994,7 @@ BLOCKS = (
     Block("docs/performance.md", "peer-gradients", performance_peer_gradients),
     Block("docs/performance.md", "parts", performance_parts),
     Block("docs/montecarlo.md", "sweeps", montecarlo_sweeps),
+    Block("docs/montecarlo.md", "experiments", montecarlo_experiments),
     Block("docs/reproduce.md", "results", reproduce_results),
     Block("docs/reproduce.md", "timing", reproduce_timing),
     Block("docs/tuning.md", "heldout", tuning_heldout),

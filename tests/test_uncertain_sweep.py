@@ -303,10 +303,11 @@ def test_a_sweep_on_sampled_plants_flies_the_exact_sweeps_design(uncertain, swee
     assert str(mine["settings_hash"]) != str(theirs["settings_hash"])  # copied under this sweep's own hash
 
 
+@pytest.mark.slow
 def test_the_draws_are_the_same_on_one_and_two_devices(tmp_path):
     # A fresh process with 2 CPU devices flies 3 sampled runs (padded to 4 on two devices) on one device
-    # and on two: the draws bit for bit, the flights to rounding.
-    config = TINY | dict(runs_per_mass=3, chunk_size=3)
+    # and on two: the draws bit for bit, the flights to rounding. Euler steps: cheaper to compile.
+    config = TINY | dict(runs_per_mass=3, chunk_size=3, integrator="euler")
     script = textwrap.dedent(f"""
         import jax
         jax.config.update("jax_enable_x64", True)
