@@ -28,7 +28,9 @@ JAX computes anything (`duhsls montecarlo --devices N` does this).
 Outputs in the output directory: `chunks/chunk_NNNN.npz` (per-run metrics,
 written as each chunk finishes, with a settings hash; a rerun skips the
 chunks that match and recomputes the rest), `design.npz` (robust mode) or
-`designs.npz` (per-mass and redesign modes), with the settings hash, `montecarlo.json` (see
+`designs.npz` (per-mass and redesign modes), with the settings hash and the
+design hash (`design_hash`: another sweep with the same designs may fly
+them, `run_sweep`'s `design_source`), `montecarlo.json` (see
 `run_sweep`), `montecarlo_runs.csv`, `figure12.png` and `table6.md`
 (`report`: verdicts, statistics, Table 6, Figure 12), and `.lock`, held by
 the sweep that writes into the folder (`run_folder`).
