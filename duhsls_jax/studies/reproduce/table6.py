@@ -247,6 +247,9 @@ def curve_figure(curve: dict, path) -> Path:
         ax.axhspan(paper["ci95_low"], paper["ci95_high"], color="C3", alpha=0.25)
         ax.axhline(paper["mean"], color="C3", lw=1, label=f"paper, {paper['mean']:g} m (95 % CI)")
     ax.set_xscale("symlog", linthresh=0.1)  # 0 % and 0.1-10 % on one axis
+    ax.set_xlim(left=0.0)
+    ax.set_xticks(x, [f"{v:g}" for v in x])
+    ax.minorticks_off()
     ax.set_yscale("log", nonpositive="clip")
     ax.set_xlabel("uniform spread on every physical parameter (%)")
     ax.set_ylabel("terminal position error e_p (m)")
