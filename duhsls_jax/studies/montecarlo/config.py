@@ -6,7 +6,7 @@ seeded with (seed, m in g, j), so a run's disturbance depends on nothing
 else (not on the mass grid, the chunking or the device count).
 
 Modes:
-- "robust" (default, the paper's robustness test): one iLQR design for the
+- "robust" (default: the one nominal design the paper describes): one iLQR design for the
   nominal payload (300 kg) from the nominal initial state; every run drives a
   plant with its own payload mass and initial disturbance with that design's
   feedback law u = u* + K (x - x*).
