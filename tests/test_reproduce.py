@@ -158,3 +158,17 @@ def test_each_flight_records_its_smallest_cable_tension():
     np.testing.assert_allclose(flight["cable_minima"], np.min(np.asarray(tension), axis=0), rtol=1e-12)
     record = reproduce_run._tension(flight)
     assert record["min_tension_N"] == min(record["min_tension_per_cable_N"]) > 0
+
+
+def test_bad_monte_carlo_settings_are_refused_before_any_stage(tmp_path, capsys):
+    from duhsls_jax.studies.reproduce import ReproduceConfig
+
+    assert cli.main(["reproduce", "--montecarlo-uncertainty", "robustest", "--out", str(tmp_path)]) == 2
+    assert ("argument --montecarlo-uncertainty: uncertainty 'robustest' is neither a preset (none, standard) "
+            "nor a file") in capsys.readouterr().err
+    assert not (tmp_path / "results.json").exists()
+    for spreads, match in (((0.01, -0.1), "each spread must be a finite fraction >= 0"),
+                           ((0.01, math.nan), "each spread must be a finite fraction >= 0"),
+                           ((0.01, 0.01), "repeat a spread")):
+        with pytest.raises(ValueError, match=match):
+            ReproduceConfig(robustness_spreads=spreads)

@@ -21,7 +21,8 @@ def add_parser(sub) -> None:
     rep.add_argument("--skip-montecarlo", action="store_true", help="leave out the Monte Carlo stages")
     rep.add_argument("--montecarlo-runs-per-mass", type=count, default=d.montecarlo_runs_per_mass,
                      help="runs per payload of every Monte Carlo sweep (default %(default)s)")
-    rep.add_argument("--montecarlo-uncertainty", default=d.montecarlo_uncertainty, metavar="NAME|FILE",
+    rep.add_argument("--montecarlo-uncertainty", type=_uncertainty, default=d.montecarlo_uncertainty,
+                     metavar="NAME|FILE",
                      help="the sampled plants of the Monte Carlo experiments 2 and 3: a preset "
                           f"({', '.join(PRESETS)}) or a model file (default %(default)s)")
     rep.add_argument("--devices", type=count, default=2, help="CPU cores exposed as XLA devices")
@@ -56,8 +57,7 @@ def run(args, progress) -> int:
                                      montecarlo_runs_per_mass=args.montecarlo_runs_per_mass,
                                      montecarlo_uncertainty=args.montecarlo_uncertainty, **overrides)
     except ValueError as error:
-        raise ValueError(f"--duration {config.duration:g} s, --ts {config.ts:g} s, --montecarlo-uncertainty "
-                         f"{args.montecarlo_uncertainty}: {error}") from None
+        raise ValueError(f"--duration {config.duration:g} s, --ts {config.ts:g} s: {error}") from None
     # Checked before any stage runs, from the settings alone: a bad setting fails in the first second.
     horizon = f"--duration {config.duration:g} s at --ts {config.ts:g} s: "
     check_solve_memory(config.steps, np.float64, args.memory_limit_gb, what=horizon)
@@ -84,6 +84,19 @@ def run(args, progress) -> int:
         return FAILED
     say(f"wrote {args.out}/report.md, results.json and figures/ in {results['timing_s']['total']:.0f} s")
     return OK
+
+
+def _uncertainty(text: str) -> str:
+    """argparse type of --montecarlo-uncertainty: a preset name or a model file, checked (no JAX work)."""
+    import argparse
+
+    from ..model.uncertainty import load_uncertainty
+
+    try:
+        load_uncertainty(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+    return text
 
 
 def _tuned_weights(path) -> dict:

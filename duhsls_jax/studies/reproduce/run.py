@@ -487,8 +487,8 @@ def montecarlo_results(reports: dict) -> dict:
 def _montecarlo_stage(stage, planned, out, figures, runner, results) -> dict:
     """One Monte Carlo stage: its sweeps (`table6.Sweep.stage`), each run or resumed by `runner`.
 
-    Records each sweep's folder, design source and plants in
-    results["montecarlo_sweeps"]; returns the stage's results.json entry.
+    Records each sweep's folder, design source, mode, size and `timing_s`
+    in results["montecarlo_sweeps"]; returns the stage's results.json entry.
     """
     reports = {}
     for name in (name for name, sweep in planned.items() if sweep.stage == stage):
