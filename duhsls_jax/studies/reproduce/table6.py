@@ -294,15 +294,10 @@ def table6_document(results: dict) -> str:
 
 def _sweep_reports(results: dict) -> dict:
     """{sweep name: its report (with table6_markdown)} from results.json's Monte Carlo keys."""
-    found = {}
     exact = results.get("montecarlo") or {}
-    for name, key in (("per_mass", "per_mass"), ("robust", "robust")):
-        if exact.get(key):
-            found[name] = exact[key]
-    for name, report in (results.get("montecarlo_uncertain") or {}).items():
-        if report:
-            found[name] = report
-    return found
+    found = {name: exact[name] for name in ("per_mass", "robust") if exact.get(name)}
+    return found | {name: report for name, report in (results.get("montecarlo_uncertain") or {}).items()
+                    if report}
 
 
 def experiment_records(results: dict) -> dict:
