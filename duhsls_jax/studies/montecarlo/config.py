@@ -6,7 +6,7 @@ seeded with (seed, m in g, j), so a run's disturbance depends on nothing
 else (not on the mass grid, the chunking or the device count).
 
 Modes:
-- "robust" (default, the paper's robustness test): one iLQR design for the
+- "robust" (default: the one nominal design the paper describes): one iLQR design for the
   nominal payload (300 kg) from the nominal initial state; every run drives a
   plant with its own payload mass and initial disturbance with that design's
   feedback law u = u* + K (x - x*).
@@ -207,6 +207,24 @@ class SweepConfig:
                                                "controllers": list(self.controllers)}
         del settings["verdict"]
         return settings
+
+    def design_settings(self) -> dict:
+        """The settings that shape the sweep's designs, as plain data: sweeps that agree on them fly
+        the same designs (a design file's `design_hash`, `run.run_sweep`'s `design_source`).
+
+        Robust mode: the one nominal design; per-mass and redesign modes: the
+        per-mass designs. The plants' uncertainty, the runs, their starts and
+        the controllers shape no design.
+        """
+        settings = self.hashed_settings()
+        shared = ("scenario", "duration", "ts", "steps", "integrator", "design_init", "max_iterations",
+                  "tolerance", "gauss_newton", "params")
+        if self.mode == "robust":
+            designs = {"designs": "nominal", "nominal_mass": self.nominal_mass}
+        else:
+            designs = {"designs": "per-mass", "masses": sorted(self.masses),
+                       "design_chains": self.design_chains}
+        return designs | {k: settings[k] for k in shared}
 
     def to_dict(self) -> dict:
         """Every setting as plain data, flat (montecarlo.json's "settings"): the thresholds after the rest."""
