@@ -1,7 +1,11 @@
-"""Input checks for the user-facing functions: they run on concrete values only.
+"""Input checks for the user-facing functions.
 
-Inside `jit`, `vmap` or `grad` the values are tracers and the checks are
-skipped, so checked functions stay composable.
+What the shapes and the static settings decide (shapes, the horizon's
+sampling time, memory) is checked always, at trace time too. What depends
+on values is checked on concrete values here; inside `jit`, `vmap` or
+`grad` those are tracers, and the traced entry points (`ilqr.design`) turn
+the same rules into a status instead (`all_finite`), so checked functions
+stay composable and a traced invalid input never gives a silent number.
 """
 
 from __future__ import annotations
@@ -9,6 +13,7 @@ from __future__ import annotations
 import os
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -58,6 +63,25 @@ def check_finite(name: str, value) -> None:
     if np.any(bad):
         index = tuple(int(i) for i in np.argwhere(bad)[0])
         raise ValueError(f"{name}{list(index)} = {array[index].item()!r} is not finite")
+
+
+def all_finite(tree):
+    """Whether every entry of every float leaf of `tree` is finite: a bool array, traced or not."""
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)
+              if jnp.issubdtype(jnp.result_type(x), jnp.floating)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
+
+
+def check_sampling_time(problem_ts: float | None, dt: float, steps: int) -> None:
+    """Raise ValueError unless a horizon of `steps` steps built for `problem_ts` s is stepped at `dt` s.
+
+    `problem_ts` is the problem's static sampling time (None: not recorded,
+    nothing to check); the message gives both horizons in seconds.
+    """
+    if problem_ts is not None and abs(problem_ts - dt) > 1e-12 * dt:
+        raise ValueError(f"the problem was built for ts = {problem_ts} s but the config steps dt = {dt} s: "
+                         f"its horizon of {steps} steps would be {steps * dt:g} s instead of "
+                         f"{steps * problem_ts:g} s")
 
 
 def check_real_number(name: str, value, *, positive: bool = False) -> float:

@@ -43,9 +43,31 @@ def paper_weights(terminal_scale: float = 1.0, dtype=None) -> CostWeights:
     return CostWeights(Q, R, terminal_scale * Q)
 
 
+WEIGHT_ROUND_OFF = 1e4  # weight rules' tolerance, in units of the dtype's eps times the matrix's scale
+
+
+def _weight_rule(name: str, matrix, xp):
+    """(symmetric, definite, smallest eigenvalue) of one weight, in numpy (`xp=np`) or jax.numpy (traced).
+
+    The one statement of the rules (`validate_weights`, `weights_are_valid`):
+    symmetric, and positive semi-definite (R: definite) up to
+    `WEIGHT_ROUND_OFF` eps of the dtype times the matrix's scale (its largest
+    entry, at least 1). A matrix that is not finite fails both.
+    """
+    scale = xp.maximum(xp.max(xp.abs(matrix)), 1.0)
+    tolerance = WEIGHT_ROUND_OFF * xp.finfo(matrix.dtype).eps * scale
+    symmetric = xp.max(xp.abs(matrix - matrix.T)) <= tolerance
+    smallest = xp.min(xp.linalg.eigvalsh(0.5 * (matrix + matrix.T)))
+    definite = smallest > 0 if name == "R" else smallest >= -tolerance
+    return symmetric, definite, smallest
+
+
 def validate_weights(weights: CostWeights, n_states: int = NUM_STATES,
                      n_controls: int = NUM_CONTROLS) -> None:
-    """Raise ValueError unless Q, F are symmetric PSD and R symmetric PD (concrete values only)."""
+    """Raise ValueError unless Q, F are symmetric PSD and R symmetric PD (shapes always, values if concrete).
+
+    Traced weights are checked by `weights_are_valid` instead (`ilqr.design`'s status).
+    """
     shapes = {"Q": (n_states, n_states), "R": (n_controls, n_controls), "F": (n_states, n_states)}
     for name, shape in shapes.items():
         matrix = getattr(weights, name)
@@ -54,17 +76,23 @@ def validate_weights(weights: CostWeights, n_states: int = NUM_STATES,
         check_finite(f"weight {name}", matrix)
         if not is_concrete(matrix):
             continue
-        m = np.asarray(matrix, dtype=float)
-        if not np.allclose(m, m.T, rtol=1e-10, atol=1e-12 * np.max(np.abs(m), initial=1.0)):
-            raise ValueError(f"weight {name} must be symmetric")
-        smallest = float(np.min(np.linalg.eigvalsh(m)))
-        scale = float(np.max(np.abs(m), initial=1.0))
-        if name == "R" and smallest <= 0:
-            raise ValueError(f"weight R must be positive definite: its smallest eigenvalue is {smallest:.3g}")
-        if name != "R" and smallest < -1e-12 * scale:
-            raise ValueError(
-                f"weight {name} must be positive semi-definite: its smallest eigenvalue is {smallest:.3g}"
-            )
+        m = np.asarray(matrix)
+        m = m if np.issubdtype(m.dtype, np.floating) else m.astype(float)
+        symmetric, definite, smallest = _weight_rule(name, m, np)
+        if not symmetric:
+            raise ValueError(f"weight {name} must be symmetric: max |{name} - {name}'| = "
+                             f"{float(np.max(np.abs(m - m.T))):.3g}")
+        if not definite:
+            kind = "positive definite" if name == "R" else "positive semi-definite"
+            raise ValueError(f"weight {name} must be {kind}: its smallest eigenvalue is "
+                             f"{float(smallest):.3g}")
+
+
+def weights_are_valid(weights: CostWeights):
+    """`validate_weights`'s rules as a bool array (traced weights too): finite, symmetric, PSD (R: PD)."""
+    rules = [jnp.all(jnp.isfinite(m)) & jnp.all(jnp.stack(_weight_rule(name, m, jnp)[:2]))
+             for name, m in zip(CostWeights._fields, weights)]
+    return jnp.all(jnp.stack(rules))
 
 
 def stage_costs(states, controls, reference, control_ref, weights: CostWeights):

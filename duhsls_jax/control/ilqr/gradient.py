@@ -27,6 +27,15 @@ obtained. A solve that did not converge gives NaN cotangents under
 "implicit" with `unverified="gauss_newton"` the Gauss-Newton KKT system's
 (an approximation, for tuning where no stationary point is reached); the
 unrolled path differentiates its K iterations whatever they reached.
+
+Inputs are checked whatever is traced: shapes and the problem's sampling
+time (`ILQRProblem.ts`, static metadata) against the config's at trace
+time; the rules that depend on values (finite inputs, symmetric PSD
+weights, ordered limits, a payload the model can hover) raise a ValueError
+on concrete values and, on traced ones, make every output and every
+cotangent NaN with the status INVALID_INPUT or INFEASIBLE (`input_defects`).
+Under `jax.experimental.checkify.checkify` the same rules raise with a
+message naming the input (`checkify.debug_check`: free otherwise).
 """
 
 from __future__ import annotations
@@ -38,12 +47,15 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import checkify
 
 from ...model.discretisation import linearize, rollout
-from ...validation import check_solve_memory
-from ..cost import total_cost
+from ...model.params import Params, max_payload
+from ...model.wind import WindyParams
+from ...validation import all_finite, check_sampling_time, check_solve_memory, is_concrete
+from ..cost import total_cost, weights_are_valid
 from ..lqr import riccati_backward
-from .kkt import UNVERIFIED, free_controls, optimal_trajectory
+from .kkt import UNVERIFIED, free_controls, is_verified, optimal_trajectory
 from .solver import check_payload, initial_guess, solve_unchecked, validate_problem
 from .types import ILQRConfig, ILQRProblem, SolverStatus
 
@@ -56,7 +68,7 @@ class Design(NamedTuple):
     states: jnp.ndarray  # X_opt (N + 1, 14)
     controls: jnp.ndarray  # u_opt (N, 4)
     gains: jnp.ndarray  # K (N, 4, 14) at the optimum
-    status: jnp.ndarray  # the solver's `SolverStatus` code (an integer array)
+    status: jnp.ndarray  # a `SolverStatus` code: the solver's, or INVALID_INPUT, INFEASIBLE, UNVERIFIED
     kkt_residual: jnp.ndarray  # relative stationarity residual at the design ("implicit"; NaN: not checked)
 
 
@@ -166,6 +178,49 @@ def _default_initial(problem: ILQRProblem, config: ILQRConfig):
     return problem.control_ref
 
 
+def input_defects(problem: ILQRProblem):
+    """(invalid, infeasible): `validate_problem`'s rules on values, as bool arrays that may be traced.
+
+    invalid: an initial state, reference, control reference or params entry
+    that is not finite, a weight that is not finite, symmetric and positive
+    semi-definite (R: definite), or a control limit that is NaN or not below
+    its upper limit; infeasible: a DUH-SLS payload m3 above `max_payload`.
+    Each rule is also a `checkify.debug_check` naming its input, so
+    `checkify.checkify(design)` raises where `design` returns a status.
+    """
+    problem = jax.lax.stop_gradient(problem)
+    rules = [(all_finite(getattr(problem, name)), f"{name} holds a value that is not finite", ())
+             for name in ("initial_state", "reference", "control_ref", "params")]
+    rules.append((weights_are_valid(problem.weights), "a weight (Q, R, F) is not finite, symmetric and "
+                  "positive semi-definite (R: definite): smallest eigenvalues {}, {}, {}",
+                  tuple(jnp.linalg.eigvalsh(0.5 * (w + w.T))[0] for w in problem.weights)))
+    low, high = problem.control_lower, problem.control_upper
+    rules.append((jnp.all(low < high), "control_lower = {} must be below control_upper = {} (NaN: use -inf / "
+                  "+inf for no bound)", (low, high)))
+    for holds, message, values in rules:
+        checkify.debug_check(holds, message, *values)
+    invalid = ~jnp.all(jnp.stack([holds for holds, _, _ in rules]))
+    params = problem.params.params if isinstance(problem.params, WindyParams) else problem.params
+    infeasible = jnp.array(False)
+    if isinstance(params, Params):
+        limit = max_payload(params)
+        infeasible = ~(jnp.asarray(params.m3) <= limit)
+        checkify.debug_check(~infeasible, "payload m3 = {} kg is infeasible: the thrust limit holds at most "
+                             "{} kg in hover", jnp.asarray(params.m3), jnp.asarray(limit))
+    return invalid, infeasible
+
+
+def _nan_where(invalid, tree):
+    """`tree` with every float entry NaN where `invalid` (a bool array), unchanged bit for bit elsewhere.
+
+    The factor is constant, so every cotangent through it is NaN where
+    `invalid` too: no masked path of the solve can turn it into a zero.
+    """
+    scale = jnp.where(invalid, jnp.nan, 1.0)
+    return jax.tree.map(lambda x: x * scale.astype(jnp.result_type(x))
+                        if jnp.issubdtype(jnp.result_type(x), jnp.floating) else x, tree)
+
+
 def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit", *, initial=None,
            unverified: str = "nan", memory_limit_gb: float | None = None) -> Design:
     """The iLQR design of `problem`, differentiable w.r.t. every array field of `problem`.
@@ -200,20 +255,24 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
         Design(states, controls, gains, status, kkt_residual). Check
         `status` (a `SolverStatus` code): under "implicit" and "shooting" a
         solve that did not end CONVERGED gives NaN cotangents for every
-        field, and so does, under "implicit", a design whose `kkt_residual`
-        (`kkt.kkt_residual`) exceeds `kkt.KKT_TOLERANCE` (1e-6): a solver
-        that stopped far from the optimum, which the Newton polish could not
-        finish (unless `unverified="gauss_newton"`).
+        field. Under "implicit" a converged design whose `kkt_residual`
+        (`kkt.kkt_residual`) exceeds `kkt.kkt_tolerance` of its dtype (1e-6
+        in float64) has the status UNVERIFIED and NaN cotangents (unless
+        `unverified="gauss_newton"`): a solver that stopped far from the
+        optimum, which the Newton polish could not finish, or float32
+        round-off. A traced input that `validate_problem` would refuse
+        (`input_defects`) gives NaN outputs and cotangents, and the status
+        INVALID_INPUT, or INFEASIBLE for a payload above the hover limit.
 
     Raises:
         ValueError: an unknown gradient or `unverified`, a `config` that is not an
             `ILQRConfig`, or a problem `solve` refuses (`validate_problem`:
             shapes, finite values, ordered limits, PSD weights, a payload m3
             above the hover limit `max_payload` (named with both masses), the
-            problem's ts against the config's, the memory limit), checked where
-            the inputs are concrete (the memory limit always: it needs only
-            shapes). The memory limit and the payload are checked before the
-            default LQR guess is built.
+            problem's ts against the config's, the memory limit). Shapes, ts
+            and the memory limit are checked always (traced inputs too), the
+            values where they are concrete. The memory limit, ts and the
+            payload are checked before the default LQR guess is built.
     """
     if not isinstance(config, ILQRConfig):
         raise ValueError(f"config must be an ILQRConfig, not {type(config).__name__}: call "
@@ -226,15 +285,23 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
     step = config.step
     # From the arguments alone, before the LQR guess is built: a horizon beyond the memory limit or a
     # payload the model cannot hover is refused at once.
-    check_solve_memory(np.shape(problem.control_ref)[0], problem.initial_state.dtype, memory_limit_gb)
+    steps = np.shape(problem.control_ref)[0]
+    check_solve_memory(steps, problem.initial_state.dtype, memory_limit_gb)
+    check_sampling_time(problem.ts, step.dt, steps)
     check_payload(problem)
+    invalid = infeasible = jnp.array(False)
+    if not is_concrete(problem):  # concrete values are refused by `validate_problem`
+        invalid, infeasible = input_defects(problem)
+        problem = _nan_where(invalid | infeasible, problem)
     initial = _default_initial(problem, config) if initial is None else initial
-    # Concrete inputs only: under jit or grad, shapes (and the memory limit).
+    # Values where they are concrete; shapes always.
     validate_problem(problem, initial, config, memory_limit_gb=memory_limit_gb)
     initial = jax.lax.stop_gradient(initial)
     residual = jnp.full((), jnp.nan, problem.initial_state.dtype)
     if gradient == "implicit":
         states, controls, status, residual, A, B = optimal_trajectory(problem, initial, config, unverified)
+        converged = status == SolverStatus.CONVERGED
+        status = jnp.where(converged & ~is_verified(status, residual), SolverStatus.UNVERIFIED, status)
     else:
         if gradient == "shooting":
             controls, status = optimal_controls(problem, initial, config)
@@ -245,5 +312,7 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
             solution = solve_unchecked(problem, initial, unrolled)
             states, controls, status = solution.states, solution.controls, solution.status
         A, B = linearize(step, states, controls, problem.params)
+    status = jnp.where(invalid, SolverStatus.INVALID_INPUT,
+                       jnp.where(infeasible, SolverStatus.INFEASIBLE, status))
     return Design(states, controls, _gains_at(problem, states, controls, A, B), status,
                   jax.lax.stop_gradient(residual))

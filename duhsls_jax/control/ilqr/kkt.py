@@ -85,8 +85,24 @@ from .types import ILQRConfig, ILQRProblem, SolverStatus
 
 NEWTON_STEPS_MIN = 2  # Newton steps after the solver, at least (`newton_polish`): round-off from 1e-10
 NEWTON_STEPS = 4  # ... and at most, while the relative KKT residual is above POLISH_TARGET
-POLISH_TARGET = 1e-7  # KKT_TOLERANCE / 10
-KKT_TOLERANCE = 1e-6  # the largest relative stationarity residual (`kkt_residual`) that gets a gradient
+KKT_TOLERANCE = 1e-6  # float64: the largest relative stationarity residual (`kkt_residual`) with a gradient
+KKT_TOLERANCE_FLOAT32 = 1e-1  # float32 and narrower (`kkt_tolerance`)
+POLISH_TARGET = KKT_TOLERANCE / 10  # float64; `kkt_tolerance(dtype) / 10` in general
+
+
+def kkt_tolerance(dtype) -> float:
+    """The largest `kkt_residual` of a verified optimum in `dtype`: 1e-6 in float64, 1e-1 in float32.
+
+    The polished residual sits at the dtype's round-off, which scales with
+    its eps: about 6e-11 in float64 on the hover problems (module doc), 8e-3
+    to 3e-2 in float32 on short hover horizons, where the float32
+    cotangents agree with float64's to about 4e-5 (docs/tuning.md). A
+    float64 tolerance would refuse every float32 gradient; beyond those
+    horizons the float32 residual passes 1e-1 and the design says UNVERIFIED.
+    """
+    if jnp.finfo(dtype).eps <= jnp.finfo(jnp.float64).eps:
+        return KKT_TOLERANCE
+    return KKT_TOLERANCE_FLOAT32
 
 
 class TimeVaryingLQRSolution(NamedTuple):
@@ -294,7 +310,8 @@ def newton_polish(step, problem: ILQRProblem, states, controls, steps: int = NEW
     """Newton steps (`newton_step`) from a converged solution until the KKT residual is small.
 
     Takes `NEWTON_STEPS_MIN` steps (or `steps`, if fewer), then goes on
-    while `kkt_residual` is above `POLISH_TARGET`, `steps` steps at most. A
+    while `kkt_residual` is above `POLISH_TARGET` (a tenth of the dtype's
+    `kkt_tolerance`), `steps` steps at most. A
     step whose rollout is not finite, or whose LQR finds a Q_uu that is not
     positive definite, is not taken (and ends the polish, keeping the terms
     already evaluated at that point). Returns (states, controls,
@@ -318,7 +335,8 @@ def newton_polish(step, problem: ILQRProblem, states, controls, steps: int = NEW
 
     def more(carry):
         i, _, _, _, residual, moved = carry
-        return moved & ((i <= min(NEWTON_STEPS_MIN, steps)) | ((i <= steps) & ~(residual <= POLISH_TARGET)))
+        polished = residual <= kkt_tolerance(controls.dtype) / 10  # POLISH_TARGET in float64
+        return moved & ((i <= min(NEWTON_STEPS_MIN, steps)) | ((i <= steps) & ~polished))
 
     inf = jnp.full((), jnp.inf, controls.dtype)
     start = (jnp.array(0), states, controls, _placeholder_terms(problem, controls), inf, jnp.array(True))
@@ -414,6 +432,7 @@ def kkt_cotangents(problem: ILQRProblem, states, controls, terms: SecondOrderTer
         params=params_bar,
         control_lower=lower_bar.astype(problem.control_lower.dtype),
         control_upper=upper_bar.astype(problem.control_upper.dtype),
+        ts=problem.ts,  # static metadata: the cotangent's pytree is the problem's
     )
     return KKTCotangents(bar, lqr)
 
@@ -462,9 +481,10 @@ def is_verified(status, residual):
     """Whether a design is a verified optimum: its solve ended CONVERGED and its KKT residual is small.
 
     `status`: the solver's `SolverStatus` code; `residual`: `kkt_residual` after
-    the polish. Only there is the implicit gradient exact.
+    the polish, compared with `kkt_tolerance` of its dtype. Only there is the
+    implicit gradient exact.
     """
-    return (status == SolverStatus.CONVERGED) & (residual <= KKT_TOLERANCE)
+    return (status == SolverStatus.CONVERGED) & (residual <= kkt_tolerance(residual.dtype))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
@@ -479,7 +499,7 @@ def optimal_trajectory(problem: ILQRProblem, initial, config: ILQRConfig, unveri
     optimum does not depend on where the solver started. A design that is
     not a verified optimum (`is_verified`: a solve that did not end
     CONVERGED, or a polished point whose `kkt_residual` exceeds
-    `KKT_TOLERANCE`), under `unverified="nan"`, or a KKT LQR that finds a
+    `kkt_tolerance` of its dtype), under `unverified="nan"`, or a KKT LQR that finds a
     Q_uu that is not positive definite (not a strict local minimum) gives
     NaN for every cotangent: never a silent number. Under
     `unverified="gauss_newton"` an unverified design's cotangents are those

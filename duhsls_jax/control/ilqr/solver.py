@@ -36,7 +36,14 @@ from ...model.geometry import NUM_CONTROLS
 from ...model.params import Params, require_feasible_payload
 from ...model.simulation import simulate
 from ...model.wind import WindyParams
-from ...validation import check_finite, check_float_array, check_shape, check_solve_memory, is_concrete
+from ...validation import (
+    check_finite,
+    check_float_array,
+    check_sampling_time,
+    check_shape,
+    check_solve_memory,
+    is_concrete,
+)
 from ..cost import validate_weights
 from ..lqr import BackwardPass, design_lqr, lqr_policy, riccati_backward
 from .line_search import Update, feedback_rollout, trajectory_cost, update
@@ -267,11 +274,7 @@ def validate_problem(problem: ILQRProblem, initial, config: ILQRConfig | None = 
     _check_bounds(problem)
     validate_weights(problem.weights, n_states, n_controls)
     if config is not None:
-        dt = config.step.dt
-        if problem.ts is not None and is_concrete(problem.ts) and abs(float(problem.ts) - dt) > 1e-12 * dt:
-            raise ValueError(f"the problem was built for ts = {float(problem.ts)} s but the config steps "
-                             f"dt = {dt} s: its horizon would be {n * dt:g} s instead of "
-                             f"{n * float(problem.ts):g} s")
+        check_sampling_time(problem.ts, config.step.dt, n)
         check_solve_memory(n, problem.initial_state.dtype, memory_limit_gb)
     check_payload(problem)
 

@@ -13,6 +13,7 @@ import enum
 from collections.abc import Callable
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from ...model.discretisation import INTEGRATORS, LINEARIZE_CHUNK, Discretisation, model_step
@@ -35,6 +36,12 @@ class SolverStatus(enum.IntEnum):
     DIVERGED = 2, "diverged: the cost, the trajectory or the gains are no longer finite"
     STALLED = 3, "stalled: no step lowered the cost even at the largest regularisation"
     INFEASIBLE = 4, "not solved: the design model cannot hover (payload above the thrust limit's hover limit)"
+    INVALID_INPUT = 5, ("not solved: an input is not finite, a weight is not symmetric positive "
+                        "semi-definite (R: definite) or a control limit is NaN or not below its upper limit "
+                        "(found where the values are traced; concrete ones are refused with a ValueError)")
+    UNVERIFIED = 6, ("converged, but the KKT residual after the Newton polish is above the tolerance of the "
+                     "dtype (`kkt.kkt_tolerance`): not a verified optimum, no implicit gradient (NaN, or the "
+                     "Gauss-Newton approximation under unverified='gauss_newton')")
 
     def __new__(cls, code: int, message: str):
         member = int.__new__(cls, code)
@@ -67,7 +74,30 @@ class ILQRProblem(NamedTuple):
     params: Params  # the design model's parameters (any pytree for custom `dynamics`)
     control_lower: jnp.ndarray  # (4,) control limits, N and rad (see `params.control_limits`); -inf: none
     control_upper: jnp.ndarray  # (4,); +inf: none
-    ts: float | None = None  # the sampling time the problem was built for, s; `solve` checks the config's
+    ts: float | None = None  # the sampling time it was built for, s: static metadata, checked by `solve`
+
+
+def _static_ts(ts):
+    """`ILQRProblem.ts` as the pytree's metadata: a Python float (or None), never a traced leaf."""
+    if ts is None:
+        return None
+    try:
+        return float(ts)
+    except (TypeError, jax.errors.ConcretizationTypeError) as error:
+        raise TypeError(f"ILQRProblem.ts = {ts!r} must be a Python number or None: it is static metadata "
+                        "(the horizon's sampling time, checked against the config's even under jit and grad)"
+                        ) from error
+
+
+# ts is metadata, not a leaf: under jit, vmap and grad it stays a number, so the check of the horizon's
+# sampling time against the config's runs whatever is traced.
+jax.tree_util.register_pytree_with_keys(
+    ILQRProblem,
+    lambda p: ([(jax.tree_util.GetAttrKey(f), getattr(p, f)) for f in ILQRProblem._fields[:-1]],
+               _static_ts(p.ts)),
+    lambda ts, children: ILQRProblem(*children, ts=ts),
+    flatten_func=lambda p: (tuple(p)[:-1], _static_ts(p.ts)),
+)
 
 
 @dataclasses.dataclass(frozen=True)
