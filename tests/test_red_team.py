@@ -9,14 +9,16 @@ import functools
 import math
 import time
 
+import jax
 import jax.numpy as jnp
 import pytest
+from jax.experimental import checkify
 
 import duhsls_jax as dj
 from duhsls_jax import cli, ilqr, scenarios
 from duhsls_jax.cli import common
 from duhsls_jax.cli.montecarlo import MAX_MASSES, parse_masses
-from duhsls_jax.control.ilqr import gradient, solver
+from duhsls_jax.control.ilqr import gradient, kkt, solver
 from duhsls_jax.studies import montecarlo, reproduce, tuning
 
 SECOND = 1.0  # a refusal comes within this, s (the machine may be busy: the checks take milliseconds)
@@ -270,3 +272,88 @@ def test_the_library_refuses_a_payload_above_the_hover_limit(call, no_work):
 def test_the_cli_refuses_a_payload_above_the_hover_limit_naming_the_flag(no_work, tmp_path, capsys):
     err = _refused(["solve", "--payload", "600"], tmp_path, capsys)
     assert "--payload 600: payload m3 = 600.0 kg is infeasible" in err and "526.5 kg" in err
+
+
+# Traced inputs: what the shapes and static metadata decide is checked at trace time; what the values decide
+# becomes NaN with a status (`gradient.input_defects`; the solves themselves in tests/test_gradient.py).
+
+def _whole_problem_gradient(config, solver=dj.design):
+    """Trace (no compile) the gradient of a design w.r.t. the whole hover problem, every field traced."""
+    return jax.eval_shape(jax.grad(lambda p: jnp.sum(solver(p, config).controls)), _HOVER)
+
+
+def test_the_problem_ts_is_static_and_checked_under_grad_before_any_work(no_work):
+    assert _HOVER.ts == 0.1 and all(leaf is not _HOVER.ts for leaf in jax.tree.leaves(_HOVER))
+    message = (r"the problem was built for ts = 0.1 s but the config steps dt = 0.01 s: its horizon of 2 "
+               r"steps would be 0.02 s instead of 0.2 s")
+    with pytest.raises(ValueError, match=message):
+        _whole_problem_gradient(ilqr.ILQRConfig(ts=0.01))
+    with pytest.raises(ValueError, match=message):  # vmapped over a stack of problems too
+        stacked = jax.tree.map(lambda *x: jnp.stack(x), _HOVER, _HOVER)
+        jax.eval_shape(jax.vmap(lambda p: dj.design(p, ilqr.ILQRConfig(ts=0.01)).controls), stacked)
+    with pytest.raises(ValueError, match=message):
+        jax.eval_shape(lambda p: ilqr.solve(p, _guess(), ilqr.ILQRConfig(ts=0.01)).controls, _HOVER)
+
+
+def test_the_problem_ts_survives_grad_and_refuses_to_be_traced():
+    grads = jax.grad(lambda p: jnp.sum(p.reference) * p.ts)(_HOVER)
+    assert grads.ts == 0.1 and float(grads.reference[0, 0]) == pytest.approx(0.1)
+    with pytest.raises(TypeError, match=r"ILQRProblem.ts = .* must be a Python number or None: it is static"):
+        jax.jit(lambda ts: _HOVER._replace(ts=ts))(0.1)
+
+
+def _weight(name, change):
+    return _problem(weights=_HOVER.weights._replace(**{name: change(getattr(_HOVER.weights, name))}))
+
+
+_TRACED_CASES = [
+    ("NaN Q", _weight("Q", lambda w: w.at[3, 3].set(jnp.nan)), "invalid", r"weight Q\[3, 3\] = nan"),
+    ("Q not PSD", _weight("Q", lambda w: w.at[0, 0].set(-5.0)), "invalid", r"weight Q must be positive semi"),
+    ("R singular", _weight("R", lambda w: w.at[1, 1].set(0.0)), "invalid", r"R must be positive definite"),
+    ("F asymmetric", _weight("F", lambda w: w.at[0, 1].set(1.0)), "invalid", r"weight F must be symmetric"),
+    ("inf initial state", _problem(initial_state=_HOVER.initial_state.at[2].set(jnp.inf)), "invalid",
+     r"initial_state\[2\] = inf is not finite"),
+    ("NaN reference", _problem(reference=_HOVER.reference.at[1, 0].set(jnp.nan)), "invalid",
+     r"reference\[1, 0\] = nan is not finite"),
+    ("swapped limits", _problem(control_lower=_HOVER.control_upper, control_upper=_HOVER.control_lower),
+     "invalid", r"swapped bounds"),
+    ("NaN limit", _problem(control_upper=_HOVER.control_upper.at[1].set(jnp.nan)), "invalid", r"holds NaN"),
+    ("payload above the hover limit", _problem(params=dj.Params(m3=600.0)), "infeasible",
+     r"payload m3 = 600.0 kg is infeasible"),
+]
+
+
+@pytest.mark.parametrize("problem, defect, refusal", [c[1:] for c in _TRACED_CASES],
+                         ids=[c[0] for c in _TRACED_CASES])
+def test_every_value_rule_has_a_traced_twin(problem, defect, refusal, no_work):
+    with pytest.raises(ValueError, match=refusal):  # concrete: refused
+        ilqr.validate_problem(problem, _guess(), ilqr.ILQRConfig(ts=0.1))
+    invalid, infeasible = jax.jit(gradient.input_defects)(problem)  # traced: flagged (the design's status)
+    assert (bool(invalid), bool(infeasible)) == (defect == "invalid", defect == "infeasible")
+    assert not any(map(bool, jax.jit(gradient.input_defects)(_HOVER)))
+
+
+@pytest.mark.parametrize("problem, message", [
+    (_TRACED_CASES[1][1], r"a weight \(Q, R, F\) is not finite, symmetric and positive semi-definite \(R: "
+                          r"definite\): smallest eigenvalues -5.0"),
+    (_TRACED_CASES[5][1], r"reference holds a value that is not finite"),
+    (_TRACED_CASES[6][1], r"control_lower = \[6.5.* must be below control_upper = \[ 0\. .*\(NaN: use -inf"),
+    (_TRACED_CASES[8][1], r"payload m3 = 600.0 kg is infeasible: the thrust limit holds at most 526.5"),
+], ids=["Q not PSD", "NaN reference", "swapped limits", "payload"])
+def test_checkify_names_the_traced_input(problem, message, no_work):
+    error, _ = jax.jit(checkify.checkify(gradient.input_defects, errors=checkify.user_checks))(problem)
+    with pytest.raises(checkify.JaxRuntimeError, match=message):
+        error.throw()
+
+
+def test_the_kkt_tolerance_follows_the_dtype_and_the_status_says_when_it_is_missed():
+    assert kkt.kkt_tolerance(jnp.float64) == kkt.KKT_TOLERANCE == 1e-6
+    assert kkt.kkt_tolerance(jnp.float32) == kkt.KKT_TOLERANCE_FLOAT32 == 1e-1
+    status = functools.partial(kkt.design_status, jnp.asarray([0, 0, 0, 1, 2]))
+    converged, unverified = ilqr.SolverStatus.CONVERGED, ilqr.SolverStatus.UNVERIFIED
+    # A float32 design at its round-off (8e-3 on the 1 s hover) is verified; in float64 it is not.
+    assert status(jnp.asarray([8e-3, 0.5, jnp.nan, 1e-9, 1e-9], jnp.float32)).tolist() == [
+        converged, unverified, unverified, ilqr.SolverStatus.ITERATION_LIMIT, ilqr.SolverStatus.DIVERGED]
+    in_float64 = status(jnp.asarray([8e-3, 5e-7, 1e-12, 1e-9, 1e-9])).tolist()
+    assert in_float64[:3] == [unverified, converged, converged]
+    assert "no implicit gradient" in unverified.message

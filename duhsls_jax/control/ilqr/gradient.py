@@ -55,7 +55,7 @@ from ...model.wind import WindyParams
 from ...validation import all_finite, check_sampling_time, check_solve_memory, is_concrete
 from ..cost import total_cost, weights_are_valid
 from ..lqr import riccati_backward
-from .kkt import UNVERIFIED, free_controls, is_verified, optimal_trajectory
+from .kkt import UNVERIFIED, design_status, free_controls, optimal_trajectory
 from .solver import check_payload, initial_guess, solve_unchecked, validate_problem
 from .types import ILQRConfig, ILQRProblem, SolverStatus
 
@@ -300,8 +300,7 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
     residual = jnp.full((), jnp.nan, problem.initial_state.dtype)
     if gradient == "implicit":
         states, controls, status, residual, A, B = optimal_trajectory(problem, initial, config, unverified)
-        converged = status == SolverStatus.CONVERGED
-        status = jnp.where(converged & ~is_verified(status, residual), SolverStatus.UNVERIFIED, status)
+        status = design_status(status, residual)
     else:
         if gradient == "shooting":
             controls, status = optimal_controls(problem, initial, config)

@@ -487,6 +487,17 @@ def is_verified(status, residual):
     return (status == SolverStatus.CONVERGED) & (residual <= kkt_tolerance(residual.dtype))
 
 
+def design_status(status, residual):
+    """The design's `SolverStatus` code: the solver's, or UNVERIFIED where it converged unverified.
+
+    A converged solve whose polished residual is above `kkt_tolerance` of
+    its dtype (or NaN) has no implicit gradient: its status says so rather
+    than CONVERGED beside a NaN gradient.
+    """
+    converged = status == SolverStatus.CONVERGED
+    return jnp.where(converged & ~is_verified(status, residual), SolverStatus.UNVERIFIED, status)
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
 def optimal_trajectory(problem: ILQRProblem, initial, config: ILQRConfig, unverified: str = "nan"):
     """(X*, u*, status, KKT residual, A*, B*) of the solver and `newton_polish`, in KKT form.
