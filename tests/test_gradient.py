@@ -58,7 +58,7 @@ class LinearStep:
 LQ_N, LQ_DT = 200, 0.15  # 30 s: the unstable mode grows by e^(0.81 * 30) ~ 4e10 open-loop
 
 
-def _lq_problem():
+def _lq_problem(steps=LQ_N):
     rng = np.random.default_rng(7)
     n, m = 3, 2
     vectors = np.eye(n) + 0.3 * rng.standard_normal((n, n))
@@ -68,11 +68,11 @@ def _lq_problem():
     model = LinearModel(jnp.asarray(A), jnp.asarray(0.5 * rng.standard_normal((n, m))),
                         jnp.asarray(0.02 * rng.standard_normal(n)))
     Q, R = np.diag(rng.uniform(0.5, 2.0, n)), np.diag(rng.uniform(0.05, 0.2, m))
-    t = LQ_DT * np.arange(LQ_N + 1)
+    t = LQ_DT * np.arange(steps + 1)
     reference = np.stack([np.sin(0.3 * t), np.cos(0.2 * t), 0.5 * np.ones_like(t)], axis=1)
     return ilqr.ILQRProblem(
         jnp.asarray([1.5, -1.0, 0.5]), jnp.asarray(reference),
-        jnp.asarray(0.1 * rng.standard_normal((LQ_N, m))),
+        jnp.asarray(0.1 * rng.standard_normal((steps, m))),
         CostWeights(jnp.asarray(Q), jnp.asarray(R), jnp.asarray(3.0 * Q)), model,
         jnp.asarray([-0.5, -0.4]), jnp.asarray([0.4, 0.5]),
     )
@@ -211,6 +211,85 @@ def test_the_gauss_newton_cotangents_are_exact_on_linear_dynamics_only(lq, hover
     assert cosine > 0.5
 
 
+# A traced input that `solve` refuses when concrete: NaN value and cotangents, and the status says why. Four
+# steps with both free and clamped controls (the limits' cotangents come from the clamped ones alone).
+
+TINY_LIMITS = (jnp.asarray([-3.0, -0.4]), jnp.asarray([3.0, 0.5]))
+
+
+def _tiny_lq():
+    problem = _lq_problem(4)._replace(control_lower=TINY_LIMITS[0], control_upper=TINY_LIMITS[1], ts=LQ_DT)
+    config = ilqr.ILQRConfig(dynamics=LinearStep(LQ_DT), tolerance=1e-12, max_iterations=50)
+    return problem, config, _lqr_guess(problem)
+
+
+def _tiny_objective(config, guess, gradient="implicit"):
+    def objective(p):
+        d = ilqr.design(p, config, gradient, initial=guess)
+        return _weighted_sum(d.states, d.controls, 0) + jnp.sum(d.gains), d
+
+    return jax.jit(jax.value_and_grad(objective, has_aux=True))
+
+
+def _invalid_tiny_problems(problem):
+    Q, R, _ = problem.weights
+    model = problem.params
+    return {
+        "Q not PSD": problem._replace(weights=problem.weights._replace(Q=Q.at[0, 0].set(-5.0))),
+        "NaN in R": problem._replace(weights=problem.weights._replace(R=R.at[1, 0].set(jnp.nan))),
+        "NaN reference": problem._replace(reference=problem.reference.at[2, 1].set(jnp.nan)),
+        "inf initial state": problem._replace(initial_state=problem.initial_state.at[0].set(jnp.inf)),
+        "NaN in params": problem._replace(params=model._replace(c=model.c.at[1].set(jnp.nan))),
+        "swapped limits": problem._replace(control_lower=TINY_LIMITS[1], control_upper=TINY_LIMITS[0]),
+    }
+
+
+def _all_nan(tree):
+    return all(bool(jnp.all(jnp.isnan(x))) for x in jax.tree.leaves(tree))
+
+
+@pytest.mark.slow
+def test_a_traced_invalid_input_gives_nan_value_and_gradient_and_says_why():
+    problem, config, guess = _tiny_lq()
+    value_and_grad = _tiny_objective(config, guess)  # one compile for every case: same shapes, all traced
+    (value, d), grads = value_and_grad(problem)
+    assert int(d.status) == ilqr.SolverStatus.CONVERGED and np.isfinite(float(value))
+    free = free_controls(problem, d.controls)
+    assert bool(jnp.any(free)) and not bool(jnp.all(free))
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
+    for name, invalid in _invalid_tiny_problems(problem).items():
+        with pytest.raises(ValueError):  # concrete: refused
+            ilqr.design(invalid, config, initial=guess)
+        (value, d), grads = value_and_grad(invalid)
+        assert int(d.status) == ilqr.SolverStatus.INVALID_INPUT, name
+        assert np.isnan(float(value)) and _all_nan((d.states, d.controls, d.gains)), name
+        assert _all_nan(grads), name
+
+
+@pytest.mark.extended
+@pytest.mark.parametrize("gradient", ["shooting", "unrolled"])
+def test_a_traced_invalid_input_gives_nan_gradients_on_every_path(gradient):
+    problem, config, guess = _tiny_lq()
+    config = dataclasses.replace(config, max_iterations=10) if gradient == "unrolled" else config
+    value_and_grad = _tiny_objective(config, guess, gradient)
+    (value, d), grads = value_and_grad(_invalid_tiny_problems(problem)["Q not PSD"])
+    assert int(d.status) == ilqr.SolverStatus.INVALID_INPUT
+    assert np.isnan(float(value)) and _all_nan(grads)
+
+
+@pytest.mark.extended
+def test_checkify_on_design_names_the_traced_input():
+    from jax.experimental import checkify
+
+    problem, config, guess = _tiny_lq()
+    checked = jax.jit(checkify.checkify(lambda p: ilqr.design(p, config, initial=guess).controls,
+                                        errors=checkify.user_checks))
+    error, _ = checked(problem)
+    assert error.get() is None
+    error, controls = checked(_invalid_tiny_problems(problem)["NaN reference"])
+    assert "reference holds a value that is not finite" in error.get() and _all_nan(controls)
+
+
 # ---------------------------------------------------------------------------- hover, finite differences
 
 
@@ -318,3 +397,14 @@ def test_the_newton_polish_goes_on_until_the_kkt_residual_is_small(hover):
     gap = jnp.max(jnp.abs(d.controls - hover.warm.controls), axis=0) / scale
     print("largest control difference to the tight solve, relative per channel:", gap)
     assert float(jnp.max(gap)) < 1e-10
+
+
+@pytest.mark.extended
+def test_a_float32_design_is_verified_at_its_round_off():
+    # The float32 polished residual sits at float32's round-off, above the float64 tolerance: with a float64
+    # tolerance every float32 design would be converged with a NaN gradient; with its own it is verified.
+    problem = scenarios.scenario_problem("hover", duration=1.0, ts=0.1, dtype=jnp.float32)
+    config = ilqr.ILQRConfig(ts=0.1, tolerance=1e-5, max_iterations=200)
+    d = jax.jit(dj.design, static_argnames=("config",))(problem, config)
+    assert d.controls.dtype == jnp.float32 and int(d.status) == ilqr.SolverStatus.CONVERGED
+    assert KKT_TOLERANCE < float(d.kkt_residual) <= kkt.kkt_tolerance(jnp.float32)

@@ -241,13 +241,14 @@ def validate_problem(problem: ILQRProblem, initial, config: ILQRConfig | None = 
                      memory_limit_gb: float | None = None) -> None:
     """Raise ValueError for what cannot be solved right: the message names the argument, value and rule.
 
-    Checked (concrete values): shapes; float dtypes; finite states, references
-    and guesses; control bounds not NaN and lower < upper (+-inf: no bound);
+    Checked (concrete values): shapes; float dtypes; finite states, references,
+    params and guesses; control bounds not NaN and lower < upper (+-inf: no bound);
     PSD weights (R positive definite); a payload the design model can hover
     (m3 at most `max_payload`, `require_feasible_payload`: above it no
     trajectory holds the command, so the problem is refused rather than
     solved to a meaningless "converged"); with `config`, the problem's `ts`
-    equal to the config's step and the horizon's memory within
+    (static metadata: checked under `jit` and `grad` too) equal to the
+    config's step and the horizon's memory within
     `memory_limit_gb` (GB; None: `validation.MEMORY_FRACTION` of the device's
     or the machine's memory; `validation.check_solve_memory`). `initial`: an
     `InitialGuess` or a bare (N, 4) control sequence.
@@ -271,6 +272,8 @@ def validate_problem(problem: ILQRProblem, initial, config: ILQRConfig | None = 
     check_finite("reference", problem.reference)
     check_finite("control_ref", problem.control_ref)
     check_finite("initial_controls", initial)
+    for path, leaf in jax.tree_util.tree_leaves_with_path(problem.params):
+        check_finite(f"params{jax.tree_util.keystr(path)}", leaf)
     _check_bounds(problem)
     validate_weights(problem.weights, n_states, n_controls)
     if config is not None:
