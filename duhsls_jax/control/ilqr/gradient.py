@@ -214,11 +214,12 @@ def _nan_where(invalid, tree):
     """`tree` with every float entry NaN where `invalid` (a bool array), unchanged bit for bit elsewhere.
 
     The factor is constant, so every cotangent through it is NaN where
-    `invalid` too: no masked path of the solve can turn it into a zero.
+    `invalid` too: no masked path of the solve can turn it into a zero. It
+    is weakly typed, so every leaf keeps its dtype (a float32 problem's
+    Python-number params stay weak, as they came).
     """
     scale = jnp.where(invalid, jnp.nan, 1.0)
-    return jax.tree.map(lambda x: x * scale.astype(jnp.result_type(x))
-                        if jnp.issubdtype(jnp.result_type(x), jnp.floating) else x, tree)
+    return jax.tree.map(lambda x: x * scale if jnp.issubdtype(jnp.result_type(x), jnp.floating) else x, tree)
 
 
 def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit", *, initial=None,
@@ -289,13 +290,13 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
     check_solve_memory(steps, problem.initial_state.dtype, memory_limit_gb)
     check_sampling_time(problem.ts, step.dt, steps)
     check_payload(problem)
-    invalid = infeasible = jnp.array(False)
-    if not is_concrete(problem):  # concrete values are refused by `validate_problem`
-        invalid, infeasible = input_defects(problem)
-        problem = _nan_where(invalid | infeasible, problem)
     initial = _default_initial(problem, config) if initial is None else initial
     # Values where they are concrete; shapes always.
     validate_problem(problem, initial, config, memory_limit_gb=memory_limit_gb)
+    invalid = infeasible = jnp.array(False)
+    if not is_concrete(problem):  # and where they are traced, the same rules as a status
+        invalid, infeasible = input_defects(problem)
+        problem = _nan_where(invalid | infeasible, problem)
     initial = jax.lax.stop_gradient(initial)
     residual = jnp.full((), jnp.nan, problem.initial_state.dtype)
     if gradient == "implicit":

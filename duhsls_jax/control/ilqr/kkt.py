@@ -94,11 +94,13 @@ def kkt_tolerance(dtype) -> float:
     """The largest `kkt_residual` of a verified optimum in `dtype`: 1e-6 in float64, 1e-1 in float32.
 
     The polished residual sits at the dtype's round-off, which scales with
-    its eps: about 6e-11 in float64 on the hover problems (module doc), 8e-3
-    to 3e-2 in float32 on short hover horizons, where the float32
-    cotangents agree with float64's to about 4e-5 (docs/tuning.md). A
-    float64 tolerance would refuse every float32 gradient; beyond those
-    horizons the float32 residual passes 1e-1 and the design says UNVERIFIED.
+    its eps: about 6e-11 in float64 on the hover problems (module doc); in
+    float32 8e-3 on the 1 s hover at Ts = 0.1 s (tests/test_gradient.py),
+    2.6e-2 on the 5 s hover at Ts = 0.05 s, where the float32 cotangents
+    agree with float64's to 3.5e-5 (docs/tuning.md). The float64 tolerance
+    would refuse every float32 gradient; where the float32 residual passes
+    1e-1 (the 20 s hover at Ts = 0.01 s, docs/tuning.md) the design says
+    UNVERIFIED.
     """
     if jnp.finfo(dtype).eps <= jnp.finfo(jnp.float64).eps:
         return KKT_TOLERANCE
