@@ -11,6 +11,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 from jax.experimental import checkify
 
@@ -18,6 +19,7 @@ import duhsls_jax as dj
 from duhsls_jax import cli, ilqr, scenarios
 from duhsls_jax.cli import common
 from duhsls_jax.cli.montecarlo import MAX_MASSES, parse_masses
+from duhsls_jax.control import cost
 from duhsls_jax.control.ilqr import gradient, kkt, solver
 from duhsls_jax.studies import montecarlo, reproduce, tuning
 
@@ -357,3 +359,19 @@ def test_the_kkt_tolerance_follows_the_dtype_and_the_status_says_when_it_is_miss
     in_float64 = status(jnp.asarray([8e-3, 5e-7, 1e-12, 1e-9, 1e-9])).tolist()
     assert in_float64[:3] == [unverified, converged, converged]
     assert "no implicit gradient" in unverified.message
+
+
+def test_the_weight_rules_follow_the_dtype():
+    # A rank-3 PSD Q (eleven zero eigenvalues) passes in both dtypes; a negative eigenvalue of 1e-6 is
+    # float32 round-off at this scale (tolerance 100 eps x 7, the largest entry) but refused in float64.
+    factor = np.random.default_rng(0).standard_normal((14, 3))
+    for dtype in (jnp.float32, jnp.float64):
+        for shift, valid in ((0.0, True), (-1e-6, dtype == jnp.float32), (-1e-2, False)):
+            Q = jnp.asarray(factor @ factor.T + shift * np.eye(14), dtype)
+            weights = dj.paper_weights(dtype=dtype)._replace(Q=Q)
+            assert bool(jax.jit(cost.weights_are_valid)(weights)) == valid, (dtype, shift)
+            if valid:
+                cost.validate_weights(weights)
+            else:
+                with pytest.raises(ValueError, match=r"weight Q must be positive semi-definite"):
+                    cost.validate_weights(weights)

@@ -43,7 +43,7 @@ def paper_weights(terminal_scale: float = 1.0, dtype=None) -> CostWeights:
     return CostWeights(Q, R, terminal_scale * Q)
 
 
-WEIGHT_ROUND_OFF = 1e4  # weight rules' tolerance, in units of the dtype's eps times the matrix's scale
+WEIGHT_ROUND_OFF = 100  # the weight rules' tolerance, in eps of the dtype times the matrix's scale
 
 
 def _weight_rule(name: str, matrix, xp):
