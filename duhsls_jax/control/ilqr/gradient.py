@@ -284,8 +284,8 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
         raise ValueError(f"unverified={unverified!r} is unknown or not for gradient={gradient!r}: use one of "
                          f"{UNVERIFIED} ('gauss_newton' under 'implicit' only)")
     step = config.step
-    # From the arguments alone, before the LQR guess is built: a horizon beyond the memory limit or a
-    # payload the model cannot hover is refused at once.
+    # From the arguments alone, before the LQR guess is built: a horizon beyond the memory limit or built
+    # for another sampling time, or a payload the model cannot hover, is refused at once.
     steps = np.shape(problem.control_ref)[0]
     check_solve_memory(steps, problem.initial_state.dtype, memory_limit_gb)
     check_sampling_time(problem.ts, step.dt, steps)
