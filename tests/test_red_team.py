@@ -304,6 +304,17 @@ def test_the_problem_ts_survives_grad_and_refuses_to_be_traced():
         jax.jit(lambda ts: _HOVER._replace(ts=ts))(0.1)
 
 
+def test_a_partly_traced_problem_still_refuses_its_concrete_parts(no_work):
+    bad = _problem(reference=_HOVER.reference.at[1, 0].set(jnp.nan))  # concrete, beside traced weights
+
+    def value(weights):
+        design = dj.design(bad._replace(weights=weights), ilqr.ILQRConfig(ts=0.1), initial=_guess())
+        return jnp.sum(design.controls)
+
+    with pytest.raises(ValueError, match=r"reference\[1, 0\] = nan is not finite"):
+        jax.eval_shape(jax.grad(value), bad.weights)
+
+
 def _weight(name, change):
     return _problem(weights=_HOVER.weights._replace(**{name: change(getattr(_HOVER.weights, name))}))
 
