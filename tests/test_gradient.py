@@ -266,6 +266,16 @@ def test_a_traced_invalid_input_gives_nan_value_and_gradient_and_says_why():
         assert _all_nan(grads), name
 
 
+def test_solve_under_jit_gives_nan_and_says_why_for_a_traced_invalid_input():
+    problem, config, guess = _tiny_lq()
+    solve = jax.jit(lambda p: ilqr.solve(p, guess, config))  # one compile: every case has the same shapes
+    assert int(solve(problem).status) == ilqr.SolverStatus.CONVERGED
+    for name in ("Q not PSD", "swapped limits"):
+        solution = solve(_invalid_tiny_problems(problem)[name])
+        assert int(solution.status) == ilqr.SolverStatus.INVALID_INPUT, name
+        assert np.isnan(float(solution.cost)) and _all_nan((solution.states, solution.controls)), name
+
+
 @pytest.mark.extended
 @pytest.mark.parametrize("gradient", ["shooting", "unrolled"])
 def test_a_traced_invalid_input_gives_nan_gradients_on_every_path(gradient):

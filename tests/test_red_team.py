@@ -20,7 +20,7 @@ from duhsls_jax import cli, ilqr, scenarios
 from duhsls_jax.cli import common
 from duhsls_jax.cli.montecarlo import MAX_MASSES, parse_masses
 from duhsls_jax.control import cost
-from duhsls_jax.control.ilqr import gradient, kkt, solver
+from duhsls_jax.control.ilqr import defects, gradient, kkt, solver
 from duhsls_jax.studies import montecarlo, reproduce, tuning
 
 SECOND = 1.0  # a refusal comes within this, s (the machine may be busy: the checks take milliseconds)
@@ -277,7 +277,7 @@ def test_the_cli_refuses_a_payload_above_the_hover_limit_naming_the_flag(no_work
 
 
 # Traced inputs: what the shapes and static metadata decide is checked at trace time; what the values decide
-# becomes NaN with a status (`gradient.input_defects`; the solves themselves in tests/test_gradient.py).
+# becomes NaN with a status (`defects.input_defects`; the solves themselves in tests/test_gradient.py).
 
 def _whole_problem_gradient(config, solver=dj.design):
     """Trace (no compile) the gradient of a design w.r.t. the whole hover problem, every field traced."""
@@ -341,9 +341,9 @@ _TRACED_CASES = [
 def test_every_value_rule_has_a_traced_twin(problem, defect, refusal, no_work):
     with pytest.raises(ValueError, match=refusal):  # concrete: refused
         ilqr.validate_problem(problem, _guess(), ilqr.ILQRConfig(ts=0.1))
-    invalid, infeasible = jax.jit(gradient.input_defects)(problem)  # traced: flagged (the design's status)
+    invalid, infeasible = jax.jit(defects.input_defects)(problem)  # traced: flagged (the design's status)
     assert (bool(invalid), bool(infeasible)) == (defect == "invalid", defect == "infeasible")
-    assert not any(map(bool, jax.jit(gradient.input_defects)(_HOVER)))
+    assert not any(map(bool, jax.jit(defects.input_defects)(_HOVER)))
 
 
 @pytest.mark.parametrize("problem, message", [
@@ -354,7 +354,7 @@ def test_every_value_rule_has_a_traced_twin(problem, defect, refusal, no_work):
     (_TRACED_CASES[8][1], r"payload m3 = 600.0 kg is infeasible: the thrust limit holds at most 526.5"),
 ], ids=["Q not PSD", "NaN reference", "swapped limits", "payload"])
 def test_checkify_names_the_traced_input(problem, message, no_work):
-    error, _ = jax.jit(checkify.checkify(gradient.input_defects, errors=checkify.user_checks))(problem)
+    error, _ = jax.jit(checkify.checkify(defects.input_defects, errors=checkify.user_checks))(problem)
     with pytest.raises(checkify.JaxRuntimeError, match=message):
         error.throw()
 

@@ -47,14 +47,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.experimental import checkify
 
 from ...model.discretisation import linearize, rollout
-from ...model.params import Params, max_payload
-from ...model.wind import WindyParams
-from ...validation import all_finite, check_sampling_time, check_solve_memory, is_concrete
-from ..cost import total_cost, weights_are_valid
+from ...validation import check_sampling_time, check_solve_memory, is_concrete
+from ..cost import total_cost
 from ..lqr import riccati_backward
+from .defects import input_defects, nan_where
 from .kkt import UNVERIFIED, design_status, free_controls, optimal_trajectory
 from .solver import check_payload, initial_guess, solve_unchecked, validate_problem
 from .types import ILQRConfig, ILQRProblem, SolverStatus
@@ -178,50 +176,6 @@ def _default_initial(problem: ILQRProblem, config: ILQRConfig):
     return problem.control_ref
 
 
-def input_defects(problem: ILQRProblem):
-    """(invalid, infeasible): `validate_problem`'s rules on values, as bool arrays that may be traced.
-
-    invalid: an initial state, reference, control reference or params entry
-    that is not finite, a weight that is not finite, symmetric and positive
-    semi-definite (R: definite), or a control limit that is NaN or not below
-    its upper limit; infeasible: a DUH-SLS payload m3 above `max_payload`.
-    Each rule is also a `checkify.debug_check` naming its input, so
-    `checkify.checkify(design)` raises where `design` returns a status.
-    """
-    problem = jax.lax.stop_gradient(problem)
-    rules = [(all_finite(getattr(problem, name)), f"{name} holds a value that is not finite", ())
-             for name in ("initial_state", "reference", "control_ref", "params")]
-    rules.append((weights_are_valid(problem.weights), "a weight (Q, R, F) is not finite, symmetric and "
-                  "positive semi-definite (R: definite): smallest eigenvalues {}, {}, {}",
-                  tuple(jnp.linalg.eigvalsh(0.5 * (w + w.T))[0] for w in problem.weights)))
-    low, high = problem.control_lower, problem.control_upper
-    rules.append((jnp.all(low < high), "control_lower = {} must be below control_upper = {} (NaN: use -inf / "
-                  "+inf for no bound)", (low, high)))
-    for holds, message, values in rules:
-        checkify.debug_check(holds, message, *values)
-    invalid = ~jnp.all(jnp.stack([holds for holds, _, _ in rules]))
-    params = problem.params.params if isinstance(problem.params, WindyParams) else problem.params
-    infeasible = jnp.array(False)
-    if isinstance(params, Params):
-        limit = max_payload(params)
-        infeasible = ~(jnp.asarray(params.m3) <= limit)
-        checkify.debug_check(~infeasible, "payload m3 = {} kg is infeasible: the thrust limit holds at most "
-                             "{} kg in hover", jnp.asarray(params.m3), jnp.asarray(limit))
-    return invalid, infeasible
-
-
-def _nan_where(invalid, tree):
-    """`tree` with every float entry NaN where `invalid` (a bool array), unchanged bit for bit elsewhere.
-
-    The factor is constant, so every cotangent through it is NaN where
-    `invalid` too: no masked path of the solve can turn it into a zero. It
-    is weakly typed, so every leaf keeps its dtype (a float32 problem's
-    Python-number params stay weak, as they came).
-    """
-    scale = jnp.where(invalid, jnp.nan, 1.0)
-    return jax.tree.map(lambda x: x * scale if jnp.issubdtype(jnp.result_type(x), jnp.floating) else x, tree)
-
-
 def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit", *, initial=None,
            unverified: str = "nan", memory_limit_gb: float | None = None) -> Design:
     """The iLQR design of `problem`, differentiable w.r.t. every array field of `problem`.
@@ -296,7 +250,7 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
     invalid = infeasible = jnp.array(False)
     if not is_concrete(problem):  # and where they are traced, the same rules as a status
         invalid, infeasible = input_defects(problem)
-        problem = _nan_where(invalid | infeasible, problem)
+        problem = nan_where(invalid | infeasible, problem)
     initial = jax.lax.stop_gradient(initial)
     residual = jnp.full((), jnp.nan, problem.initial_state.dtype)
     if gradient == "implicit":

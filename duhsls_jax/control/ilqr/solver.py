@@ -46,6 +46,7 @@ from ...validation import (
 )
 from ..cost import validate_weights
 from ..lqr import BackwardPass, design_lqr, lqr_policy, riccati_backward
+from .defects import input_defects, nan_where
 from .line_search import Update, feedback_rollout, trajectory_cost, update
 from .types import (
     ILQRConfig,
@@ -322,6 +323,9 @@ def solve(problem: ILQRProblem, initial, config: ILQRConfig = ILQRConfig(), *,
     Returns:
         ILQRSolution; check `solution.solver_status` (a `SolverStatus`): a
         numerically diverging run ends DIVERGED, never with an exception.
+        Under `jit`, `vmap` or `grad` a traced input that the rules below
+        refuse gives NaN states, controls and cost with the status
+        INVALID_INPUT (INFEASIBLE for the payload): `defects.input_defects`.
 
     Raises:
         ValueError: a wrong shape, a NaN input, a non-PSD weight, a payload
@@ -331,7 +335,14 @@ def solve(problem: ILQRProblem, initial, config: ILQRConfig = ILQRConfig(), *,
     """
     validate_problem(problem, initial, config, memory_limit_gb=memory_limit_gb)
     initial = initial if isinstance(initial, InitialGuess) else jnp.asarray(initial)
-    return solve_unchecked(problem, initial, config)
+    if is_concrete(problem):
+        return solve_unchecked(problem, initial, config)
+    # Traced values: the same rules as a status, the solution NaN where one fails.
+    invalid, infeasible = input_defects(problem)
+    defect = invalid | infeasible
+    solution = nan_where(defect, solve_unchecked(nan_where(defect, problem), initial, config))
+    return solution._replace(status=jnp.where(invalid, SolverStatus.INVALID_INPUT, jnp.where(
+        infeasible, SolverStatus.INFEASIBLE, solution.status)).astype(solution.status.dtype))
 
 
 def _online_law(states, controls, gains, k, t, state):
