@@ -731,14 +731,8 @@ def readme_reproduction() -> str:
     def mass(report, m):
         return report["masses"][f"{m:g}"]
 
-    first_unstable = next(
-        (
-            m
-            for m, v in sorted(robust["masses"].items(), key=lambda kv: float(kv[0]))
-            if v["status"] == "unstable"
-        ),
-        None,
-    )
+    sampled = results["montecarlo_uncertain"]["nominal_uncertain"]
+    curve = results["robustness_curve"]
     aware = [v["ilqr_wind_aware"] for v in results["wind"].values() if "ilqr_wind_aware" in v]
     rows = [
         [
@@ -758,19 +752,22 @@ def readme_reproduction() -> str:
             "1-2 iterations",
         ],
         [
-            "Table 6 e_p, a design per payload, 200 / 500 kg",
+            "Monte Carlo e_p, a design per payload, exact plant, 200 / 500 kg",
             f"{sig(mass(per_mass, 200)['position_error_m']['mean'], 2)} / "
-            f"{sig(mass(per_mass, 500)['position_error_m']['mean'], 2)} m, {mass(per_mass, 200)['status']} / "
-            f"{mass(per_mass, 500)['status']}",
-            "0.031 / 0.064 m, stable",
+            f"{sig(mass(per_mass, 500)['position_error_m']['mean'], 2)} m ({mass(per_mass, 200)['status']} / "
+            f"{mass(per_mass, 500)['status']})",
+            "0.031 / 0.064 m, stable (Table 6)",
         ],
         [
-            "Table 6, one 300 kg design on every payload, 200 / 500 kg",
-            f"{sig(mass(robust, 200)['position_error_m']['mean'], 3)} / "
-            f"{sig(mass(robust, 500)['position_error_m']['mean'], 3)} m ({mass(robust, 200)['status']} / "
-            f"{mass(robust, 500)['status']})"
-            + (f", unstable from {float(first_unstable):g} kg" if first_unstable else ", stable throughout"),
-            "(the paper's Table 6 is not this)",
+            f"the same, the one 300 kg design on sampled plants (`{results['settings']['montecarlo_uncertainty']}`), "
+            "200 / 300 / 500 kg",
+            " / ".join(sig(mass(sampled, m)["position_error_m"]["mean"], 2) for m in (200, 300, 500)) + " m",
+            "0.031 / 0.042 / 0.064 m",
+        ],
+        [
+            "parameter spread at which the 300 kg design's mean e_p at 300 kg reaches 0.042 m",
+            f"{sig(100 * curve['paper_mean_at_spread'], 2)} %",
+            "(not stated)",
         ],
         [
             "wind, x_s error within 5 %, design with the drag in its model",
@@ -781,7 +778,9 @@ def readme_reproduction() -> str:
     lines = table(["", "ours", "paper"], rows)
     lines += [
         "",
-        "Source: `benchmarks/results/reproduce/` (`results.json`: `tracking`, `hover.solver`, `wind`; "
+        "Model invalid: a cable went slack in some run (the rigid-cable model no longer holds). Source: "
+        "`benchmarks/results/reproduce/` (`results.json`: `tracking`, `hover.solver`, `wind`, "
+        "`montecarlo_uncertain.nominal_uncertain.masses`, `robustness_curve.paper_mean_at_spread`; "
         f"`montecarlo/*/montecarlo.json`: `masses`). Run: {run_of(results)}.",
     ]
     return "\n".join(lines)
