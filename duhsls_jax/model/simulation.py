@@ -1,7 +1,13 @@
-"""Closed-loop simulation of any policy, with actuator saturation and wind, under `lax.scan`.
+"""Closed-loop simulation of any policy or controller, with actuator saturation and wind, under `lax.scan`.
 
 A policy is a function `(k, t, state) -> control` (time index, time in s,
-measured state (14,)) returning the commanded control (4,). Make it a pytree
+measured state (14,)) returning the commanded control (4,). A controller
+(`Controller`) has a state of its own that the simulation carries from one
+sample to the next (an estimate, a plan): `init(measurement)` gives its
+first state, `step(controller_state, k, t, measurement)` the control and
+the next state, and `record(controller_state)` what the simulation keeps
+of each sample (`SimulationResult.controller_outputs`). A policy is the
+stateless special case (`PolicyController`). Make either a pytree
 with `jax.tree_util.Partial(fn, *data)` so its gains are traced data, not
 constants baked into the compiled code: then changing gains does not
 recompile, and a batch of policies vmaps. The plant is the model integrated
@@ -16,7 +22,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -39,6 +45,46 @@ from .wind import WindProfile, check_wind, with_wind
 Policy = Callable[[jnp.ndarray, jnp.ndarray, jnp.ndarray], jnp.ndarray]
 
 
+class Controller(Protocol):
+    """A feedback law with a state of its own, flown by `simulate` (a pytree: its data are traced).
+
+    `init(measurement)`: the controller's state before the first sample,
+    from the first measured state (14,). `step(controller_state, k, t,
+    measurement)`: (commanded control (4,), the next controller state) at
+    sample k, time t (s). `record(controller_state)`: a small pytree kept
+    for every sample (after its step), e.g. an estimate or a re-plan's
+    status; () keeps nothing.
+    """
+
+    def init(self, measurement) -> Any: ...
+
+    def step(self, controller_state, k, t, measurement) -> tuple[jnp.ndarray, Any]: ...
+
+    def record(self, controller_state) -> Any: ...
+
+
+class PolicyController(NamedTuple):
+    """A stateless policy `(k, t, state) -> control` as a `Controller` (its state and record are ())."""
+
+    policy: Policy
+
+    def init(self, measurement):
+        return ()
+
+    def step(self, controller_state, k, t, measurement):
+        return self.policy(k, t, measurement), ()
+
+    def record(self, controller_state):
+        return ()
+
+
+def as_controller(law) -> Controller:
+    """`law` itself when it is a `Controller` (it has `init`, `step` and `record`), else `PolicyController(law)`."""
+    if all(callable(getattr(law, name, None)) for name in ("init", "step", "record")):
+        return law
+    return PolicyController(law)
+
+
 class SimulationResult(NamedTuple):
     """Histories of one closed-loop run."""
 
@@ -46,6 +92,7 @@ class SimulationResult(NamedTuple):
     states: jnp.ndarray  # (N + 1, 14)
     controls: jnp.ndarray  # (N, 4), applied (saturated, lagged) controls, N and rad
     wind_speed: jnp.ndarray  # (N,), V_air at each sampling instant, m/s (0 without wind)
+    controller_outputs: Any = ()  # `Controller.record` of every sample, leading axis N (() for a policy)
 
 
 def saturate(control, params: Params):
@@ -84,6 +131,7 @@ def _lagged(applied, command, k, thrust_lag, dt):
 @functools.partial(jax.jit, static_argnames=("steps", "dt", "substeps", "method", "delay"))
 def simulate_unchecked(policy, initial_state, params, *, steps, dt, wind, substeps, method, noise=None,
                        thrust_lag=None, delay=0):
+    controller = as_controller(policy)
     step = model_step(dt, method, substeps=substeps)
     plant = with_wind(params, wind)
     dtype = initial_state.dtype
@@ -93,23 +141,26 @@ def simulate_unchecked(policy, initial_state, params, *, steps, dt, wind, subste
         return state if noise is None else state + noise(k, dtype)
 
     def body(carry, k):
-        state, applied, previous = carry
+        state, applied, previous, memory = carry
         t = times[k]
         measured = measure(state, k)
         seen = previous if delay else measured
-        control = saturate(policy(k, t, seen), params)
+        command, memory = controller.step(memory, k, t, seen)
+        control = saturate(command, params)
         if thrust_lag is not None:
             control = _lagged(applied, control, k, thrust_lag, dt)
-        return (step(state, control, t, plant), control[:2], measured), (state, control)
+        carry = (step(state, control, t, plant), control[:2], measured, memory)
+        return carry, (state, control, controller.record(memory))
 
-    start = (initial_state, jnp.zeros(2, dtype), measure(initial_state, 0))
-    (final, _, _), (states, controls) = jax.lax.scan(body, start, jnp.arange(steps))
+    first = measure(initial_state, 0)
+    start = (initial_state, jnp.zeros(2, dtype), first, controller.init(first))
+    (final, *_), (states, controls, outputs) = jax.lax.scan(body, start, jnp.arange(steps))
     wind_speed = jnp.zeros(steps, dtype) if wind is None else wind(times[:-1]).astype(dtype)
-    return SimulationResult(times, jnp.concatenate([states, final[None]]), controls, wind_speed)
+    return SimulationResult(times, jnp.concatenate([states, final[None]]), controls, wind_speed, outputs)
 
 
 def simulate(
-    policy: Policy,
+    policy: Policy | Controller,
     initial_state,
     params: Params,
     *,
@@ -126,7 +177,8 @@ def simulate(
     """Run `policy` in closed loop on the model for `steps` sampling intervals.
 
     Args:
-        policy: `(k, t, state) -> control`; a pytree (see module doc).
+        policy: `(k, t, state) -> control`, or a `Controller` (with a state
+            of its own); a pytree (see module doc).
         initial_state: (14,).
         params: the plant's parameters (may differ from the design model's).
         steps: number of sampling intervals N.
