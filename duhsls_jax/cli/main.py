@@ -1,4 +1,4 @@
-"""The `duhsls` command line: simulate, solve, reproduce, montecarlo, tune (one module per subcommand)."""
+"""The `duhsls` command line: simulate, solve, reproduce, montecarlo, tune, mpc (a module per subcommand)."""
 
 from __future__ import annotations
 
@@ -6,10 +6,10 @@ import argparse
 import sys
 import traceback
 
-from . import montecarlo, reproduce, simulate, solve, tune
+from . import montecarlo, mpc, reproduce, simulate, solve, tune
 from .common import BAD_INPUT, FAILED, INTERRUPTED, OUTPUT_ERROR, ProgressBars, configure_jax, positive, say
 
-SUBCOMMANDS = (simulate, solve, reproduce, montecarlo, tune)
+SUBCOMMANDS = (simulate, solve, reproduce, montecarlo, tune, mpc)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -79,7 +79,7 @@ class PolicyController(NamedTuple):
 
 
 def as_controller(law) -> Controller:
-    """`law` itself when it is a `Controller` (it has `init`, `step` and `record`), else `PolicyController(law)`."""
+    """`law` when it is a `Controller` (it has `init`, `step`, `record`), else `PolicyController(law)`."""
     if all(callable(getattr(law, name, None)) for name in ("init", "step", "record")):
         return law
     return PolicyController(law)

@@ -13,15 +13,20 @@ is one entry here; the CLI's `--controllers` choices come from this table.
 - "lqr": the paper's tracking LQR (Eq. 26-28) on the model linearised at
   hover, designed for the nominal payload, as `duhsls reproduce` designs it;
 - "lmc": the paper's Lyapunov controller (Eq. 31-32) with its default gains
-  (`LMCGains()`), its gravity compensation for the nominal payload.
+  (`LMCGains()`), its gravity compensation for the nominal payload;
+- "mpc": the receding-horizon iLQR (`control.mpc`) on the nominal design
+  model with its offset-free estimate, re-planning as it flies each run's
+  plant; `MPCConfig()`'s horizon and re-plan interval, cut to the flight's
+  length for flights shorter than the horizon.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
-from ...control import ilqr
+from ...control import ilqr, mpc
 from ...control.lqr import design_lqr, lqr_policy
 from ...control.lyapunov import LMCGains, lmc_policy
 from ...model.dynamics import hover_control, hover_state
@@ -63,12 +68,27 @@ def _lmc_policy(data, solution):
     return lmc_policy(gains, reference, params)
 
 
+def _mpc_design(problem, solver):
+    steps = problem.control_ref.shape[0]
+    default = mpc.MPCConfig()
+    horizon = min(default.horizon, steps)
+    config = dataclasses.replace(default, horizon=horizon,
+                                 replan_interval=min(default.replan_interval, horizon), solver=solver)
+    return mpc.receding_horizon(problem, config)
+
+
+def _mpc_policy(data, solution):
+    return data
+
+
 CONTROLLERS = {
     "ilqr": Controller("ilqr", "the run's iLQR design's law u* + K (x - x*)", _no_design, _ilqr_policy),
     "lqr": Controller("lqr", "tracking LQR at the nominal payload's hover (Eq. 26-28)", _lqr_design,
                       _lqr_policy),
     "lmc": Controller("lmc", "Lyapunov controller, default gains, nominal payload (Eq. 31-32)", _lmc_design,
                       _lmc_policy),
+    "mpc": Controller("mpc", "receding-horizon iLQR, offset-free estimate, nominal design model", _mpc_design,
+                      _mpc_policy),
 }
 
 

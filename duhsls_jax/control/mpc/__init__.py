@@ -1,0 +1,31 @@
+"""Receding-horizon iLQR (MPC): re-plans as it flies, with an offset-free estimate of payload and bias."""
+
+from .config import TERMINAL_COSTS as TERMINAL_COSTS
+from .config import MPCConfig as MPCConfig
+from .controller import MPCRecord as MPCRecord
+from .controller import MPCState as MPCState
+from .controller import Plan as Plan
+from .controller import RecedingHorizon as RecedingHorizon
+from .controller import receding_horizon as receding_horizon
+from .estimator import Estimate as Estimate
+from .estimator import EstimatorSettings as EstimatorSettings
+from .estimator import estimator_settings as estimator_settings
+from .terminal import HoverLQR as HoverLQR
+from .terminal import hover_lqr as hover_lqr
+from .terminal import solve_dare as solve_dare
+
+__all__ = [
+    "TERMINAL_COSTS",
+    "Estimate",
+    "EstimatorSettings",
+    "HoverLQR",
+    "MPCConfig",
+    "MPCRecord",
+    "MPCState",
+    "Plan",
+    "RecedingHorizon",
+    "estimator_settings",
+    "hover_lqr",
+    "receding_horizon",
+    "solve_dare",
+]

@@ -1,0 +1,67 @@
+"""The receding horizon's static settings: horizon, re-plan interval, iteration budgets, terminal cost."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from ..ilqr import ILQRConfig
+
+TERMINAL_COSTS = ("lqr", "stage")
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCConfig:
+    """What shapes a receding-horizon controller's compiled code (hashable, static).
+
+    Attributes:
+        horizon: H, samples each plan looks ahead (H Ts seconds).
+        replan_interval: r, samples between re-plans; in between the current
+            plan's time-varying law u = u_k + K_k (x - x_k) flies. 1: a
+            re-plan every sample.
+        iterations: iLQR iterations per re-plan (a fixed budget; 1 is the
+            real-time iteration). A re-plan stops earlier when it converges.
+        warmup_iterations: the budget of the first plan, solved before the
+            first sample from the first measurement.
+        terminal: "lqr" (default): F = the stationary LQR value of the
+            design model at hover (`terminal.hover_lqr`); "stage": F = Q.
+        estimate_wind: the estimator estimates the wind speed beside the
+            payload, and the prediction model has drag (`estimator`); False:
+            the payload alone, and the design model has no drag.
+        solver: the iLQR settings of every plan (`ts`, integrator, line
+            search, limits); its `max_iterations` is replaced by the budgets.
+    """
+
+    horizon: int = 200
+    replan_interval: int = 10
+    iterations: int = 1
+    warmup_iterations: int = 50
+    terminal: str = "lqr"
+    estimate_wind: bool = True
+    solver: ILQRConfig = ILQRConfig()
+
+    def __post_init__(self):
+        for name in ("horizon", "replan_interval", "iterations", "warmup_iterations"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"MPCConfig.{name} = {value!r} must be an integer >= 1")
+        if self.replan_interval > self.horizon:
+            raise ValueError(f"MPCConfig.replan_interval = {self.replan_interval} must be at most "
+                             f"horizon = {self.horizon}: between re-plans the plan's law must exist")
+        if self.terminal not in TERMINAL_COSTS:
+            raise ValueError(f"MPCConfig.terminal = {self.terminal!r} is unknown: use one of "
+                             f"{TERMINAL_COSTS}")
+        if not isinstance(self.solver, ILQRConfig):
+            raise ValueError(f"MPCConfig.solver = {self.solver!r} must be an ILQRConfig")
+        if self.solver.differentiable:
+            raise ValueError("MPCConfig.solver.differentiable = True is not supported: the receding "
+                             "horizon's re-plans use the solver's while loop")
+
+    @property
+    def replan_solver(self) -> ILQRConfig:
+        """The settings of every re-plan: `solver` with `iterations` as its cap."""
+        return dataclasses.replace(self.solver, max_iterations=self.iterations)
+
+    @property
+    def warmup_solver(self) -> ILQRConfig:
+        """The settings of the first plan: `solver` with `warmup_iterations` as its cap."""
+        return dataclasses.replace(self.solver, max_iterations=self.warmup_iterations)

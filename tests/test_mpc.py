@@ -1,0 +1,170 @@
+"""The receding-horizon iLQR: stateful controllers in `simulate`, re-plans, the estimator, fallbacks."""
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import duhsls_jax as dj
+from duhsls_jax.control import ilqr, mpc
+from duhsls_jax.model.geometry import POSITION
+from duhsls_jax.model.simulation import simulate
+from duhsls_jax.model.wind import constant_wind, with_wind
+from duhsls_jax.studies import scenarios
+
+TS = 0.05
+HORIZON = 8
+# Solved to convergence at every re-plan: the receding horizon is then a full solve from each state.
+EXACT = mpc.MPCConfig(horizon=HORIZON, replan_interval=1, iterations=60, warmup_iterations=60,
+                      estimate_wind=False, solver=ilqr.ILQRConfig(ts=TS, tolerance=1e-12))
+# The real-time iteration of the studies, small.
+RTI = mpc.MPCConfig(horizon=HORIZON, replan_interval=2, iterations=1, warmup_iterations=20,
+                    estimate_wind=False, solver=ilqr.ILQRConfig(ts=TS))
+OFF = dict(mass_variance=0.0, mass_drift=0.0, wind_variance=0.0, wind_drift=0.0)
+
+
+def _problem(duration, initial_state=None):
+    return scenarios.scenario_problem("hover", duration=duration, ts=TS, initial_state=initial_state)
+
+
+class _Counter(NamedTuple):
+    """A stateful controller that counts its samples and commands the hover control."""
+
+    hover: jnp.ndarray
+
+    def init(self, measurement):
+        return jnp.zeros((), jnp.int32)
+
+    def step(self, count, k, t, measurement):
+        return self.hover, count + 1
+
+    def record(self, count):
+        return count
+
+
+def test_a_stateful_controller_carries_its_state_and_records_every_sample():
+    params = dj.Params()
+    start = dj.hover_state(15.0, 5.0)
+    run = simulate(_Counter(dj.hover_control(params)), start, params, steps=5, dt=TS)
+    np.testing.assert_array_equal(run.controller_outputs, np.arange(1, 6))
+    np.testing.assert_allclose(run.states[-1], start, atol=1e-9)
+    policy = simulate(jax.tree_util.Partial(lambda u, k, t, x: u, dj.hover_control(params)), start, params,
+                      steps=5, dt=TS)
+    assert policy.controller_outputs == ()
+    np.testing.assert_array_equal(policy.states, run.states)
+
+
+def test_receding_horizon_with_full_replans_equals_a_full_solve_from_each_state():
+    problem = _problem(1.0)
+    controller = mpc.receding_horizon(problem, EXACT, mpc.estimator_settings(**OFF))
+    run = simulate(controller, problem.initial_state, dj.Params(), steps=4, dt=TS)
+    assert not np.any(run.controller_outputs.fallback)
+    assert np.all(run.controller_outputs.status == ilqr.SolverStatus.CONVERGED)
+    lqr = mpc.hover_lqr(EXACT.solver.step, problem.weights, problem.params)
+    for k in (0, 3):
+        window = problem._replace(initial_state=run.states[k], reference=problem.reference[k:k + HORIZON + 1],
+                                  control_ref=problem.control_ref[k:k + HORIZON],
+                                  weights=problem.weights._replace(F=lqr.P))
+        config = dataclasses.replace(EXACT.solver, max_iterations=200)
+        solution = ilqr.solve(window, ilqr.initial_guess(window, "lqr", config), config)
+        assert solution.solver_status == ilqr.SolverStatus.CONVERGED
+        np.testing.assert_allclose(run.controls[k], solution.controls[0], rtol=1e-6, atol=1e-6)
+
+
+def test_the_closed_loop_shift_warm_start_needs_fewer_iterations_than_a_cold_start():
+    problem = _problem(1.0)
+    controller = mpc.receding_horizon(problem, EXACT, mpc.estimator_settings(**OFF))
+    run = simulate(controller, problem.initial_state, dj.Params(), steps=2, dt=TS)
+    state = controller.init(run.states[0])
+    later = controller.problem(2, run.states[2], state.estimate)
+    config = dataclasses.replace(EXACT.solver, max_iterations=200, tolerance=1e-9)
+    shifted = mpc.controller._shifted(state.plan, 2)
+    warm = ilqr.solve(later, ilqr.InitialGuess(shifted.controls, shifted.states, shifted.gains), config)
+    cold = ilqr.solve(later, ilqr.initial_guess(later, "lqr", config), config)
+    assert warm.solver_status == cold.solver_status == ilqr.SolverStatus.CONVERGED
+    np.testing.assert_allclose(warm.cost, cold.cost, rtol=1e-6)
+    assert int(warm.iterations) < int(cold.iterations)
+
+
+def test_the_estimate_finds_a_wrong_payload_and_the_offset_disappears():
+    # Hover at the command on a 380 kg plant, 4 s: the offline 300 kg law sags and stays low; the
+    # receding horizon's mass estimate reaches the plant's mass within 1 s and the load returns.
+    steps = int(4.0 / TS)
+    problem = _problem(4.0, dj.hover_state(*scenarios.HOVER_COMMAND))
+    plant = dj.Params(m3=380.0)
+    run = simulate(mpc.receding_horizon(problem, RTI), problem.initial_state, plant, steps=steps, dt=TS)
+    config = ilqr.ILQRConfig(ts=TS)
+    offline = ilqr.solve(problem, ilqr.initial_guess(problem, "hover", config), config)
+    flown = simulate(ilqr.ilqr_policy(offline), problem.initial_state, plant, steps=steps, dt=TS)
+    mass = np.asarray(run.controller_outputs.payload_mass)
+    assert abs(mass[int(1.0 / TS)] - 380.0) < 1.0
+    command = np.asarray(scenarios.HOVER_COMMAND)
+    offline_error = np.hypot(*(np.asarray(flown.states[-1, POSITION]) - command))
+    mpc_error = np.hypot(*(np.asarray(run.states[-1, POSITION]) - command))
+    assert offline_error > 0.2
+    assert mpc_error < 0.1 * offline_error
+
+
+def test_a_failed_replan_falls_back_to_the_previous_plan_and_is_counted():
+    problem = _problem(1.0)
+    controller = mpc.receding_horizon(problem, RTI)
+    state = controller.init(problem.initial_state)
+    nan = jnp.asarray([jnp.nan, 0.0])
+    poisoned = state._replace(estimate=state.estimate._replace(parameters=nan))
+    step = jax.jit(controller.step)
+    # Sample 2 re-plans with a NaN payload: the re-plan diverges, the previous plan's law flies on.
+    control, after = step(poisoned, 2, 2 * TS, problem.initial_state)
+    assert bool(after.record.replanned) and bool(after.record.fallback)
+    assert int(after.record.status) == ilqr.SolverStatus.DIVERGED
+    assert np.all(np.isfinite(control))
+    shifted = mpc.controller._shifted(state.plan, 2)
+    np.testing.assert_array_equal(after.plan.controls, shifted.controls)
+    # A sample between re-plans keeps the plan and records no fallback.
+    _, between = step(state, 3, 3 * TS, problem.initial_state)
+    assert not bool(between.record.replanned) and not bool(between.record.fallback)
+
+
+@pytest.mark.parametrize("settings, message", [
+    (dict(horizon=0), "MPCConfig.horizon = 0 must be an integer >= 1"),
+    (dict(horizon=5, replan_interval=6), "replan_interval = 6 must be at most horizon = 5"),
+    (dict(iterations=1.5), "MPCConfig.iterations = 1.5 must be an integer >= 1"),
+    (dict(terminal="zero"), "MPCConfig.terminal = 'zero' is unknown"),
+    (dict(solver=ilqr.ILQRConfig(differentiable=True)), "differentiable = True is not supported"),
+])
+def test_bad_configs_are_refused(settings, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        mpc.MPCConfig(**settings)
+
+
+@pytest.mark.parametrize("settings, message", [
+    (dict(velocity_noise=0.0), "velocity_noise = 0.0 must be a finite number > 0"),
+    (dict(integral_gain=-1.0), "integral_gain = -1.0 must be a finite number >= 0"),
+    (dict(wind_drift=float("inf")), "wind_drift = inf must be a finite number >= 0"),
+    (dict(mass_bounds=(300.0, 200.0)), r"mass_bounds = \(300.0, 200.0\) must be \(low, high\) with low <"),
+])
+def test_bad_estimator_settings_are_refused(settings, message):
+    with pytest.raises(ValueError, match=message):
+        mpc.estimator_settings(**settings)
+
+
+def test_a_problem_the_controller_cannot_fly_is_refused():
+    problem = _problem(1.0)
+    with pytest.raises(ValueError, match="the problem was built for ts = 0.05 s"):
+        mpc.receding_horizon(problem, mpc.MPCConfig(horizon=4, replan_interval=1))
+    windy = problem._replace(params=with_wind(problem.params, constant_wind(5.0)))
+    with pytest.raises(ValueError, match="must have no wind"):
+        mpc.receding_horizon(windy, RTI)
+
+
+def test_the_terminal_cost_solves_the_riccati_equation():
+    problem = _problem(1.0)
+    lqr = mpc.hover_lqr(RTI.solver.step, problem.weights, problem.params)
+    A, B = jax.jacfwd(RTI.solver.step, argnums=(0, 1))(dj.hover_state(), dj.hover_control(problem.params),
+                                                        0.0, problem.params)
+    Q, R, P = problem.weights.Q, problem.weights.R, lqr.P
+    residual = A.T @ P @ A - A.T @ P @ B @ jnp.linalg.solve(R + B.T @ P @ B, B.T @ P @ A) + Q - P
+    assert float(jnp.max(jnp.abs(residual))) < 1e-8 * float(jnp.max(jnp.abs(P)))
+    assert float(jnp.max(jnp.abs(jnp.linalg.eigvals(A + B @ lqr.K)))) < 1.0
