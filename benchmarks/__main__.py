@@ -14,7 +14,10 @@ says which section backs which figure of the README and docs.
 from __future__ import annotations
 
 import argparse
+import json
 import shlex
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -29,12 +32,13 @@ from . import bench_batch, bench_ilqr, bench_limits, bench_peers, bench_sweeps, 
 from .common import RESULTS_DIR, machine_info, plot_iteration_times, write_json  # noqa: E402
 
 SECTIONS = ("iteration", "solve", "throughput", "baselines", "batch_solve", "monte_carlo", "tuning", "peers",
-            "limits", "sweeps", "uncertain")
+            "limits", "sweeps", "uncertain", "mpc")
 # Run only when named in --sections: minutes of compilation ("tuning"), an extra package ("peers":
 # diffilqrax, `pip install -e ".[peers]"`, and about half an hour at full size), whole Monte Carlo sweeps
 # ("sweeps": `bench_sweeps` at its small size, or `--sweeps-paper` at the paper's: about 20 minutes), the
-# Monte Carlo on sampled plants ("uncertain": `bench_uncertain`, `--uncertain-paper` at the size).
-OPT_IN = ("tuning", "peers", "sweeps", "uncertain")
+# Monte Carlo on sampled plants ("uncertain": `bench_uncertain`, `--uncertain-paper` at the size),
+# the receding-horizon iLQR ("mpc": `bench_mpc` in its own process, pinned to one core: about 15 minutes).
+OPT_IN = ("tuning", "peers", "sweeps", "uncertain", "mpc")
 
 
 def _ints(text: str) -> list[int]:
@@ -243,6 +247,12 @@ def main(argv=None) -> dict:
         t = start()
         finish("uncertain", bench_uncertain.run(
             bench_uncertain.parse_args(["--paper"] if args.uncertain_paper else []), log=log), t)
+    if "mpc" in args.sections:
+        out = args.output_dir / "mpc.json"
+        # Its own process: it pins itself to one core before JAX starts, and writes its own file.
+        subprocess.run([sys.executable, "-m", "benchmarks.bench_mpc", "--output", str(out)], check=True)
+        results["mpc"] = json.loads(out.read_text())["mpc"]
+        log(f"wrote {out}")
     if not args.no_plot and results.get("iteration"):
         png = args.output_dir / "iteration.png"
         plot_iteration_times(png, results["iteration"],

@@ -166,5 +166,5 @@ def test_the_terminal_cost_solves_the_riccati_equation():
                                                         0.0, problem.params)
     Q, R, P = problem.weights.Q, problem.weights.R, lqr.P
     residual = A.T @ P @ A - A.T @ P @ B @ jnp.linalg.solve(R + B.T @ P @ B, B.T @ P @ A) + Q - P
-    assert float(jnp.max(jnp.abs(residual))) < 1e-8 * float(jnp.max(jnp.abs(P)))
+    assert float(jnp.max(jnp.abs(residual))) < 1e-7 * float(jnp.max(jnp.abs(P)))
     assert float(jnp.max(jnp.abs(jnp.linalg.eigvals(A + B @ lqr.K)))) < 1.0

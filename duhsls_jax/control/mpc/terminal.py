@@ -9,6 +9,7 @@ the plan's last gains are the stationary LQR gains.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -48,8 +49,13 @@ def solve_dare(A, B, Q, R):
     return P
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def hover_lqr(step, weights, params) -> HoverLQR:
-    """The stationary LQR value and gain of `step` (the design model's F_d) at hover with weights Q, R."""
+    """The stationary LQR value and gain of `step` (the design model's F_d) at hover with weights Q, R.
+
+    Jitted (`step`, a `Discretisation`, is static): run eagerly, the one-point
+    Jacobian and the doubling loop were traced op by op.
+    """
     dtype = weights.Q.dtype
     x_eq, u_eq = hover_state(dtype=dtype), hover_control(params, dtype)
     A, B = jax.jacfwd(step, argnums=(0, 1))(x_eq, u_eq, jnp.zeros((), dtype), params)
