@@ -19,8 +19,10 @@ On `--cores` cores (default 1: the process pins itself before JAX starts):
 
 Settings: horizon 200 samples (2 s), a re-plan every 10 samples (10 Hz),
 one iteration per re-plan, Ts = 0.01 s, RK4, float64, terminal cost the
-stationary LQR value at hover; `--terminal-compare` adds the 380 kg hover
-with F = Q. Writes benchmarks/results/mpc.json (`--output`).
+stationary LQR value at hover, the payload and wind estimated. Compared
+(`--no-compare` leaves them out): F = Q on the 380 kg hover; integral action
+on the load position alone, and no estimate, on the 380 kg hover and in the
+constant 10 m/s wind. Writes benchmarks/results/mpc.json (`--output`).
 """
 
 from __future__ import annotations
@@ -54,7 +56,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--replan-interval", type=int, default=10)
     parser.add_argument("--iterations", type=int, default=1)
     parser.add_argument("--targets", default=",".join(t[0] for t in TARGETS), help="comma list of targets")
-    parser.add_argument("--terminal-compare", action="store_true", help="also the 380 kg hover with F = Q")
+    parser.add_argument("--no-compare", dest="compare", action="store_false",
+                        help="leave out the alternatives: F = Q on the 380 kg hover; integral action "
+                             "alone and no estimate on the 380 kg hover and in the 10 m/s wind")
     parser.add_argument("--output", type=Path, default=RESULTS_DIR / "mpc.json")
     return parser.parse_args(argv)
 
@@ -64,15 +68,21 @@ def _measure(report, measure):
     return flown.get(measure, flown["steady_state"].get(measure))
 
 
-def _target(name, scenario, payload, wind, measure, config, args, log) -> dict:
+def _target(name, scenario, payload, wind, measure, config, args, log, estimator="mass-wind") -> dict:
+    import dataclasses
+
+    from duhsls_jax.control import mpc
     from duhsls_jax.studies import mpc_flight
 
+    settings, estimate_wind = mpc_flight.ESTIMATORS[estimator]
+    config = dataclasses.replace(config, estimate_wind=estimate_wind)
     start = time.perf_counter()
-    report = mpc_flight.fly(scenario, payload=payload, wind=wind, duration=args.duration,
-                            config=config)["report"]
+    report = mpc_flight.fly(scenario, payload=payload, wind=wind, duration=args.duration, config=config,
+                            estimator=mpc.estimator_settings(**settings))["report"]
     first = time.perf_counter() - start
     offline = report["offline"]
     record = {"scenario": scenario, "payload_kg": payload, "wind": wind, "measure": measure,
+              "estimator": estimator,
               "mpc": _measure(report, measure),
               "offline": offline.get(measure, offline["steady_state"].get(measure)),
               "mpc_flight": report["mpc"], "offline_flight": offline, "timing": report["timing"],
@@ -102,7 +112,7 @@ def _latency(config, args, log) -> dict:
     state = jax.block_until_ready(jax.jit(controller.init)(problem.initial_state))
     x = problem.initial_state
     start = time.perf_counter()
-    jax.block_until_ready(act(state, config.replan_interval, ts * config.replan_interval, x))
+    jax.block_until_ready(act(state, config.replan_interval, jnp.asarray(ts * config.replan_interval), x))
     compile_s = time.perf_counter() - start
     replans, between = [], []
     for k in range(problem.control_ref.shape[0]):
@@ -139,10 +149,16 @@ def run(args, log=print) -> dict:
     for name, scenario, payload, wind, measure in TARGETS:
         if name in names:
             results["targets"][name] = _target(name, scenario, payload, wind, measure, config, args, log)
-    if args.terminal_compare:
+    if args.compare:
         stage = dataclasses.replace(config, terminal="stage")
-        results["terminal_stage_payload_380"] = _target("terminal F = Q, payload_380", "hover", 380.0, "none",
-                                                        "terminal_position_error_m", stage, args, log)
+        results["compared"] = {
+            "terminal_stage_payload_380": _target("terminal F = Q, payload_380", "hover", 380.0, "none",
+                                                  "terminal_position_error_m", stage, args, log),
+            **{f"estimator_{estimator}_{name}": _target(f"estimator {estimator}, {name}", scenario, payload,
+                                                        wind, measure, config, args, log, estimator)
+               for estimator in ("integral", "off")
+               for name, scenario, payload, wind, measure in TARGETS
+               if name in ("payload_380", "wind_constant10")}}
     if "payload_380" in results["targets"]:
         timing = results["targets"]["payload_380"]["timing"]
         results["real_time"] = {"flight_s": args.duration, "wall_s": timing["flight_s"],

@@ -12,6 +12,7 @@ from importlib.metadata import PackageNotFoundError, version
 from .control import ilqr as ilqr
 from .control import lqr as lqr
 from .control import lyapunov as lyapunov
+from .control import mpc as mpc
 from .control.cost import CostWeights as CostWeights
 from .control.cost import paper_weights as paper_weights
 from .control.ilqr import ILQRConfig as ILQRConfig
@@ -135,6 +136,7 @@ __all__ = [
     "metrics",
     "model_step",
     "montecarlo",
+    "mpc",
     "paper_equations",
     "paper_weights",
     "paper_wind_profiles",

@@ -18,8 +18,9 @@ from duhsls_jax.studies import scenarios
 TS = 0.05
 HORIZON = 8
 # Solved to convergence at every re-plan: the receding horizon is then a full solve from each state.
-EXACT = mpc.MPCConfig(horizon=HORIZON, replan_interval=1, iterations=60, warmup_iterations=60,
-                      estimate_wind=False, solver=ilqr.ILQRConfig(ts=TS, tolerance=1e-12))
+EXACT = mpc.MPCConfig(horizon=HORIZON, replan_interval=1, iterations=100, warmup_iterations=100,
+                      estimate_wind=False, solver=ilqr.ILQRConfig(ts=TS, tolerance=1e-10))
+FULL = dataclasses.replace(EXACT.solver, max_iterations=200)  # the full solves compared with it
 # The real-time iteration of the studies, small.
 RTI = mpc.MPCConfig(horizon=HORIZON, replan_interval=2, iterations=1, warmup_iterations=20,
                     estimate_wind=False, solver=ilqr.ILQRConfig(ts=TS))
@@ -57,34 +58,44 @@ def test_a_stateful_controller_carries_its_state_and_records_every_sample():
     np.testing.assert_array_equal(policy.states, run.states)
 
 
+def _near_command():
+    return dj.hover_state(14.0, 6.0).at[dj.State.EPS].set(0.05).at[dj.State.THETA1].set(0.05)
+
+
+def _window(problem, k, state, terminal):
+    """The problem of a plan made at sample k from `state`: the flight's reference from k, F = terminal."""
+    return problem._replace(initial_state=state, reference=problem.reference[k:k + HORIZON + 1],
+                            control_ref=problem.control_ref[k:k + HORIZON],
+                            weights=problem.weights._replace(F=terminal))
+
+
+def _full_solve(problem, guess=None):
+    solution = ilqr.solve(problem, ilqr.initial_guess(problem, "lqr", FULL) if guess is None else guess, FULL)
+    assert solution.solver_status == ilqr.SolverStatus.CONVERGED
+    return solution
+
+
 def test_receding_horizon_with_full_replans_equals_a_full_solve_from_each_state():
-    problem = _problem(1.0)
+    problem = _problem(1.0, _near_command())
     controller = mpc.receding_horizon(problem, EXACT, mpc.estimator_settings(**OFF))
     run = simulate(controller, problem.initial_state, dj.Params(), steps=4, dt=TS)
     assert not np.any(run.controller_outputs.fallback)
     assert np.all(run.controller_outputs.status == ilqr.SolverStatus.CONVERGED)
-    lqr = mpc.hover_lqr(EXACT.solver.step, problem.weights, problem.params)
+    P = mpc.hover_lqr(EXACT.solver.step, problem.weights, problem.params).P
     for k in (0, 3):
-        window = problem._replace(initial_state=run.states[k], reference=problem.reference[k:k + HORIZON + 1],
-                                  control_ref=problem.control_ref[k:k + HORIZON],
-                                  weights=problem.weights._replace(F=lqr.P))
-        config = dataclasses.replace(EXACT.solver, max_iterations=200)
-        solution = ilqr.solve(window, ilqr.initial_guess(window, "lqr", config), config)
-        assert solution.solver_status == ilqr.SolverStatus.CONVERGED
+        solution = _full_solve(_window(problem, k, run.states[k], P))
         np.testing.assert_allclose(run.controls[k], solution.controls[0], rtol=1e-6, atol=1e-6)
 
 
 def test_the_closed_loop_shift_warm_start_needs_fewer_iterations_than_a_cold_start():
-    problem = _problem(1.0)
-    controller = mpc.receding_horizon(problem, EXACT, mpc.estimator_settings(**OFF))
-    run = simulate(controller, problem.initial_state, dj.Params(), steps=2, dt=TS)
-    state = controller.init(run.states[0])
-    later = controller.problem(2, run.states[2], state.estimate)
-    config = dataclasses.replace(EXACT.solver, max_iterations=200, tolerance=1e-9)
-    shifted = mpc.controller._shifted(state.plan, 2)
-    warm = ilqr.solve(later, ilqr.InitialGuess(shifted.controls, shifted.states, shifted.gains), config)
-    cold = ilqr.solve(later, ilqr.initial_guess(later, "lqr", config), config)
-    assert warm.solver_status == cold.solver_status == ilqr.SolverStatus.CONVERGED
+    problem = _problem(1.0, _near_command())
+    P = mpc.hover_lqr(EXACT.solver.step, problem.weights, problem.params).P
+    first = _full_solve(_window(problem, 0, problem.initial_state, P))
+    # Two samples later, from the state the first plan's law reaches, slightly disturbed.
+    later = _window(problem, 2, first.states[2].at[dj.State.X_S_DOT].add(0.1), P)
+    shifted = mpc.shift_plan(mpc.Plan(first.states, first.controls, first.gains), 2)
+    warm = _full_solve(later, ilqr.InitialGuess(shifted.controls, shifted.states, shifted.gains))
+    cold = _full_solve(later)
     np.testing.assert_allclose(warm.cost, cold.cost, rtol=1e-6)
     assert int(warm.iterations) < int(cold.iterations)
 
@@ -120,7 +131,7 @@ def test_a_failed_replan_falls_back_to_the_previous_plan_and_is_counted():
     assert bool(after.record.replanned) and bool(after.record.fallback)
     assert int(after.record.status) == ilqr.SolverStatus.DIVERGED
     assert np.all(np.isfinite(control))
-    shifted = mpc.controller._shifted(state.plan, 2)
+    shifted = mpc.shift_plan(state.plan, 2)
     np.testing.assert_array_equal(after.plan.controls, shifted.controls)
     # A sample between re-plans keeps the plan and records no fallback.
     _, between = step(state, 3, 3 * TS, problem.initial_state)

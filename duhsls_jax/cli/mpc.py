@@ -32,7 +32,7 @@ def add_parser(sub) -> None:
     parser.add_argument("--terminal", choices=mpc.TERMINAL_COSTS, default=d.terminal,
                         help="terminal weight: lqr (the stationary LQR value at hover) or stage (F = Q); "
                              "default %(default)s")
-    parser.add_argument("--estimator", choices=tuple(ESTIMATORS), default="mass-wind",
+    parser.add_argument("--estimator", choices=tuple(mpc_flight.ESTIMATORS), default="mass-wind",
                         help="offset-free estimate: payload mass and wind speed (mass-wind), the mass alone, "
                              "integral action on the load position alone, or none (default %(default)s)")
     parser.add_argument("--no-offline", action="store_true", help="do not fly the offline law beside it")
@@ -40,10 +40,6 @@ def add_parser(sub) -> None:
     parser.set_defaults(func=run)
 
 
-FROZEN = {"mass_variance": 0.0, "mass_drift": 0.0}
-# --estimator: (estimator settings, MPCConfig.estimate_wind)
-ESTIMATORS = {"mass-wind": ({}, True), "mass": ({}, False),
-              "integral": (FROZEN | {"integral_gain": 0.2}, False), "off": (FROZEN, False)}
 
 
 def run(args, progress) -> int:
@@ -52,7 +48,7 @@ def run(args, progress) -> int:
 
     out = output_folder(args.out)
     started = provenance.start()
-    settings, estimate_wind = ESTIMATORS[args.estimator]
+    settings, estimate_wind = mpc_flight.ESTIMATORS[args.estimator]
     config = mpc.MPCConfig(horizon=args.horizon, replan_interval=args.replan_interval,
                            iterations=args.iterations, warmup_iterations=args.warmup_iterations,
                            terminal=args.terminal, estimate_wind=estimate_wind,

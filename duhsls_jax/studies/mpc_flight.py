@@ -13,6 +13,7 @@ from __future__ import annotations
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ..control import ilqr, mpc
@@ -26,6 +27,10 @@ STEADY_WINDOW_S = 10.0  # the wind table's window: means over the last 10 s
 TRACKING_STEADY_S = 10.0  # e_ss of Eq. (44) over t >= 10 s, as `duhsls reproduce` reports it
 ESTIMATE_EVERY_S = 0.1  # the estimates over time are written at this spacing
 WINDS = ("none",) + PAPER_WIND_CASES
+_FROZEN = {"mass_variance": 0.0, "mass_drift": 0.0}
+# The estimators compared: name -> (`mpc.estimator_settings` arguments, `MPCConfig.estimate_wind`).
+ESTIMATORS = {"mass-wind": ({}, True), "mass": ({}, False),
+              "integral": (_FROZEN | {"integral_gain": 0.2}, False), "off": (_FROZEN, False)}
 
 
 def flight_metrics(scenario: str, times, states, reference) -> dict:
@@ -63,14 +68,28 @@ def replan_summary(record: mpc.MPCRecord) -> dict:
             "mean_iterations": float(np.mean(np.asarray(record.iterations)[replanned]))}
 
 
+COMPILED_FLIGHTS: dict = {}
+
+
 def _timed_flight(controller, x0, plant, steps, ts, wind):
-    """(run, compile_s, run_s) of one compiled flight; the plant integrates as the design model does."""
-    flight = dict(steps=steps, dt=ts, wind=wind, substeps=1, method=controller.config.solver.integrator)
+    """(run, compile_s, run_s) of one compiled flight; the plant integrates as the design model does.
+
+    Compiled once per process for each structure (the controller's settings,
+    the kind of wind, the shapes); compile_s is 0 when it was compiled before.
+    """
+    args = (controller, x0, plant, wind)
+    shapes = [(np.shape(a), str(jnp.result_type(a))) for a in jax.tree.leaves(args)]
+    key = (str(jax.tree.structure(args)), str(shapes), steps, ts)
+    compile_s = 0.0
+    if key not in COMPILED_FLIGHTS:
+        start = time.perf_counter()
+        COMPILED_FLIGHTS[key] = jax.jit(
+            lambda c, x, p, w: simulate_unchecked(c, x, p, steps=steps, dt=ts, wind=w, substeps=1,
+                                                  method=controller.config.solver.integrator)
+        ).lower(*args).compile()
+        compile_s = time.perf_counter() - start
     start = time.perf_counter()
-    compiled = simulate_unchecked.lower(controller, x0, plant, **flight).compile()
-    compile_s = time.perf_counter() - start
-    start = time.perf_counter()
-    run = jax.block_until_ready(compiled(controller, x0, plant))
+    run = jax.block_until_ready(COMPILED_FLIGHTS[key](*args))
     return run, compile_s, time.perf_counter() - start
 
 

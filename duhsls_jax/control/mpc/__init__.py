@@ -7,6 +7,7 @@ from .controller import MPCState as MPCState
 from .controller import Plan as Plan
 from .controller import RecedingHorizon as RecedingHorizon
 from .controller import receding_horizon as receding_horizon
+from .controller import shift_plan as shift_plan
 from .estimator import Estimate as Estimate
 from .estimator import EstimatorSettings as EstimatorSettings
 from .estimator import estimator_settings as estimator_settings
@@ -27,5 +28,6 @@ __all__ = [
     "estimator_settings",
     "hover_lqr",
     "receding_horizon",
+    "shift_plan",
     "solve_dare",
 ]

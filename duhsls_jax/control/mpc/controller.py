@@ -79,7 +79,7 @@ class MPCState(NamedTuple):
     record: MPCRecord
 
 
-def _shifted(plan: Plan, shift) -> Plan:
+def shift_plan(plan: Plan, shift) -> Plan:
     """The plan seen `shift` samples later; beyond its end the last state, control and gain are held."""
     H = plan.controls.shape[0]
     steps = jnp.minimum(shift + jnp.arange(H), H - 1)
@@ -153,7 +153,7 @@ class RecedingHorizon:
                                    measurement, reference[0], k == 0, self.config.estimate_wind)
 
         def replan(plan):
-            plan, failed, solution = self._solve(self.problem(k, measurement, estimate), _shifted(plan, r),
+            plan, failed, solution = self._solve(self.problem(k, measurement, estimate), shift_plan(plan, r),
                                                  self.config.replan_solver)
             return plan, MPCRecord(jnp.array(True), solution.status, failed, solution.iterations,
                                    solution.cost, *estimate.parameters, estimate.position_bias)
