@@ -176,6 +176,9 @@ def main(argv=None) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    from duhsls_jax.cli.common import configure_jax
+
+    configure_jax()  # float64 and the persistent compilation cache: a rerun does not compile again
     from .common import run_study
 
     args.devices = 1

@@ -8,8 +8,10 @@ limits. The open-loop hover is unstable (+0.81 1/s), so a plan's shifted
 controls are never replayed: each re-plan starts from the previous plan's
 law, shifted by the interval and rolled out from the measured state
 (`ilqr.InitialGuess`: its controls, states and gains; the solver's first
-rollout flies that law). The first plan is solved before the first sample
-from an LQR law around the reference (`warmup_iterations`).
+rollout flies that law); beyond the previous plan's end the stationary LQR
+law around the reference takes over (`shift_plan`), the law the terminal
+cost stands for. The first plan is solved before the first sample from that
+LQR law alone (`warmup_iterations`).
 
 Every re-plan's status is kept (`MPCRecord`). A re-plan that ends
 non-finite (`SolverStatus.DIVERGED`) is discarded: the previous plan's
@@ -79,12 +81,25 @@ class MPCState(NamedTuple):
     record: MPCRecord
 
 
-def shift_plan(plan: Plan, shift) -> Plan:
-    """The plan seen `shift` samples later; beyond its end the last state, control and gain are held."""
+def shift_plan(plan: Plan, shift, tail: Plan) -> Plan:
+    """The plan seen `shift` samples later, `tail`'s law beyond its end.
+
+    `tail` is a plan of the same length indexed like the shifted one (the
+    receding horizon's: the stationary LQR law around the new window's
+    reference, the law its terminal cost stands for): sample j of the result
+    is sample j + shift of `plan` while that exists, else sample j of `tail`.
+    """
     H = plan.controls.shape[0]
-    steps = jnp.minimum(shift + jnp.arange(H), H - 1)
-    return Plan(plan.states[jnp.minimum(shift + jnp.arange(H + 1), H)], plan.controls[steps],
-                plan.gains[steps])
+    j = jnp.arange(H)
+
+    def pick(old, new, last):
+        inside = j[:, None] + shift <= last if old.ndim == 2 else (j + shift <= last)[:, None, None]
+        return jnp.where(inside, old[jnp.minimum(j + shift, last)], new[:H])
+
+    states = pick(plan.states, tail.states, H)
+    last_state = jnp.where(shift == 0, plan.states[H], tail.states[H])
+    return Plan(jnp.concatenate([states, last_state[None]]), pick(plan.controls, tail.controls, H - 1),
+                pick(plan.gains, tail.gains, H - 1))
 
 
 @functools.partial(jax.tree_util.register_dataclass,
@@ -124,6 +139,12 @@ class RecedingHorizon:
         return ILQRProblem(measurement, reference, control_ref, self.weights, params, self.control_lower,
                            self.control_upper)
 
+    def lqr_plan(self, problem: ILQRProblem) -> Plan:
+        """The stationary LQR law around `problem`'s reference: the first plan's guess, every shift's tail."""
+        H = self.config.horizon
+        gains = jnp.broadcast_to(self.terminal_gain, (H,) + self.terminal_gain.shape)
+        return Plan(problem.reference, problem.control_ref, gains.astype(problem.reference.dtype))
+
     def _solve(self, problem: ILQRProblem, guess: Plan, solver):
         solution = solve_unchecked(problem, InitialGuess(guess.controls, guess.states, guess.gains), solver)
         failed = solution.status == SolverStatus.DIVERGED
@@ -137,10 +158,7 @@ class RecedingHorizon:
         estimate = initial_estimate(self.estimator, self.params, measurement,
                                     hover_control(self.params, dtype))
         problem = self.problem(0, measurement, estimate)
-        H = self.config.horizon
-        guess = Plan(problem.reference, problem.control_ref,
-                     jnp.broadcast_to(self.terminal_gain, (H,) + self.terminal_gain.shape).astype(dtype))
-        plan, failed, solution = self._solve(problem, guess, self.config.warmup_solver)
+        plan, failed, solution = self._solve(problem, self.lqr_plan(problem), self.config.warmup_solver)
         record = MPCRecord(jnp.array(True), solution.status, failed, solution.iterations, solution.cost,
                            *estimate.parameters, estimate.position_bias)
         return MPCState(plan, estimate, record)
@@ -153,8 +171,9 @@ class RecedingHorizon:
                                    measurement, reference[0], k == 0, self.config.estimate_wind)
 
         def replan(plan):
-            plan, failed, solution = self._solve(self.problem(k, measurement, estimate), shift_plan(plan, r),
-                                                 self.config.replan_solver)
+            problem = self.problem(k, measurement, estimate)
+            guess = shift_plan(plan, r, self.lqr_plan(problem))
+            plan, failed, solution = self._solve(problem, guess, self.config.replan_solver)
             return plan, MPCRecord(jnp.array(True), solution.status, failed, solution.iterations,
                                    solution.cost, *estimate.parameters, estimate.position_bias)
 
