@@ -62,10 +62,10 @@ def _near_command():
     return dj.hover_state(14.0, 6.0).at[dj.State.EPS].set(0.05).at[dj.State.THETA1].set(0.05)
 
 
-def _window(problem, k, state, terminal):
+def _window(problem, k, state, terminal, horizon=HORIZON):
     """The problem of a plan made at sample k from `state`: the flight's reference from k, F = terminal."""
-    return problem._replace(initial_state=state, reference=problem.reference[k:k + HORIZON + 1],
-                            control_ref=problem.control_ref[k:k + HORIZON],
+    return problem._replace(initial_state=state, reference=problem.reference[k:k + horizon + 1],
+                            control_ref=problem.control_ref[k:k + horizon],
                             weights=problem.weights._replace(F=terminal))
 
 
@@ -89,23 +89,20 @@ def test_receding_horizon_with_full_replans_equals_a_full_solve_from_each_state(
 
 
 def test_the_closed_loop_shift_warm_start_needs_fewer_iterations_than_a_cold_start():
-    problem = _problem(1.0, _near_command())
+    # A 2 s horizon from the Table 4 start; the next plan two samples later, from where the first plan's
+    # law goes: warm, the first plan shifted (the LQR law beyond its end); cold, the LQR guess of `solve`.
+    horizon = 40
+    problem = _problem(3.0)
     P = mpc.hover_lqr(EXACT.solver.step, problem.weights, problem.params).P
-    first = _full_solve(_window(problem, 0, problem.initial_state, P))
-    # Two samples later, from the state the first plan's law reaches (the exact plant).
-    later = _window(problem, 2, first.states[2], P)
-    controller = mpc.receding_horizon(problem, EXACT)
+    first = _full_solve(_window(problem, 0, problem.initial_state, P, horizon))
+    later = _window(problem, 2, first.states[2], P, horizon)
+    config = dataclasses.replace(EXACT, horizon=horizon)
     shifted = mpc.shift_plan(mpc.Plan(first.states, first.controls, first.gains), 2,
-                             controller.lqr_plan(later))
+                             mpc.receding_horizon(problem, config).lqr_plan(later))
     warm = _full_solve(later, ilqr.InitialGuess(shifted.controls, shifted.states, shifted.gains))
-    cold = _full_solve(later, "hover")  # what a solve knows without a previous plan: the hover thrust
-    np.testing.assert_allclose(warm.cost, cold.cost, rtol=1e-6)
-
-    def iterations_to_within(solution, gap=1e-6):  # until J is within `gap` (relative) of the optimum
-        history = np.asarray(solution.cost_history)
-        return int(np.argmax((history - float(cold.cost)) / float(cold.cost) < gap))
-
-    assert iterations_to_within(warm) < iterations_to_within(cold)
+    cold = _full_solve(later)
+    np.testing.assert_allclose(warm.cost, cold.cost, rtol=1e-9)
+    assert 2 * int(warm.iterations) < int(cold.iterations)
 
 
 def test_the_estimate_finds_a_wrong_payload_and_the_offset_disappears():
@@ -139,7 +136,9 @@ def test_a_failed_replan_falls_back_to_the_previous_plan_and_is_counted():
     assert bool(after.record.replanned) and bool(after.record.fallback)
     assert int(after.record.status) == ilqr.SolverStatus.DIVERGED
     assert np.all(np.isfinite(control))
-    tail = controller.lqr_plan(controller.problem(2, problem.initial_state, poisoned.estimate))
+    # Traced: a concrete NaN payload would be refused by `Params`.
+    tail = jax.jit(lambda e: controller.lqr_plan(controller.problem(2, problem.initial_state, e)))(
+        poisoned.estimate)
     shifted = mpc.shift_plan(state.plan, 2, tail)
     np.testing.assert_array_equal(after.plan.controls, shifted.controls)
     # A sample between re-plans keeps the plan and records no fallback.
