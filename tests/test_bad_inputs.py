@@ -98,7 +98,7 @@ CLI = [
     ("controller twice", ["montecarlo", "--controllers", "ilqr,lqr,ilqr"], 2,
      "argument --controllers: 'ilqr,lqr,ilqr': ['ilqr'] given more than once"),
     ("unknown controller", ["montecarlo", "--controllers", "ilqr,pid"], 2,
-     "argument --controllers: 'ilqr,pid': use one or more of ['ilqr', 'lqr', 'lmc'] (['pid'] unknown)"),
+     "argument --controllers: 'ilqr,pid': use one or more of ['ilqr', 'lqr', 'lmc', 'mpc'] (['pid'] unknown)"),
 ]
 
 

@@ -187,3 +187,17 @@ def test_the_terminal_cost_solves_the_riccati_equation():
     residual = A.T @ P @ A - A.T @ P @ B @ jnp.linalg.solve(R + B.T @ P @ B, B.T @ P @ A) + Q - P
     assert float(jnp.max(jnp.abs(residual))) < 1e-7 * float(jnp.max(jnp.abs(P)))
     assert float(jnp.max(jnp.abs(jnp.linalg.eigvals(A + B @ lqr.K)))) < 1.0
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--horizon", "5", "--replan-interval", "10"], "replan_interval = 10 must be at most horizon = 5"),
+    (["--payload", "600"], "payload m3 = 600.0 kg is infeasible"),
+])
+def test_the_cli_refuses_bad_settings_before_flying(argv, message, tmp_path, capsys):
+    from duhsls_jax.cli.main import build_parser, main
+
+    assert main(["mpc", *argv, "--out", str(tmp_path)]) == 2
+    assert message in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["mpc", "--help"])
+    assert "usage: duhsls mpc" in capsys.readouterr().out
