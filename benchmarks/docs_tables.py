@@ -759,8 +759,8 @@ def readme_reproduction() -> str:
             "0.031 / 0.064 m, stable (Table 6)",
         ],
         [
-            f"the same, the one 300 kg design on sampled plants (`{results['settings']['montecarlo_uncertainty']}`), "
-            "200 / 300 / 500 kg",
+            "the same, the one 300 kg design on sampled plants "
+            f"(`{results['settings']['montecarlo_uncertainty']}`), 200 / 300 / 500 kg",
             " / ".join(sig(mass(sampled, m)["position_error_m"]["mean"], 2) for m in (200, 300, 500)) + " m",
             "0.031 / 0.042 / 0.064 m",
         ],
