@@ -164,11 +164,11 @@ def test_a_cable_that_would_push_makes_the_run_model_invalid(params):
     thrown = dj.hover_state().at[8].set(20.0)
     zero_thrust = dj.simulation.zero_order_hold_policy(jnp.zeros((5, 4)))
     still_air = dj.constant_wind(0.0)
-    flight = simulate(zero_thrust, thrown, params, steps=5, dt=0.02, wind=still_air)
+    flight = simulate(zero_thrust, thrown, params, steps=5, dt=0.02, wind=still_air, tensions=True)
     command = jnp.asarray([15.0, 5.0])
     solution = mc.design_nominal(mc.SweepConfig(**TINY))
     run = tables.FlownRun(flight.states, flight.controls, params, command, jnp.asarray(2), solution,
-                          still_air, 0.02)
+                          still_air, 0.02, flight.tensions)
     values = {k: np.asarray(v)[None] for k, v in tables.run_metrics(run)._asdict().items()}
     assert values["min_tension_N"][0] < -10.0
     config = mc.SweepConfig(**TINY | dict(runs_per_mass=1))

@@ -40,6 +40,7 @@ from ..validation import (
 from .discretisation import model_step
 from .geometry import NUM_STATES
 from .params import Params, control_limits
+from .tension import cable_tensions
 from .wind import WindProfile, check_wind, with_wind
 
 Policy = Callable[[jnp.ndarray, jnp.ndarray, jnp.ndarray], jnp.ndarray]
@@ -93,6 +94,7 @@ class SimulationResult(NamedTuple):
     controls: jnp.ndarray  # (N, 4), applied (saturated, lagged) controls, N and rad
     wind_speed: jnp.ndarray  # (N,), V_air at each sampling instant, m/s (0 without wind)
     controller_outputs: Any = ()  # `Controller.record` of every sample, leading axis N (() for a policy)
+    tensions: Any = None  # (N, 2) cable tensions at each sample, N (`tension.cable_tensions`), if asked for
 
 
 def saturate(control, params: Params):
@@ -128,9 +130,9 @@ def _lagged(applied, command, k, thrust_lag, dt):
     return command.at[:2].set(thrusts)
 
 
-@functools.partial(jax.jit, static_argnames=("steps", "dt", "substeps", "method", "delay"))
+@functools.partial(jax.jit, static_argnames=("steps", "dt", "substeps", "method", "delay", "tensions"))
 def simulate_unchecked(policy, initial_state, params, *, steps, dt, wind, substeps, method, noise=None,
-                       thrust_lag=None, delay=0):
+                       thrust_lag=None, delay=0, tensions=False):
     controller = as_controller(policy)
     step = model_step(dt, method, substeps=substeps)
     plant = with_wind(params, wind)
@@ -150,13 +152,18 @@ def simulate_unchecked(policy, initial_state, params, *, steps, dt, wind, subste
         if thrust_lag is not None:
             control = _lagged(applied, control, k, thrust_lag, dt)
         carry = (step(state, control, t, plant), control[:2], measured, memory)
-        return carry, (state, control, controller.record(memory))
+        # In the scan, from the sample's own state, applied control and wind: no second pass over the
+        # histories (a Monte Carlo batch's).
+        speed = None if wind is None else wind(t)
+        tension = cable_tensions(state, control, params, speed) if tensions else ()
+        return carry, (state, control, controller.record(memory), tension)
 
     first = measure(initial_state, 0)
     start = (initial_state, jnp.zeros(2, dtype), first, controller.init(first))
-    (final, *_), (states, controls, outputs) = jax.lax.scan(body, start, jnp.arange(steps))
+    (final, *_), (states, controls, outputs, tension) = jax.lax.scan(body, start, jnp.arange(steps))
     wind_speed = jnp.zeros(steps, dtype) if wind is None else wind(times[:-1]).astype(dtype)
-    return SimulationResult(times, jnp.concatenate([states, final[None]]), controls, wind_speed, outputs)
+    return SimulationResult(times, jnp.concatenate([states, final[None]]), controls, wind_speed, outputs,
+                            tension if tensions else None)
 
 
 def simulate(
@@ -172,6 +179,7 @@ def simulate(
     noise: SensorNoise | None = None,
     thrust_lag=None,
     delay: int = 0,
+    tensions: bool = False,
     memory_limit_gb: float | None = None,
 ) -> SimulationResult:
     """Run `policy` in closed loop on the model for `steps` sampling intervals.
@@ -193,6 +201,10 @@ def simulate(
             the zero-order hold; the first sample applies its command. None: no lag.
         delay: 1: the policy sees the previous sample's measurement (the
             first sample sees its own); 0 (default): the current one.
+        tensions: also the two cable tensions at each sample
+            (`SimulationResult.tensions`, (N, 2), N; `tension.cable_tensions`
+            of the state, the applied control and the wind), computed in the
+            scan.
         memory_limit_gb: the most memory the run's arrays may take, GB; None:
             `validation.MEMORY_FRACTION` of the device's or the machine's memory.
 
@@ -233,5 +245,5 @@ def simulate(
     return simulate_unchecked(
         policy, jnp.asarray(initial_state), params,
         steps=int(steps), dt=dt, wind=wind, substeps=int(substeps), method=method, noise=noise,
-        thrust_lag=thrust_lag, delay=int(delay),
+        thrust_lag=thrust_lag, delay=int(delay), tensions=bool(tensions),
     )

@@ -154,9 +154,9 @@ def run_batch(config: SweepConfig, solver: ilqr.ILQRConfig, design, laws, initia
         for name, law in zip(config.controllers, laws):
             policy = CONTROLLERS[name].policy(law, solution)
             run = simulate_unchecked(policy, x0, plant, steps=config.steps, dt=config.ts, substeps=1,
-                                     method=config.integrator, **flight)
+                                     method=config.integrator, tensions=True, **flight)
             flown.append(run_metrics(FlownRun(run.states, run.controls, plant, command, window, solution,
-                                              flight["wind"], config.ts)))
+                                              flight["wind"], config.ts, run.tensions)))
         return jax.tree.map(lambda *values: jnp.stack(values), *flown)
 
     if config.mode != "redesign":

@@ -24,7 +24,6 @@ import numpy as np
 from ...control import ilqr
 from ...model.geometry import ANGLES, THRUSTS, State
 from ...model.params import Params
-from ...model.tension import tension_history
 from ...model.uncertainty import PHYSICAL_PARAMETERS
 from .. import metrics
 from .config import SweepConfig, VerdictThresholds
@@ -41,6 +40,7 @@ class FlownRun(NamedTuple):
     solution: ilqr.ILQRSolution  # the run's iLQR design (the law of the "ilqr" controller)
     wind: Any = None  # the run's wind profile (`wind.TabulatedWind`), or None: still air
     dt: float = 0.01  # the sampling time, s
+    tensions: Any = None  # (N, 2) the flight's cable tensions, N (`simulate(..., tensions=True)`)
 
 
 class Table6Columns(NamedTuple):
@@ -120,7 +120,7 @@ def _saturation_fraction(run: FlownRun) -> jnp.ndarray:
 
 
 def _min_tension(run: FlownRun) -> jnp.ndarray:
-    return jnp.min(tension_history(run.states, run.controls, run.params, run.wind, run.dt))
+    return jnp.min(run.tensions)
 
 
 def _plant(run: FlownRun) -> jnp.ndarray:
