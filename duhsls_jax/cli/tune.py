@@ -29,6 +29,10 @@ def add_parser(sub) -> None:
                         help="objective coefficient per m of Eq. (44) e_ss, "
                              f"t >= {d.coefficients.settle_time:g} s "
                              f"(default {d.coefficients.steady_tracking:g}, 0: off)")
+    parser.add_argument("--smooth-limits", type=positive, default=None, metavar="SHARPNESS",
+                        help="design with the control limits as a smooth squashing of this sharpness "
+                             "(corners 1/SHARPNESS of each range wide): a differentiable design map "
+                             "(default: box limits; docs/solver.md)")
     parser.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace a tuning of other settings in --out (default: refuse)")
@@ -76,7 +80,7 @@ def run(args, progress) -> int:
     config = QUICK if args.quick else TuningConfig()
     changes = {"steps": args.steps, "learning_rate": args.learning_rate, "duration": args.duration,
                "ts": args.ts, "gradient": args.gradient, "scenarios": args.scenarios,
-               "unverified": args.unverified}
+               "unverified": args.unverified, "smooth_limits": args.smooth_limits}
     config = dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
     if args.steady_tracking is not None:
         config = dataclasses.replace(config, coefficients=config.coefficients._replace(

@@ -40,12 +40,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from ...model.discretisation import linearize, rollout
-from ...validation import check_solve_memory
+from ...validation import check_real_number, check_solve_memory, is_concrete
 from ..cost import total_cost
 from ..lqr import riccati_backward
 from .kkt import UNVERIFIED, free_controls, optimal_trajectory
+from .smooth import smooth_guess, smooth_problem, squashed_controls_and_gains
 from .solver import check_payload, initial_guess, solve_unchecked, validate_problem
-from .types import ILQRConfig, ILQRProblem, SolverStatus
+from .types import ILQRConfig, ILQRProblem, InitialGuess, SolverStatus, open_loop_guess
 
 GRADIENTS = ("implicit", "shooting", "unrolled")
 
@@ -167,7 +168,7 @@ def _default_initial(problem: ILQRProblem, config: ILQRConfig):
 
 
 def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit", *, initial=None,
-           unverified: str = "nan", memory_limit_gb: float | None = None) -> Design:
+           unverified: str = "nan", memory_limit_gb: float | None = None, smooth_limits=None) -> Design:
     """The iLQR design of `problem`, differentiable w.r.t. every array field of `problem`.
 
     Under `jax.jit`, make `config` and `gradient` static:
@@ -195,6 +196,12 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
             50 s tracking problems (docs/tuning.md), never a derivative.
         memory_limit_gb: the most memory the solve's arrays may take, GB, as
             `solve`'s (a Python number: static under `jax.jit`).
+        smooth_limits: None (the box-limited design) or a sharpness b > 0
+            (may be traced): the control limits as a smooth squashing
+            u = s(v) with corners 1 / b of each channel's range wide
+            (`smooth` module doc), a design that is a differentiable map of
+            the problem wherever it is a strict local minimum; it tends to the
+            box-limited one as b grows. `initial` is then in u, as always.
 
     Returns:
         Design(states, controls, gains, status, kkt_residual). Check
@@ -231,6 +238,8 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
     initial = _default_initial(problem, config) if initial is None else initial
     # Concrete inputs only: under jit or grad, shapes (and the memory limit).
     validate_problem(problem, initial, config, memory_limit_gb=memory_limit_gb)
+    if smooth_limits is not None:
+        return _smooth_design(problem, config, gradient, initial, unverified, memory_limit_gb, smooth_limits)
     initial = jax.lax.stop_gradient(initial)
     residual = jnp.full((), jnp.nan, problem.initial_state.dtype)
     if gradient == "implicit":
@@ -247,3 +256,15 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
         A, B = linearize(step, states, controls, problem.params)
     return Design(states, controls, _gains_at(problem, states, controls, A, B), status,
                   jax.lax.stop_gradient(residual))
+
+
+def _smooth_design(problem, config, gradient, initial, unverified, memory_limit_gb, sharpness) -> Design:
+    """`design` with `smooth_limits`: the squashed problem in v designed, its law mapped back to u."""
+    if is_concrete(sharpness):
+        check_real_number("smooth_limits", sharpness, positive=True)
+    guess = initial if isinstance(initial, InitialGuess) else open_loop_guess(problem, initial)
+    squashed, squashed_config = smooth_problem(problem, config, sharpness)
+    inner = design(squashed, squashed_config, gradient, initial=smooth_guess(problem, sharpness, guess),
+                   unverified=unverified, memory_limit_gb=memory_limit_gb)
+    controls, gains = squashed_controls_and_gains(problem, sharpness, inner.controls, inner.gains)
+    return inner._replace(controls=controls, gains=gains)

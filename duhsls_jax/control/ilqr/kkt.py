@@ -85,6 +85,7 @@ from .types import ILQRConfig, ILQRProblem, SolverStatus
 
 NEWTON_STEPS_MIN = 2  # Newton steps after the solver, at least (`newton_polish`): round-off from 1e-10
 NEWTON_STEPS = 4  # ... and at most, while the relative KKT residual is above POLISH_TARGET
+ACTIVE_SET_STEPS = 12  # ... at most with `ILQRConfig.active_set_polish` (each change of the set takes steps)
 POLISH_TARGET = 1e-7  # KKT_TOLERANCE / 10
 KKT_TOLERANCE = 1e-6  # the largest relative stationarity residual (`kkt_residual`) that gets a gradient
 
@@ -270,19 +271,48 @@ def _cost_gradients(problem: ILQRProblem, states, controls):
     return jnp.concatenate([grad_x[:-1], grad_u], axis=1), grad_x[-1]
 
 
-def newton_step(step, problem: ILQRProblem, states, controls, terms: SecondOrderTerms):
+def control_multipliers(problem: ILQRProblem, controls, terms: SecondOrderTerms):
+    """Q_u = R (u_k - u_ref,k) + B_k' lambda_{k+1} (N, m) and its scale, max |R (u - u_ref)| on the free set.
+
+    dJ/du_k along the trajectory: zero on a free channel at a stationary
+    point; on a clamped one the limit's multiplier, >= 0 at a lower limit and
+    <= 0 at an upper one at a local minimum.
+    """
+    free = free_controls(problem, controls)
+    control_cost = (controls - problem.control_ref) @ problem.weights.R
+    q_u = control_cost + jnp.einsum("kij,ki->kj", terms.B, terms.costates)
+    scale = jnp.max(jnp.where(free, jnp.abs(control_cost), 0.0))
+    return q_u, jnp.maximum(scale, jnp.finfo(controls.dtype).tiny)
+
+
+def wrong_sign(problem: ILQRProblem, controls, terms: SecondOrderTerms, margin):
+    """(N, m) bool: the clamped controls whose multiplier points inward by more than `margin` (relative).
+
+    A control at its lower limit whose Q_u < -margin x scale (the cost falls
+    when it rises), or at its upper limit with Q_u > margin x scale: the
+    limit holds it where the cost would move it away, so it is not an
+    active constraint of a local minimum (`control_multipliers`).
+    """
+    q_u, scale = control_multipliers(problem, controls, terms)
+    low, high = (b.astype(controls.dtype) for b in (problem.control_lower, problem.control_upper))
+    return (((controls <= low[None]) & (q_u < -margin * scale))
+            | ((controls >= high[None]) & (q_u > margin * scale)))
+
+
+def newton_step(step, problem: ILQRProblem, states, controls, terms: SecondOrderTerms, free=None):
     """One Newton step on the KKT conditions at a feasible (states, controls), flown as a feedback rollout.
 
     The LQR of the module doc with the exact Hessian and the cost gradient as
     linear terms (an SQP step with the active limits fixed), then
     u_new = clip(u + k + K (x_new - x)) rolled out on the model, as in DDP: the
     rollout is closed loop, so it does not amplify round-off like an open-loop
-    replay. Returns (states, controls, the LQR solution).
+    replay. `free`: (N, m) bool, the channels that move (None: those strictly
+    inside their limits). Returns (states, controls, the LQR solution).
     """
     gradients, terminal = _cost_gradients(problem, states, controls)
     F = problem.weights.F.astype(states.dtype)
-    lqr = solve_tvlqr(terms.hessians, gradients, 0.5 * (F + F.T), terminal, terms.A, terms.B,
-                      free_controls(problem, controls))
+    free = free_controls(problem, controls) if free is None else free
+    lqr = solve_tvlqr(terms.hessians, gradients, 0.5 * (F + F.T), terminal, terms.A, terms.B, free)
     low, high = (b.astype(controls.dtype) for b in (problem.control_lower, problem.control_upper))
     new_states, new_controls = feedback_rollout(step, problem, states, controls, lqr.gains, lqr.feedforward,
                                                 jnp.ones((), controls.dtype), low, high)
@@ -290,7 +320,7 @@ def newton_step(step, problem: ILQRProblem, states, controls, terms: SecondOrder
 
 
 def newton_polish(step, problem: ILQRProblem, states, controls, steps: int = NEWTON_STEPS, *,
-                  chunk: int = LINEARIZE_CHUNK):
+                  chunk: int = LINEARIZE_CHUNK, margin=None):
     """Newton steps (`newton_step`) from a converged solution until the KKT residual is small.
 
     Takes `NEWTON_STEPS_MIN` steps (or `steps`, if fewer), then goes on
@@ -301,16 +331,25 @@ def newton_polish(step, problem: ILQRProblem, states, controls, steps: int = NEW
     SecondOrderTerms at them, the KKT residual there). The second
     derivatives are evaluated once per point inside one `lax.while_loop`
     (one copy of them to compile).
+
+    `margin` (a relative multiplier, `ILQRConfig.active_set_margin`; None:
+    the active set is the solver's): every step also frees the clamped
+    controls whose multiplier has the wrong sign by more than `margin`
+    (`wrong_sign`), and the residual counts those multipliers
+    (`kkt_residual(..., dual=True)`): a primal-dual active-set Newton
+    method, which ends on the active set of a KKT point, not on the one the
+    solver's last clip left.
     """
     def body(carry):
         i, x, u, terms, residual, _ = carry
-        x_new, u_new, lqr = newton_step(step, problem, x, u, terms)
+        free = None if margin is None else free_controls(problem, u) | wrong_sign(problem, u, terms, margin)
+        x_new, u_new, lqr = newton_step(step, problem, x, u, terms, free)
         take = (i > 0) & lqr.success & jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(u_new))
         x, u = jnp.where(take, x_new, x), jnp.where(take, u_new, u)
 
         def at_new_point():
             new_terms = second_order_terms(step, problem, x, u, chunk=chunk)
-            return new_terms, kkt_residual(problem, u, new_terms)
+            return new_terms, kkt_residual(problem, u, new_terms, dual=margin is not None)
 
         # A refused step leaves the point as it was: its terms need no second evaluation (2-3 s at N = 5000).
         terms, residual = jax.lax.cond(take | (i == 0), at_new_point, lambda: (terms, residual))
@@ -430,19 +469,24 @@ def forward_config(config: ILQRConfig) -> ILQRConfig:
     return dataclasses.replace(config, differentiable=False)
 
 
-def kkt_residual(problem: ILQRProblem, controls, terms: SecondOrderTerms):
+def kkt_residual(problem: ILQRProblem, controls, terms: SecondOrderTerms, dual: bool = False):
     """The relative stationarity residual at a trajectory: max |Q_u| / max |R (u - u_ref)|, free controls.
 
     Q_u = R (u_k - u_ref,k) + B_k' lambda_{k+1}, lambda the value gradients
     of `terms` (a backward pass at the trajectory): zero on every free
     channel exactly at a stationary point. About 2e-9 after the Newton
     polish on the 4 s hover, 0.38 at the solver's tolerance 1e-10 before it.
+    `dual`: the clamped controls' multipliers of the wrong sign count too
+    (their size, relative): zero at a KKT point of the box-limited problem.
     """
     free = free_controls(problem, controls)
-    control_cost = (controls - problem.control_ref) @ problem.weights.R
-    q_u = control_cost + jnp.einsum("kij,ki->kj", terms.B, terms.costates)
-    scale = jnp.max(jnp.where(free, jnp.abs(control_cost), 0.0))
-    return jnp.max(jnp.where(free, jnp.abs(q_u), 0.0)) / jnp.maximum(scale, jnp.finfo(controls.dtype).tiny)
+    q_u, scale = control_multipliers(problem, controls, terms)
+    residual = jnp.max(jnp.where(free, jnp.abs(q_u), 0.0))
+    if dual:
+        low = problem.control_lower.astype(controls.dtype)[None]
+        inward = jnp.where(controls <= low, -q_u, q_u)  # > 0: the cost falls moving off the limit
+        residual = jnp.maximum(residual, jnp.max(jnp.where(free, 0.0, jnp.maximum(inward, 0.0))))
+    return residual / scale
 
 
 @functools.partial(jax.jit, static_argnums=(2,))
@@ -450,8 +494,11 @@ def _solve_and_polish(problem, initial, config):
     # Jitted so that the custom VJP's primal function and its forward rule share one trace (JAX traces
     # both under `jax.grad`): the objective's gradient then traces the solve and polish once, not twice.
     solution = solve_unchecked(problem, initial, forward_config(config))
-    states, controls, terms, residual = newton_polish(config.step, problem, solution.states,
-                                                      solution.controls, chunk=config.linearize_chunk)
+    margin = config.active_set_margin if config.active_set_polish else None
+    states, controls, terms, residual = newton_polish(
+        config.step, problem, solution.states, solution.controls,
+        ACTIVE_SET_STEPS if config.active_set_polish else NEWTON_STEPS, chunk=config.linearize_chunk,
+        margin=margin)
     return states, controls, solution.status, residual, terms
 
 

@@ -121,6 +121,17 @@ class ILQRConfig:
             "paper" variant) the Gauss-Newton solve of tracking condition 2
             (N = 5000) stops at 19 iterations 0.28 % above the cost it
             reaches later.
+        active_set_polish: the Newton polish of `ilqr.design` ("implicit")
+            also frees every clamped control whose limit's multiplier has the
+            wrong sign by more than `active_set_margin` (relative to the
+            largest |R (u - u_ref)|), so it ends on a KKT point of the
+            box-limited problem rather than on the clamped set the solver's
+            last rollout left, and the design is verified only where those
+            multipliers have the right sign too (`kkt.newton_polish`,
+            `kkt.kkt_residual(dual=True)`). It changes designs whose solve
+            stopped with such a control (docs/solver.md, "Which optimum").
+        active_set_margin: that margin; a multiplier within it is a tie, and
+            the control stays clamped.
         on_iteration: None, or a host function `f(attempt, cost, status)`
             called after every iteration (`jax.debug.callback`): progress of a
             long solve. It is part of the compiled code: a new function
@@ -153,6 +164,8 @@ class ILQRConfig:
     curvature_after: float = 1e-2
     stationarity_check: bool = True
     linearize_chunk: int = LINEARIZE_CHUNK
+    active_set_polish: bool = False
+    active_set_margin: float = 1e-8
     on_iteration: Callable | None = None
 
     def __post_init__(self):
@@ -163,7 +176,7 @@ class ILQRConfig:
         for name in ("max_iterations", "line_search_steps", "linearize_chunk"):
             check_count(f"ILQRConfig.{name}", getattr(self, name))
         for name in ("ts", "tolerance", "curvature_after", "armijo", "regularization_min",
-                     "regularization_max", "regularization_factor"):
+                     "regularization_max", "regularization_factor", "active_set_margin"):
             check_real_number(f"ILQRConfig.{name}", getattr(self, name), positive=True)
         check_real_number("ILQRConfig.regularization_init", self.regularization_init)
         if not self.regularization_factor > 1:

@@ -156,7 +156,8 @@ def closed_loop_objective(design_: Design, problem: ilqr.ILQRProblem, plant: Par
 
 def training_objective(log_weights: LogWeights, design_params: Params, problems: ilqr.ILQRProblem,
                        initial, plant_payloads, coefficients: ObjectiveCoefficients, *,
-                       config: ilqr.ILQRConfig, gradient: str = "implicit", unverified: str = "nan"):
+                       config: ilqr.ILQRConfig, gradient: str = "implicit", unverified: str = "nan",
+                       smooth_limits: float | None = None):
     """Sum over scenarios of the mean over plants of the closed-loop objective.
 
     Args:
@@ -174,7 +175,10 @@ def training_objective(log_weights: LogWeights, design_params: Params, problems:
         coefficients: the objective's coefficients.
         config: static solver settings; gradient: "implicit" or "unrolled";
             unverified: the reverse pass of a design that is not a verified
-            optimum (`ilqr.design`): "nan" or "gauss_newton".
+            optimum (`ilqr.design`): "nan" or "gauss_newton"; smooth_limits:
+            None (box-limited designs) or the sharpness of `ilqr.design`'s
+            smooth squashing of the control limits (a design that is a
+            differentiable map of the weights).
 
     Returns:
         (objective, aux) with aux = {"per_scenario": (S,), "guess": the
@@ -186,7 +190,8 @@ def training_objective(log_weights: LogWeights, design_params: Params, problems:
 
     def one_scenario(problem, start):
         problem = with_design_params(problem, weights, design_params)
-        design_ = design(problem, config, gradient, initial=start, unverified=unverified)
+        design_ = design(problem, config, gradient, initial=start, unverified=unverified,
+                         smooth_limits=smooth_limits)
 
         def one_plant(m3):
             plant = dataclasses.replace(design_params, m3=m3)
@@ -207,17 +212,18 @@ def training_objective(log_weights: LogWeights, design_params: Params, problems:
                                    "kkt_residual": residual}
 
 
-@functools.partial(jax.jit, static_argnames=("config", "gradient"))
+@functools.partial(jax.jit, static_argnames=("config", "gradient", "smooth_limits"))
 def objective_value(log_weights, design_params, problems, initial, plant_payloads, coefficients,
-                    *, config, gradient="implicit"):
+                    *, config, gradient="implicit", smooth_limits=None):
     """Jitted `training_objective` (forward only)."""
     return training_objective(log_weights, design_params, problems, initial, plant_payloads,
-                              coefficients, config=config, gradient=gradient)
+                              coefficients, config=config, gradient=gradient, smooth_limits=smooth_limits)
 
 
-@functools.partial(jax.jit, static_argnames=("config", "gradient", "argnums", "unverified"))
+@functools.partial(jax.jit, static_argnames=("config", "gradient", "argnums", "unverified", "smooth_limits"))
 def objective_and_grad(log_weights, design_params, problems, initial, plant_payloads, coefficients,
-                       *, config, gradient="implicit", argnums=(0, 1, 2), unverified="nan"):
+                       *, config, gradient="implicit", argnums=(0, 1, 2), unverified="nan",
+                       smooth_limits=None):
     """((objective, aux), gradients), jitted: d/d log_weights, d/d design_params, d/d problems.
 
     `argnums` (static) picks which of the three, e.g. (0,) for the weights
@@ -228,7 +234,7 @@ def objective_and_grad(log_weights, design_params, problems, initial, plant_payl
     """
     return jax.value_and_grad(training_objective, argnums=argnums, has_aux=True)(
         log_weights, design_params, problems, initial, plant_payloads, coefficients,
-        config=config, gradient=gradient, unverified=unverified,
+        config=config, gradient=gradient, unverified=unverified, smooth_limits=smooth_limits,
     )
 
 

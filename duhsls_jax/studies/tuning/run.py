@@ -31,7 +31,7 @@ from ...control.ilqr.kkt import UNVERIFIED
 from ...model.geometry import ANGLES, NUM_STATES, POSITION
 from ...model.params import DEG, Params
 from ...model.wind import paper_wind_profiles
-from ...validation import check_memory, horizon_steps, solve_memory_bytes
+from ...validation import check_memory, check_real_number, horizon_steps, solve_memory_bytes
 from .. import run_folder, scenarios
 from ..files import strict_json, write_json, write_text
 from ..progress import ProgressCallback, notify
@@ -83,6 +83,11 @@ class TuningConfig:
             attempt's statuses and KKT residuals are in tuning.json's
             `design_status_per_step`, for the steps this run made).
         unrolled_iterations: K of the unrolled solve ("unrolled").
+        smooth_limits: None (box-limited designs) or the sharpness of the
+            smooth squashing of the control limits (`ilqr.design`'s
+            `smooth_limits`): the training designs, and the held-out
+            evaluation's, are then differentiable maps of the weights
+            (docs/solver.md, "Which optimum").
         coefficients: the outer objective.
         heldout_payloads: plant m3 of the held-out payload cases, kg.
         montecarlo_payloads, montecarlo_draws: the reduced Monte Carlo
@@ -108,6 +113,7 @@ class TuningConfig:
     retries: int = 1
     tolerance: float = 1e-9
     unrolled_iterations: int = 15
+    smooth_limits: float | None = None
     coefficients: ObjectiveCoefficients = ObjectiveCoefficients()
     heldout_payloads: tuple[float, ...] = (240.0, 380.0)
     montecarlo_payloads: tuple[float, ...] = (250.0, 320.0, 370.0)
@@ -123,6 +129,8 @@ class TuningConfig:
         if self.unverified not in UNVERIFIED:
             raise ValueError(f"unverified {self.unverified!r} is unknown: use one of {UNVERIFIED}")
         horizon_steps(self.duration, self.ts, at_least=2)
+        if self.smooth_limits is not None:
+            check_real_number("smooth_limits", self.smooth_limits, positive=True)
         for name in ("scenarios", "heldout_scenarios"):
             unknown = [n for n in getattr(self, name) if n not in scenarios.SCENARIOS]
             if unknown or not self.scenarios:
@@ -210,7 +218,7 @@ def heldout_evaluation(log_weights: LogWeights, config: TuningConfig,
         problem = scenarios.scenario_problem(name, duration=config.duration, ts=config.ts, params=params,
                                              weights=weights)
         guess = ilqr.initial_guess(problem, "lqr", solver)
-        design_ = _design_jit(problem, solver, "implicit", initial=guess)
+        design_ = _design_jit(problem, solver, "implicit", initial=guess, smooth_limits=config.smooth_limits)
         status[name] = ilqr.status_name(design_.status)
         kwargs = {"ts": config.ts, "integrator": config.integrator}
         if name in config.scenarios + config.heldout_scenarios:
@@ -384,7 +392,8 @@ def _training_objective(log_weights, guess, *, config: TuningConfig, solver, par
 
         return objective_and_grad(log_weights, params, pick(problems), pick(guess), payloads,
                                   config.coefficients, config=solver, gradient=config.gradient,
-                                  unverified=config.unverified if config.gradient == "implicit" else "nan")
+                                  unverified=config.unverified if config.gradient == "implicit" else "nan",
+                                  smooth_limits=config.smooth_limits)
 
     parts = [one_scenario(i) for i in range(len(config.scenarios))]
     value = sum(float(value) for (value, _), _ in parts)
