@@ -166,7 +166,8 @@ def _contexts(problems, guesses, config, log) -> dict:
             "eager": (problem, lambda: design(problem, config, initial=guess)),
             "jit": (problem, lambda: _JIT_DESIGN(problem, config, initial=guess)),
             "vmap_of_one": (problem, lambda: jax.tree.map(lambda a: a[0], vmap_design(
-                jax.tree.map(lambda a: jnp.asarray(a)[None], problem), jax.tree.map(lambda a: a[None], guess)))),
+                jax.tree.map(lambda a: jnp.asarray(a)[None], problem),
+                jax.tree.map(lambda a: a[None], guess)))),
             "traced_log_weights_m3_x0": (rebuilt, lambda: traced(problem, guess, *inputs)),
             "value_and_grad": (rebuilt, lambda: value_and_grad(*inputs, problem, guess)[0][1]),
         }
@@ -183,19 +184,20 @@ def _contexts(problems, guesses, config, log) -> dict:
             for eps in EPSILONS:
                 d = traced(problem, guess, *_perturbed(inputs, input_name, eps))
                 p = _with_inputs(problem, *_perturbed(inputs, input_name, eps))
-                perturbations[f"{input_name}_{eps}"] = _compare(_record(p, d), records["traced_log_weights_m3_x0"])
+                reference = records["traced_log_weights_m3_x0"]
+                perturbations[f"{input_name}_{eps}"] = _compare(_record(p, d), reference)
         results[name]["perturbations"] = perturbations
         worst = max(abs(v["J_relative_difference"]) for v in perturbations.values())
-        log(f"{name}: contexts' largest |dJ|/J {max(abs(v['J_relative_difference']) for v in results[name].values() if 'J' in v):.2e}; "
-            f"perturbations' {worst:.2e}")
+        spread = max(abs(results[name][c]["J_relative_difference"]) for c in calls)
+        log(f"{name}: contexts' largest |dJ|/J {spread:.2e}; perturbations' {worst:.2e}")
     return results
 
 
 def _float32(problems, config, log) -> dict:
     results = {}
     for name, problem in problems.items():
-        p32 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating)
-                           else a, problem)
+        p32 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32)
+                           if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, problem)
         p32 = p32._replace(ts=problem.ts)
         guess = ilqr.initial_guess(p32, "lqr", config)
         d, seconds = _timed(lambda: _JIT_DESIGN(p32, config, initial=guess))
@@ -224,7 +226,8 @@ def _parting(problem, guess, config, log) -> dict:
         rows.append({
             "iteration": attempt, "J": [float(a.cost), float(b.cost)],
             "max_control_difference": float(jnp.max(jnp.abs(a.controls - b.controls))),
-            "clamped": [int(c.sum()) for c in at_limit], "clamped_set_difference": int(np.sum(at_limit[0] != at_limit[1])),
+            "clamped": [int(c.sum()) for c in at_limit],
+            "clamped_set_difference": int(np.sum(at_limit[0] != at_limit[1])),
             "decisions": [{"accepted": int(s.accepted), "rollouts": int(s.rollouts), "mu": float(s.mu),
                            "alpha0": float(s.alpha0), "curvature_on": bool(s.curvature_on)} for s in loops],
         })
@@ -257,7 +260,8 @@ def _smooth(problems, guesses, config, sharpness, log) -> dict:
             r = _record(rebuilt, d)
             span = np.asarray(problem.control_upper - problem.control_lower)
             gap = np.abs(np.asarray(d.controls) - np.asarray(box_design.controls)) / span
-            convergence[f"{b:g}"] = _compare(r, box_record) | {"controls_difference_over_range": float(gap.max())}
+            convergence[f"{b:g}"] = _compare(r, box_record) | {
+                "controls_difference_over_range": float(gap.max())}
             if b == sharpness[0]:
                 base = r
         perturbations = {}
@@ -265,7 +269,8 @@ def _smooth(problems, guesses, config, sharpness, log) -> dict:
             for eps in EPSILONS:
                 moved = _perturbed(inputs, input_name, eps)
                 d = traced(problem, guess, *moved, sharpness[0])
-                perturbations[f"{input_name}_{eps}"] = _compare(_record(_with_inputs(problem, *moved), d), base)
+                record = _record(_with_inputs(problem, *moved), d)
+                perturbations[f"{input_name}_{eps}"] = _compare(record, base)
         worst = max(abs(v["J_relative_difference"]) for v in perturbations.values())
         log(f"{name} smooth b = {sharpness[0]:g}: perturbations' largest |dJ|/J {worst:.2e}; against the box "
             + ", ".join(f"b {k}: dJ/J {v['J_relative_difference']:.2e}" for k, v in convergence.items()))
@@ -308,8 +313,9 @@ def _finite_differences(problem, config, sharpness, log, labels=("smooth",)) -> 
     out = {}
     for label in labels:
         b = sharpness if label == "smooth" else None
-        (value, _), grads = objective_and_grad(weights, problem.params, problems, initial, payloads, coefficients,
-                                               config=config, argnums=(0,), unverified="nan", smooth_limits=b)
+        (value, _), grads = objective_and_grad(weights, problem.params, problems, initial, payloads,
+                                               coefficients, config=config, argnums=(0,), unverified="nan",
+                                               smooth_limits=b)
         slope = float(sum(jnp.sum(g * d) for g, d in zip(grads[0], direction)))
         rows = []
         for h in FD_STEPS:
@@ -317,7 +323,8 @@ def _finite_differences(problem, config, sharpness, log, labels=("smooth",)) -> 
                                        problem.params, problems, initial, payloads, coefficients,
                                        config=config, smooth_limits=b)[0]) for s in (1, -1)]
             fd = (f[0] - f[1]) / (2 * h)
-            rows.append({"step": h, "central_difference": fd, "relative_difference": abs(fd - slope) / abs(slope)})
+            rows.append({"step": h, "central_difference": fd,
+                         "relative_difference": abs(fd - slope) / abs(slope)})
         out[label] = {"objective": float(value), "gradient_along_direction": slope, "steps": rows,
                       "sharpness": b}
         log(f"finite differences, {label}: gradient {slope:.10g}; " + ", ".join(
@@ -328,8 +335,8 @@ def _finite_differences(problem, config, sharpness, log, labels=("smooth",)) -> 
 def main(argv=None) -> dict:
     args = parse_args(argv)
     started = provenance.start()
-    command = shlex.join(["python", "-m", "benchmarks.bench_optimum", *(argv or [])]) if argv is not None else \
-        provenance.command_line(output_dir=args.output.parent)
+    command = (shlex.join(["python", "-m", "benchmarks.bench_optimum", *argv]) if argv is not None
+               else provenance.command_line(output_dir=args.output.parent))
     log = lambda text: print(text, flush=True)  # noqa: E731
     config = ilqr.ILQRConfig(ts=args.ts, tolerance=args.tolerance, max_iterations=args.max_iterations)
     names = [n.strip() for n in args.scenarios.split(",") if n.strip()]
@@ -343,9 +350,10 @@ def main(argv=None) -> dict:
                      "steps": int(round(args.duration / args.ts)), "tolerance": args.tolerance,
                      "max_iterations": args.max_iterations, "sharpness": sharpness, "dtype": "float64",
                      "initial_guess": "lqr", "gradient": "implicit"},
-        "notes": ("J_relative_difference: (J - J_ref) / J_ref, J the design's cost (Eq. 15), the reference the "
-                  "eager design (contexts), the traced design at the unperturbed inputs (perturbations) or the "
-                  "box-limited design (against_box_design); clamped: controls at a limit; "
+        "notes": ("J_relative_difference: (J - J_ref) / J_ref, J the design's cost (Eq. 15), the reference "
+                  "the eager design (contexts), the traced design at the unperturbed inputs "
+                  "(perturbations) or "
+                  "the box-limited design (against_box_design); clamped: controls at a limit; "
                   "clamped_set_difference: controls at a limit in one and not the other; first_call_s "
                   "includes the compile. The machine is shared: load averages are recorded."),
         "load_average_before": os.getloadavg(),
@@ -357,7 +365,8 @@ def main(argv=None) -> dict:
              ("parting", lambda: _parting(first, guess, config, log)),
              ("float32", lambda: _float32(problems, config, log)),
              ("speed", lambda: _speed(first, guess, config, sharpness[0], args.repeats, log)),
-             ("finite_differences_box", lambda: _finite_differences(first, config, sharpness[0], log, ("box",))))
+             ("finite_differences_box",
+              lambda: _finite_differences(first, config, sharpness[0], log, ("box",))))
     start = time.perf_counter()
     for key, part in parts:
         payload[key] = part()

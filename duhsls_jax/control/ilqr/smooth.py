@@ -17,7 +17,8 @@ further, so with s the clip the optimum v is inside the box and is the
 box-limited optimum; for finite sharpness it is a nearby smooth problem with
 no limits at all, whose optimum depends smoothly on the data wherever it is
 a strict local minimum (the implicit function theorem with no active set).
-A channel with an infinite limit is not squashed on that side.
+A channel with an infinite limit is not squashed on that side (and where
+one limit is infinite, b = sharpness per unit of the control).
 
 The squashing lives in the vector field (`SquashedField`), so the
 discretisation's chain rule through its stages and the KKT gradients run as
@@ -49,19 +50,38 @@ class SquashedParams(NamedTuple):
     sharpness: jnp.ndarray  # () b x (upper - lower): the squashing's corner, in units of the range
 
 
+def _limits_like(v, lower, upper):
+    """The limits (m,) with v's leading axes (..., m) (strict rank promotion)."""
+    lower, upper = jnp.asarray(lower), jnp.asarray(upper)
+    lead = (None,) * (jnp.ndim(v) - lower.ndim)
+    return lower[lead], upper[lead]
+
+
 def _rates(lower, upper, sharpness):
     span = upper - lower
-    return jnp.where(jnp.isfinite(span), sharpness / jnp.where(jnp.isfinite(span), span, 1.0), 1.0)
+    return sharpness / jnp.where(jnp.isfinite(span), span, 1.0)
 
 
 def squash_and_slope(v, lower, upper, sharpness):
-    """(s(v), ds/dv) elementwise (module doc); v (..., m), limits (m,)."""
+    """(s(v), ds/dv) elementwise (module doc); v (..., m), limits (m,).
+
+    Beyond a limit s is written from that limit (softplus(z) - softplus(-z) = z),
+    so it stays within the limits to round-off instead of losing digits to
+    the cancellation of v against softplus(b (v - limit)) / b.
+    """
+    lower, upper = _limits_like(v, lower, upper)
     b = _rates(lower, upper, sharpness)
-    above, below = b * (v - upper), b * (lower - v)
-    u = (v - jnp.where(jnp.isfinite(upper), jax.nn.softplus(above) / b, 0.0)
-         + jnp.where(jnp.isfinite(lower), jax.nn.softplus(below) / b, 0.0))
-    slope = (1.0 - jnp.where(jnp.isfinite(upper), jax.nn.sigmoid(above), 0.0)
-             - jnp.where(jnp.isfinite(lower), jax.nn.sigmoid(below), 0.0))
+    has_lower, has_upper = jnp.isfinite(lower), jnp.isfinite(upper)
+    low, high = jnp.where(has_lower, lower, 0.0), jnp.where(has_upper, upper, 0.0)  # finite in every branch
+    from_upper = jnp.where(has_upper, jax.nn.softplus(b * (v - high)) / b, 0.0)
+    from_lower = jnp.where(has_lower, jax.nn.softplus(b * (low - v)) / b, 0.0)
+    beyond_upper = has_upper & (v > high)
+    beyond_lower = has_lower & (v < low) & ~beyond_upper
+    u = jnp.where(beyond_upper, high - jax.nn.softplus(b * (high - v)) / b + from_lower,
+                  jnp.where(beyond_lower, low + jax.nn.softplus(b * (v - low)) / b - from_upper,
+                            v - from_upper + from_lower))
+    slope = (1.0 - jnp.where(has_upper, jax.nn.sigmoid(b * (v - high)), 0.0)
+             - jnp.where(has_lower, jax.nn.sigmoid(b * (low - v)), 0.0))
     return u, slope
 
 
@@ -77,6 +97,7 @@ def squash_inverse(u, lower, upper, sharpness):
     bracket, where ds/dv = e^-10: the solver's gradient there is small but
     not zero, so the control can still come off its limit.
     """
+    lower, upper = _limits_like(u, lower, upper)
     b = _rates(lower, upper, sharpness)
     reach = _INVERSE_REACH / b
     low = jnp.broadcast_to(jnp.where(jnp.isfinite(lower), lower - reach, u - 1.0), u.shape)
