@@ -63,6 +63,7 @@ from .common import RESULTS_DIR, machine_info, summary, write_json  # noqa: E402
 PERTURBED = ("log_q00", "log_r22", "m3", "x0_0")  # the inputs perturbed (`_inputs`)
 EPSILONS = ("1ulp", 1e-12, 1e-9)
 FD_STEPS = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
+PARTS = ("contexts", "smooth", "finite_differences", "parting", "float32", "speed", "finite_differences_box")
 
 
 def _design_with_inputs(problem, guess, log_weights, m3, x0, config, sharpness=None):
@@ -86,6 +87,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--sharpness", default="100,1000,10000",
                         help="smooth_limits values; the first is the one perturbed and differentiated")
     parser.add_argument("--repeats", type=int, default=5, help="timed calls per design (box and smooth)")
+    parser.add_argument("--parts", default=",".join(PARTS),
+                        help="parts to run, comma-separated (default all: %(default)s)")
     parser.add_argument("--output", type=Path, default=RESULTS_DIR / "optimum.json")
     args = parser.parse_args(argv)
     if args.paper:
@@ -368,7 +371,10 @@ def main(argv=None) -> dict:
              ("finite_differences_box",
               lambda: _finite_differences(first, config, sharpness[0], log, ("box",))))
     start = time.perf_counter()
+    wanted = [p.strip() for p in args.parts.split(",") if p.strip()]
     for key, part in parts:
+        if key not in wanted:
+            continue
         payload[key] = part()
         payload["load_average_after"] = os.getloadavg()
         payload["wall_s"] = time.perf_counter() - start
