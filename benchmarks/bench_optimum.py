@@ -110,6 +110,7 @@ def _perturbed(inputs, name, eps):
     log_weights, m3, x0 = inputs
 
     def bump(value):
+        value = jnp.asarray(value)
         if eps == "1ulp":
             return jnp.nextafter(value, jnp.asarray(jnp.inf, value.dtype))
         return value * (1 + eps) if name in ("m3", "x0_0") else value + jnp.log1p(eps)
