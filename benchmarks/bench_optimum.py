@@ -23,6 +23,9 @@ box-limited design as the sharpness grows, and, on the first scenario, the
 central differences of the closed-loop tuning objective along the
 log-weights against its gradient for steps 1e-6 to 1e-2.
 
+`active_set_polish` compares the design with `ILQRConfig(active_set_polish=True)`
+against the default one.
+
 `parting` steps two solves of the hover (the traced inputs, and log Q[0, 0]
 one ulp up) one iteration at a time and records, per iteration, the largest
 control difference, the controls at a limit and the solver's decisions
@@ -36,6 +39,7 @@ every context is one compile of a few minutes); `--paper` is the paper's
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import shlex
 import time
@@ -63,7 +67,8 @@ from .common import RESULTS_DIR, machine_info, summary, write_json  # noqa: E402
 PERTURBED = ("log_q00", "log_r22", "m3", "x0_0")  # the inputs perturbed (`_inputs`)
 EPSILONS = ("1ulp", 1e-12, 1e-9)
 FD_STEPS = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
-PARTS = ("contexts", "smooth", "finite_differences", "parting", "float32", "speed", "finite_differences_box")
+PARTS = ("contexts", "smooth", "finite_differences", "parting", "float32", "speed", "finite_differences_box",
+         "active_set_polish")
 
 
 def _design_with_inputs(problem, guess, log_weights, m3, x0, config, sharpness=None):
@@ -283,6 +288,21 @@ def _smooth(problems, guesses, config, sharpness, log) -> dict:
     return results
 
 
+def _active_set_polish(problems, guesses, config, log) -> dict:
+    """The jitted design with `active_set_polish` against the default one, on every scenario."""
+    polished = dataclasses.replace(config, active_set_polish=True)
+    results = {}
+    for name, problem in problems.items():
+        base = _record(problem, _JIT_DESIGN(problem, config, initial=guesses[name]))
+        record = _record(problem, _JIT_DESIGN(problem, polished, initial=guesses[name]))
+        results[name] = _compare(record, base) | {"default_kkt_residual": base["kkt_residual"],
+                                                  "default_status": base["status"]}
+        log(f"{name} active_set_polish: dJ/J {results[name]['J_relative_difference']:.2e}, "
+            f"{results[name]['clamped_set_difference']} controls' clamping changed, residual (dual) "
+            f"{record['kkt_residual']:.2e} against {base['kkt_residual']:.2e}")
+    return results
+
+
 def _speed(problem, guess, config, sharpness, repeats, log) -> dict:
     """Run time of the jitted box-limited and smooth designs (compiled already), median of `repeats`."""
     inputs = _inputs(problem)
@@ -370,7 +390,8 @@ def main(argv=None) -> dict:
              ("float32", lambda: _float32(problems, config, log)),
              ("speed", lambda: _speed(first, guess, config, sharpness[0], args.repeats, log)),
              ("finite_differences_box",
-              lambda: _finite_differences(first, config, sharpness[0], log, ("box",))))
+              lambda: _finite_differences(first, config, sharpness[0], log, ("box",))),
+             ("active_set_polish", lambda: _active_set_polish(problems, guesses, config, log)))
     start = time.perf_counter()
     wanted = [p.strip() for p in args.parts.split(",") if p.strip()]
     for key, part in parts:
