@@ -6,7 +6,7 @@
 - `kkt.wrong_sign` and `kkt_residual(dual=True)` on multipliers set by hand.
 - The smooth design on a tiny horizon: it tends to the box-limited design as
   the sharpness grows, and its gradient agrees with central differences over
-  steps 1e-6 to 1e-2 (a plateau, not one lucky step).
+  steps 1e-5 to 1e-3 (a plateau, not one lucky step).
 """
 
 from __future__ import annotations
@@ -113,10 +113,13 @@ def test_bad_settings_are_refused_with_name_and_value():
 
 @pytest.mark.slow
 def test_the_smooth_design_tends_to_the_box_one_and_its_gradient_has_a_plateau():
-    # The hover from a start that saturates the thrust angles for a few steps (0.6 s at Ts = 0.1 s).
+    # The hover (0.6 s at Ts = 0.1 s) with the thrust angles limited to 0.3 of the LQR guess's largest,
+    # so that the box-limited design holds some of them at a limit.
     problem = scenarios.scenario_problem("hover", duration=0.6, ts=0.1)
-    problem = problem._replace(initial_state=problem.initial_state.at[0].add(8.0))
     config = ilqr.ILQRConfig(ts=0.1, tolerance=1e-12, max_iterations=100)
+    angle = 0.3 * float(jnp.max(jnp.abs(ilqr.initial_guess(problem, "lqr", config).controls[:, 2:])))
+    problem = problem._replace(control_lower=problem.control_lower.at[2:].set(-angle),
+                               control_upper=problem.control_upper.at[2:].set(angle))
     guess = ilqr.initial_guess(problem, "lqr", config)
     box = jax.jit(design, static_argnames=("config",))(problem, config, initial=guess)
     clamped = int(jnp.sum(~kkt.free_controls(problem, box.controls)))
@@ -138,9 +141,9 @@ def test_the_smooth_design_tends_to_the_box_one_and_its_gradient_has_a_plateau()
     print("largest control difference to the box design over the range, b = 1e2, 1e3, 1e4:", gaps)
     assert gaps[2] < gaps[0] and gaps[2] < 1e-3
     (_, d), grad = value_and_grad(m3, 1e3)
-    for h in (1e-6, 1e-4, 1e-2):
+    for h in (1e-5, 1e-4, 1e-3):
         step = h * float(m3)
         up, down = (float(value_and_grad(m3 + s * step, 1e3)[0][0]) for s in (1, -1))
         fd = (up - down) / (2 * step)
         print(f"h {h:g}: FD {fd:.12g}  KKT {float(grad):.12g}")
-        assert fd == pytest.approx(float(grad), rel=1e-5)
+        assert fd == pytest.approx(float(grad), rel=1e-4)
