@@ -137,7 +137,7 @@ def test_the_smooth_design_tends_to_the_box_one_and_its_gradient_has_a_plateau()
     for b in (1e2, 1e3, 1e4):
         (_, d), _ = value_and_grad(m3, b)
         assert int(d.status) == ilqr.SolverStatus.CONVERGED
-        gaps.append(float(jnp.max(jnp.abs(d.controls - box.controls) / span)))
+        gaps.append(float(jnp.max(jnp.abs(d.controls - box.controls) / span[None])))
     print("largest control difference to the box design over the range, b = 1e2, 1e3, 1e4:", gaps)
     assert gaps[2] < gaps[0] and gaps[2] < 1e-3
     (_, d), grad = value_and_grad(m3, 1e3)
