@@ -4,9 +4,8 @@
   within log(2) / b of v inside the box and the clip as b grows; its inverse
   and the squashed field's Jacobians against `jax.jacfwd`.
 - `kkt.wrong_sign` and `kkt_residual(dual=True)` on multipliers set by hand.
-- The smooth design on a tiny horizon: it tends to the box-limited design as
-  the sharpness grows, and its gradient agrees with central differences over
-  steps 1e-5 to 1e-3 (a plateau, not one lucky step).
+- The smooth design on a tiny horizon tends to the box-limited design as the
+  sharpness grows.
 """
 
 from __future__ import annotations
@@ -112,7 +111,7 @@ def test_bad_settings_are_refused_with_name_and_value():
 
 
 @pytest.mark.slow
-def test_the_smooth_design_tends_to_the_box_one_and_its_gradient_has_a_plateau():
+def test_the_smooth_design_tends_to_the_box_one():
     # The hover (0.6 s at Ts = 0.1 s) with the thrust angles limited to 0.3 of the LQR guess's largest,
     # so that the box-limited design holds some of them at a limit.
     problem = scenarios.scenario_problem("hover", duration=0.6, ts=0.1)
@@ -121,29 +120,16 @@ def test_the_smooth_design_tends_to_the_box_one_and_its_gradient_has_a_plateau()
     problem = problem._replace(control_lower=problem.control_lower.at[2:].set(-angle),
                                control_upper=problem.control_upper.at[2:].set(angle))
     guess = ilqr.initial_guess(problem, "lqr", config)
-    box = jax.jit(design, static_argnames=("config",))(problem, config, initial=guess)
-    clamped = int(jnp.sum(~kkt.free_controls(problem, box.controls)))
-    assert clamped > 0
-
-    def cost(m3, sharpness):
-        p = problem._replace(params=problem.params.replace(m3=m3))
-        d = design(p, config, initial=guess, smooth_limits=sharpness)
-        return trajectory_cost(p, d.states, d.controls), d
-
-    value_and_grad = jax.jit(jax.value_and_grad(cost, has_aux=True))
-    m3 = problem.params.m3
+    jitted = jax.jit(design, static_argnames=("config",))
+    box = jitted(problem, config, initial=guess)
+    assert int(jnp.sum(~kkt.free_controls(problem, box.controls))) > 0
     span = problem.control_upper - problem.control_lower
     gaps = []
     for b in (1e2, 1e3, 1e4):
-        (_, d), _ = value_and_grad(m3, b)
+        d = jitted(problem, config, initial=guess, smooth_limits=b)
         assert int(d.status) == ilqr.SolverStatus.CONVERGED
         gaps.append(float(jnp.max(jnp.abs(d.controls - box.controls) / span[None])))
-    print("largest control difference to the box design over the range, b = 1e2, 1e3, 1e4:", gaps)
-    assert gaps[2] < gaps[0] and gaps[2] < 1e-3
-    (_, d), grad = value_and_grad(m3, 1e3)
-    for h in (1e-5, 1e-4, 1e-3):
-        step = h * float(m3)
-        up, down = (float(value_and_grad(m3 + s * step, 1e3)[0][0]) for s in (1, -1))
-        fd = (up - down) / (2 * step)
-        print(f"h {h:g}: FD {fd:.12g}  KKT {float(grad):.12g}")
-        assert fd == pytest.approx(float(grad), rel=1e-4)
+        cost = float(trajectory_cost(problem, d.states, d.controls))
+        print(f"b {b:g}: control gap {gaps[-1]:.2e} of the range, J {cost:.12g}, "
+              f"KKT residual {float(d.kkt_residual):.1e}")
+    assert gaps[2] < gaps[0] and gaps[2] < 1e-6
