@@ -17,7 +17,7 @@ from ...model.params import Params, max_payload
 from ...model.wind import WindyParams
 from ...validation import all_finite
 from ..cost import weights_are_valid
-from .types import ILQRProblem
+from .types import ILQRProblem, SolverStatus
 
 
 def input_defects(problem: ILQRProblem):
@@ -62,3 +62,9 @@ def nan_where(invalid, tree):
     """
     scale = jnp.where(invalid, jnp.nan, 1.0)
     return jax.tree.map(lambda x: x * scale if jnp.issubdtype(jnp.result_type(x), jnp.floating) else x, tree)
+
+
+def defect_status(invalid, infeasible, status):
+    """INVALID_INPUT where `invalid`, else INFEASIBLE where `infeasible`, else `status` (int arrays)."""
+    return jnp.where(invalid, SolverStatus.INVALID_INPUT,
+                     jnp.where(infeasible, SolverStatus.INFEASIBLE, status)).astype(jnp.asarray(status).dtype)

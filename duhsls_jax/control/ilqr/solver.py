@@ -46,7 +46,7 @@ from ...validation import (
 )
 from ..cost import validate_weights
 from ..lqr import BackwardPass, design_lqr, lqr_policy, riccati_backward
-from .defects import input_defects, nan_where
+from .defects import defect_status, input_defects, nan_where
 from .line_search import Update, feedback_rollout, trajectory_cost, update
 from .types import (
     ILQRConfig,
@@ -341,8 +341,7 @@ def solve(problem: ILQRProblem, initial, config: ILQRConfig = ILQRConfig(), *,
     invalid, infeasible = input_defects(problem)
     defect = invalid | infeasible
     solution = nan_where(defect, solve_unchecked(nan_where(defect, problem), initial, config))
-    return solution._replace(status=jnp.where(invalid, SolverStatus.INVALID_INPUT, jnp.where(
-        infeasible, SolverStatus.INFEASIBLE, solution.status)).astype(solution.status.dtype))
+    return solution._replace(status=defect_status(invalid, infeasible, solution.status))
 
 
 def _online_law(states, controls, gains, k, t, state):
