@@ -303,7 +303,7 @@ def test_a_sweep_on_sampled_plants_flies_the_exact_sweeps_design(uncertain, swee
     assert str(mine["settings_hash"]) != str(theirs["settings_hash"])  # copied under this sweep's own hash
 
 
-@pytest.mark.slow
+@pytest.mark.extended
 def test_the_draws_are_the_same_on_one_and_two_devices(tmp_path):
     # A fresh process with 2 CPU devices flies 3 sampled runs (padded to 4 on two devices) on one device
     # and on two: the draws bit for bit, the flights to rounding. Euler steps: cheaper to compile.

@@ -141,7 +141,7 @@ class ReproduceConfig:
 
 QUICK = ReproduceConfig(
     duration=4.0, ts=0.05, max_iterations=15, tolerance=1e-4, wind_window_s=1.0, tracking_steady_s=1.0,
-    montecarlo=False,
+    montecarlo=False, robustness_spreads=(0.0, 0.01, 0.05),
 )
 
 
