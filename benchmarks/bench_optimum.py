@@ -374,7 +374,7 @@ def main(argv=None) -> dict:
                      "steps": int(round(args.duration / args.ts)), "tolerance": args.tolerance,
                      "max_iterations": args.max_iterations, "sharpness": sharpness, "dtype": "float64",
                      "initial_guess": "lqr", "gradient": "implicit"},
-        "notes": ("J_relative_difference: (J - J_ref) / J_ref, J the design's cost (Eq. 15), the reference "
+        "notes": ("J_relative_difference: (J - J_ref)/J_ref, J the design's cost (Eq. 15), the reference "
                   "the eager design (contexts), the traced design at the unperturbed inputs "
                   "(perturbations) or "
                   "the box-limited design (against_box_design); clamped: controls at a limit; "
