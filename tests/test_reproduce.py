@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from duhsls_jax import cli
+from duhsls_jax.studies.reproduce import QUICK, table6
 from duhsls_jax.studies.reproduce import report as reproduce_report
-from duhsls_jax.studies.reproduce import table6
 
 DATA = Path(__file__).parent / "data"
 
@@ -72,7 +72,7 @@ def test_quick_reproduce_writes_every_key(tmp_path):
         assert (tmp_path / sweep["folder"] / "montecarlo.json").exists(), name
         if sweep["design_source"] is not None:
             assert sweep["timing_s"]["design"] == 0.0, name
-    assert [p["spread"] for p in on_disk["robustness_curve"]["points"]] == list(table6.SPREADS)
+    assert [p["spread"] for p in on_disk["robustness_curve"]["points"]] == list(QUICK.robustness_spreads)
     assert (tmp_path / "figures" / "robustness_curve.png").exists()
     assert "Experiment 3: the one 300 kg design, sampled plants" in (tmp_path / "table6.md").read_text()
     assert on_disk["hover"]["ilqr"]["min_tension_N"] > 0
