@@ -36,7 +36,7 @@ SECTIONS = ("iteration", "solve", "throughput", "baselines", "batch_solve", "mon
 # Run only when named in --sections: minutes of compilation ("tuning"), an extra package ("peers":
 # diffilqrax, `pip install -e ".[peers]"`, and about half an hour at full size), whole Monte Carlo sweeps
 # ("sweeps": `bench_sweeps` at its small size, or `--sweeps-paper` at the paper's: about 20 minutes), the
-# Monte Carlo on sampled plants ("uncertain": `bench_uncertain`, `--uncertain-paper` at the issue's size),
+# Monte Carlo on sampled plants ("uncertain": `bench_uncertain`; `--uncertain-paper`: 700 x 3, 20 000 runs),
 # the receding-horizon iLQR ("mpc": `bench_mpc` in its own process, pinned to one core: about 15 minutes).
 OPT_IN = ("tuning", "peers", "sweeps", "uncertain", "mpc")
 

@@ -36,7 +36,7 @@ import numpy as np
 
 from .common import RESULTS_DIR
 
-TARGETS = (  # (name, scenario, payload kg, wind, the measure the issue sets a target on)
+TARGETS = (  # (name, scenario, payload kg, wind, the measure its target bounds)
     ("payload_240", "hover", 240.0, "none", "terminal_position_error_m"),
     ("payload_380", "hover", 380.0, "none", "terminal_position_error_m"),
     ("wind_constant10", "hover", 300.0, "constant10", "x_s_error_percent"),

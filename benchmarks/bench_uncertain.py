@@ -48,7 +48,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_uncertain",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--paper", action="store_true",
-                        help="the issue's size: 35 masses x 20 runs x 3 controllers, 20 000 runs, 50 s")
+                        help="the paper's size: 35 masses x 20 runs x 3 controllers, 20 000 runs, 50 s")
     parser.add_argument("--masses", help=f"start:stop:step or a comma list, kg (default {SMALL['masses']})")
     parser.add_argument("--runs-per-mass", type=int)
     parser.add_argument("--duration", type=float, help="horizon, s")
