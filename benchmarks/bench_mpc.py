@@ -18,11 +18,16 @@ On `--cores` cores (default 1: the process pins itself before JAX starts):
   flight (the targets' 380 kg hover), its first call (compile) apart.
 
 Settings: horizon 200 samples (2 s), a re-plan every 10 samples (10 Hz),
-one iteration per re-plan, Ts = 0.01 s, RK4, float64, terminal cost the
-stationary LQR value at hover, the payload and wind estimated. Compared
-(`--no-compare` leaves them out): F = Q on the 380 kg hover; integral action
-on the load position alone, and no estimate, on the 380 kg hover and in the
-constant 10 m/s wind. Writes benchmarks/results/mpc.json (`--output`).
+one iteration per re-plan (the tracking targets: at most
+`--tracking-iterations`, default `mpc_flight.TRACKING_ITERATIONS`, each
+re-plan stopping when it converges), Ts = 0.01 s, RK4, float64, terminal cost the stationary LQR
+value at hover with the rest of the command's LQR value as its target, the
+payload and wind estimated. Compared (`--no-compare` leaves them out): F = Q
+on the 380 kg hover; the command at the horizon's end as the terminal
+target on tracking 1; one iteration per re-plan on tracking 1 and 2;
+integral action on the load position alone, and no estimate, on the 380 kg
+hover and in the constant 10 m/s wind. Writes benchmarks/results/mpc.json
+(`--output`).
 """
 
 from __future__ import annotations
@@ -55,6 +60,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--horizon", type=int, default=200)
     parser.add_argument("--replan-interval", type=int, default=10)
     parser.add_argument("--iterations", type=int, default=1)
+    parser.add_argument("--tracking-iterations", type=int,
+                        help="the iteration cap of the tracking targets' re-plans (default "
+                             "studies.mpc_flight.TRACKING_ITERATIONS)")
     parser.add_argument("--targets", default=",".join(t[0] for t in TARGETS), help="comma list of targets")
     parser.add_argument("--no-compare", dest="compare", action="store_false",
                         help="leave out the alternatives: F = Q on the 380 kg hover; integral action "
@@ -82,7 +90,7 @@ def _target(name, scenario, payload, wind, measure, config, args, log, estimator
     first = time.perf_counter() - start
     offline = report["offline"]
     record = {"scenario": scenario, "payload_kg": payload, "wind": wind, "measure": measure,
-              "estimator": estimator,
+              "estimator": estimator, "iterations": config.iterations, "terminal": config.terminal,
               "mpc": _measure(report, measure),
               "offline": offline.get(measure, offline["steady_state"].get(measure)),
               "mpc_flight": report["mpc"], "offline_flight": offline, "timing": report["timing"],
@@ -140,20 +148,32 @@ def run(args, log=print) -> dict:
     config = mpc.MPCConfig(horizon=args.horizon, replan_interval=args.replan_interval,
                            iterations=args.iterations, solver=ilqr.ILQRConfig(ts=0.01))
     names = args.targets.split(",") if args.targets else []
+    from duhsls_jax.studies import mpc_flight
+
+    tracking = dataclasses.replace(config,
+                                   iterations=args.tracking_iterations or mpc_flight.TRACKING_ITERATIONS)
     results = {"settings": {"horizon": config.horizon, "replan_interval": config.replan_interval,
-                            "iterations": config.iterations, "warmup_iterations": config.warmup_iterations,
+                            "iterations": config.iterations, "tracking_iterations": tracking.iterations,
+                            "warmup_iterations": config.warmup_iterations,
                             "terminal": config.terminal, "ts": 0.01, "integrator": "rk4", "dtype": "float64",
                             "duration_s": args.duration, "cores": args.cores,
                             "design_model": "300 kg, no wind"},
                "targets": {}}
     for name, scenario, payload, wind, measure in TARGETS:
         if name in names:
-            results["targets"][name] = _target(name, scenario, payload, wind, measure, config, args, log)
+            flown = tracking if scenario != "hover" else config
+            results["targets"][name] = _target(name, scenario, payload, wind, measure, flown, args, log)
     if args.compare:
         stage = dataclasses.replace(config, terminal="stage")
+        hold = dataclasses.replace(tracking, terminal="lqr-hold")
         results["compared"] = {
             "terminal_stage_payload_380": _target("terminal F = Q, payload_380", "hover", 380.0, "none",
                                                   "terminal_position_error_m", stage, args, log),
+            "terminal_hold_tracking1_380": _target("terminal target held, tracking1_380", "tracking1", 380.0,
+                                                   "none", "e_ss_m", hold, args, log),
+            **{f"iterations_1_{name}": _target(f"one iteration, {name}", scenario, payload, wind, measure,
+                                               config, args, log)
+               for name, scenario, payload, wind, measure in TARGETS if scenario != "hover"},
             **{f"estimator_{estimator}_{name}": _target(f"estimator {estimator}, {name}", scenario, payload,
                                                         wind, measure, config, args, log, estimator)
                for estimator in ("integral", "off")

@@ -147,6 +147,7 @@ PEERS = "benchmarks/results/peers.json"
 SWEEPS = "benchmarks/results/sweeps.json"
 TUNING = "benchmarks/results/tuning/tuning.json"
 GRADIENT = "benchmarks/results/gradient.json"
+MPC = "benchmarks/results/mpc.json"
 
 
 def _same_run(*files: dict[str, Any]) -> bool:
@@ -662,13 +663,19 @@ def readme_speed() -> str:
     def when(d):
         return d["date_utc"][:16].replace("T", " ")
 
+    runs: dict[tuple, tuple[list[str], list[str], dict]] = {}  # a run -> its rows, its files, a file of it
+    for row, name, data in (("1", "baselines", baselines), ("1", "iteration", iteration),
+                            ("2-3", "peers", peers), ("4", "limits", limits), ("5", "monte_carlo", mc)):
+        rows_of, names, _ = runs.setdefault((data.get("command"), data.get("date_utc")), ([], [], data))
+        rows_of.extend(r for r in [row] if r not in rows_of)
+        names.append(f"`{name}.json`")
+    sources = "; ".join(f"row{'s' if len(r) > 1 or '-' in r[0] else ''} {', '.join(r)}: {', '.join(n)} "
+                        f"({when(d)} UTC)" for r, n, d in runs.values())
     lines = table(["float64, RK4", "figure"], rows)
     lines += [
         "",
-        f"Source, in `benchmarks/results/`: rows 1 and 5 `baselines.json`, `iteration.json`, "
-        f"`monte_carlo.json` (one run, {when(iteration)} UTC), rows 2-4 `peers.json`, `limits.json` "
-        f"(one run, {when(peers)} UTC), each on a {m['cpu_count']}-core {m['cpu_model']}; every ratio "
-        "is of figures of one run. Keys, spreads and caveats: `docs/performance.md`.",
+        f"Source (`benchmarks/results/`, one run per date, {m['cpu_count']}-core {m['cpu_model']}): "
+        f"{sources}; every ratio is of one run's figures. Keys, spreads, caveats: `docs/performance.md`.",
     ]
     return "\n".join(lines)
 
@@ -987,6 +994,68 @@ def tuning_heldout() -> str:
     return "\n".join(lines)
 
 
+def performance_spread() -> str:
+    """docs/performance.md's one N = 5000 iteration in three files, each against its own run's limit."""
+    iteration, limits, parts = load(ITERATION), load(LIMITS), load(PARTS)
+    own = _iteration_records(iteration)[("float64", "rk4", 5000)]["iteration"]
+
+    def limited(data):
+        record = next(i for i in data["limits"]["iterations"] if i["horizon"] == 5000)
+        return record["iteration"], record["multiples"]["one_core"]["time_over_arithmetic_limit"]
+
+    (lim, lim_x), (part, part_x) = limited(limits), limited(parts)
+    compiles = [r["iteration"]["compile_s"] for r in iteration["iteration"]]
+    return (f"The same N = 5000 iteration took {ms(own)} ms (`iteration.json`), {ms(lim)} ms "
+            f"(`limits.json`, {lim_x:.1f}x its run's one-core arithmetic limit) and {ms(part)} ms "
+            f"(`limits_parts/limits.json`, {part_x:.1f}x its run's); one iteration compiles in "
+            f"{min(compiles):.1f}-{max(compiles):.1f} s "
+            "(`iteration.json`, `iteration[].iteration.compile_s`).")
+
+
+# --- the receding horizon --------------------------------------------------------------------------
+
+MPC_TARGETS = {  # target name -> (plant, the measure's words, its bound)
+    "payload_240": ("240 kg, hover", "terminal position error, m", "<= 0.05"),
+    "payload_380": ("380 kg, hover", "terminal position error, m", "<= 0.05"),
+    "wind_constant10": ("10 m/s wind", "x_s error, last 10 s, % of 10 m", "within 5"),
+    "wind_step": ("step wind", "x_s error, last 10 s, % of 10 m", "within 5"),
+    "tracking1_380": ("380 kg, tracking 1", "e_ss (Eq. 44, t >= 10 s), m", "<= 0.05"),
+    "tracking2_380": ("380 kg, tracking 2", "e_ss (Eq. 44, t >= 10 s), m", "<= 0.05"),
+}
+
+
+def mpc_targets() -> str:
+    """docs/mpc.md's targets: each flight's measure, MPC beside the offline law, its settings and speed."""
+    data = load(MPC)["mpc"]
+    rows = []
+    for name, (plant, measure, bound) in MPC_TARGETS.items():
+        target = data["targets"].get(name)
+        if target is None:
+            continue
+        flight = target["mpc_flight"]
+        iterations = target.get("iterations", data["settings"]["iterations"])
+        rows.append([f"{plant} (`{name}`)", measure, sig(target["mpc"]), sig(target["offline"]), bound,
+                     str(iterations), f"{flight['replans']} / {flight['fallbacks']}",
+                     ratio(target["timing"]["real_time_factor"])])
+    s = data["settings"]
+    lines = [f"Horizon {s['horizon']} samples ({s['horizon'] * s['ts']:g} s), a re-plan every "
+             f"{s['replan_interval']} samples, Ts = {s['ts']} s, {s['integrator'].upper()}, {s['dtype']}, "
+             f"{s['duration_s']:g} s flights against the {s['design_model']} design model, "
+             f"{s['cores']} core.", ""]
+    lines += table(["plant (key under `targets`)", "measure", "MPC", "offline law", "target",
+                    "iterations per re-plan (cap)", "re-plans / fallbacks", "real time"], rows)
+    latency = data.get("latency")
+    if latency:
+        lines += ["", f"One re-plan (`latency`, {latency['replans']} re-plans of a {latency['flight_s']:g} s "
+                  f"hover on the 380 kg plant, one iteration each): median {sig(latency['median_ms'])} ms, "
+                  f"99th percentile {sig(latency['p99_ms'])} ms, from {sig(latency['min_ms'])} to "
+                  f"{sig(latency['max_ms'])} ms; a sample between re-plans "
+                  f"{sig(latency['between_replans_median_ms'])} ms (median)."]
+    lines += ["", f"Source: `{MPC}` (`mpc.targets.<name>.mpc`, `.offline`, `.mpc_flight`, `.timing`, "
+              f"`mpc.latency`). Run: {run_of(load(MPC))}."]
+    return "\n".join(lines)
+
+
 # --- the documents ---------------------------------------------------------------------------------
 
 
@@ -1008,11 +1077,13 @@ BLOCKS = (
     Block("docs/performance.md", "peer-minima", performance_peer_minima),
     Block("docs/performance.md", "peer-gradients", performance_peer_gradients),
     Block("docs/performance.md", "parts", performance_parts),
+    Block("docs/performance.md", "spread", performance_spread),
     Block("docs/montecarlo.md", "sweeps", montecarlo_sweeps),
     Block("docs/montecarlo.md", "experiments", montecarlo_experiments),
     Block("docs/reproduce.md", "results", reproduce_results),
     Block("docs/reproduce.md", "timing", reproduce_timing),
     Block("docs/tuning.md", "heldout", tuning_heldout),
+    Block("docs/mpc.md", "targets", mpc_targets),
 )
 
 

@@ -189,6 +189,44 @@ def test_the_terminal_cost_solves_the_riccati_equation():
     assert float(jnp.max(jnp.abs(jnp.linalg.eigvals(A + B @ lqr.K)))) < 1.0
 
 
+def test_the_terminal_target_is_the_lqr_value_of_the_rest_of_the_command():
+    # The tail of a tracking command, 40 samples at 0.05 s, against a dense solve of the same linear-quadratic
+    # problem (hover linearisation, stage cost Q, R, terminal P): the value's gradient at e = 0 is
+    # -P (x_t - x_eq).
+    samples = 40
+    problem = scenarios.scenario_problem("tracking2", duration=samples * TS, ts=TS)
+    step, weights, params = RTI.solver.step, problem.weights, problem.params
+    lqr = mpc.hover_lqr(step, weights, params)
+    targets = mpc.tail_targets(step, weights, params, lqr, problem.reference)
+    x_eq = dj.hover_state()
+    A, B = jax.jacfwd(step, argnums=(0, 1))(x_eq, dj.hover_control(params), 0.0, params)
+    n, m = B.shape
+    offsets = (problem.reference - x_eq[None])[1:].reshape(-1)
+    powers = [jnp.linalg.matrix_power(A, k) for k in range(samples + 1)]
+    Phi = jnp.concatenate(powers[1:])
+    Gamma = jnp.block([[powers[i - 1 - j] @ B if j < i else jnp.zeros((n, m)) for j in range(samples)]
+                       for i in range(1, samples + 1)])
+    W = jax.scipy.linalg.block_diag(*([weights.Q] * (samples - 1) + [lqr.P]))
+    Rbar = jnp.kron(jnp.eye(samples), weights.R)
+
+    def value(e0):
+        free = Phi @ e0 - offsets
+        v = -jnp.linalg.solve(Gamma.T @ W @ Gamma + Rbar, Gamma.T @ W @ free)
+        e = free + Gamma @ v
+        first = e0 - (problem.reference[0] - x_eq)
+        return 0.5 * (e @ W @ e + v @ Rbar @ v + first @ weights.Q @ first)
+
+    gradient = jax.grad(value)(jnp.zeros(n))
+    # To the Riccati solution's own accuracy (its residual is ~1e-8 of P, over 40 samples).
+    np.testing.assert_allclose(-lqr.P @ (targets[0] - x_eq), gradient, rtol=1e-5,
+                               atol=1e-9 * float(jnp.max(jnp.abs(gradient))))
+    # A constant command (a load position at hover) is its own target, everywhere (to the Riccati
+    # solution's accuracy: 3e-7 m and m/s here).
+    hover = _problem(1.0)
+    np.testing.assert_allclose(mpc.tail_targets(step, weights, params, lqr, hover.reference), hover.reference,
+                               atol=1e-6)
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--horizon", "5", "--replan-interval", "10"], "replan_interval = 10 must be at most horizon = 5"),
     (["--payload", "600"], "payload m3 = 600.0 kg is infeasible"),

@@ -78,6 +78,18 @@ def test_quick_reproduce_writes_every_key(tmp_path):
     assert on_disk["hover"]["ilqr"]["min_tension_N"] > 0
     assert on_disk["wind"]["gust"]["ilqr"]["min_tension_N"] > 0
     assert "## Cable tension" in report and "Robustness curve" in report
+    # The receding horizon beside the offline law in the payload, wind and tracking stages, every re-plan
+    # accounted for.
+    flights = ([on_disk["payload"][mass]["mpc"] for mass in ("240", "300", "380")]
+               + [on_disk["wind"][wind]["mpc"] for wind in on_disk["wind"]]
+               + [on_disk["tracking"][condition]["mpc"] for condition in ("condition1", "condition2")])
+    for flight in flights:
+        assert flight["finite"] and flight["replans"]["fallbacks"] == 0
+        assert flight["replans"]["replans"] == 2  # samples 0 and 10 of 20
+    assert abs(on_disk["payload"]["380"]["mpc"]["payload_mass_estimate_kg"] - 300.0) > 1.0
+    assert "e_ss_m" in on_disk["tracking"]["condition2"]["mpc"]
+    assert {"fig11_payload_mpc.png", "fig13_wind_mpc.png"} <= figures
+    assert "| MPC |" in report
 
 
 def _report(mass, mean, std, status="stable"):

@@ -25,13 +25,15 @@ def add_parser(sub) -> None:
                         help="samples each plan looks ahead (default %(default)s)")
     parser.add_argument("--replan-interval", type=count, default=d.replan_interval,
                         help="samples between re-plans (default %(default)s)")
-    parser.add_argument("--iterations", type=count, default=d.iterations,
-                        help="iLQR iterations per re-plan, 1: real-time iteration (default %(default)s)")
+    parser.add_argument("--iterations", type=count,
+                        help="iLQR iterations per re-plan at most, 1: real-time iteration (default "
+                             f"{d.iterations} for hover, {mpc_flight.TRACKING_ITERATIONS} for tracking)")
     parser.add_argument("--warmup-iterations", type=count, default=d.warmup_iterations,
                         help="iterations of the first plan (default %(default)s)")
     parser.add_argument("--terminal", choices=mpc.TERMINAL_COSTS, default=d.terminal,
-                        help="terminal weight: lqr (the stationary LQR value at hover) or stage (F = Q); "
-                             "default %(default)s")
+                        help="terminal cost: lqr (the stationary LQR value at hover, its target the LQR "
+                             "value of the rest of the command), lqr-hold (the same value, the command "
+                             "at the horizon's end as its target) or stage (F = Q); default %(default)s")
     parser.add_argument("--estimator", choices=tuple(mpc_flight.ESTIMATORS), default="mass-wind",
                         help="offset-free estimate: payload mass and wind speed (mass-wind), the mass alone, "
                              "integral action on the load position alone, or none (default %(default)s)")
@@ -49,12 +51,13 @@ def run(args, progress) -> int:
     out = output_folder(args.out)
     started = provenance.start()
     settings, estimate_wind = mpc_flight.ESTIMATORS[args.estimator]
+    iterations = args.iterations or mpc_flight.default_config(args.scenario).iterations
     config = mpc.MPCConfig(horizon=args.horizon, replan_interval=args.replan_interval,
-                           iterations=args.iterations, warmup_iterations=args.warmup_iterations,
+                           iterations=iterations, warmup_iterations=args.warmup_iterations,
                            terminal=args.terminal, estimate_wind=estimate_wind,
                            solver=ilqr.ILQRConfig(ts=args.ts))
     say(f"mpc: {args.scenario}, plant {args.payload:g} kg, wind {args.wind}, {args.duration:g} s; horizon "
-        f"{args.horizon} samples, re-plan every {args.replan_interval}, {args.iterations} iteration(s)")
+        f"{args.horizon} samples, re-plan every {args.replan_interval}, at most {iterations} iteration(s)")
     estimator = mpc.estimator_settings(**settings)
     flown = mpc_flight.fly(args.scenario, payload=args.payload, wind=args.wind, duration=args.duration,
                            ts=args.ts, config=config, estimator=estimator,

@@ -10,6 +10,7 @@ estimator and re-plans in one `lax.scan`; its compilation is timed apart.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import jax
@@ -26,6 +27,11 @@ from . import metrics, scenarios
 STEADY_WINDOW_S = 10.0  # the wind table's window: means over the last 10 s
 TRACKING_STEADY_S = 10.0  # e_ss of Eq. (44) over t >= 10 s, as `duhsls reproduce` reports it
 ESTIMATE_EVERY_S = 0.1  # the estimates over time are written at this spacing
+# The tracking flights' iteration cap per re-plan (each re-plan stops earlier when it converges). On the
+# 380 kg plant, horizon 200, a re-plan every 10 samples: tracking 2's e_ss is 0.21 m with one iteration,
+# 0.12 m with two and 0.039 m with five (benchmarks/results/mpc.json, `compared`, `targets`); hover
+# flights converge in one or two, and keep the real-time iteration.
+TRACKING_ITERATIONS = 5
 WINDS = ("none",) + PAPER_WIND_CASES
 _FROZEN = {"mass_variance": 0.0, "mass_drift": 0.0}
 # The estimators compared: name -> (`mpc.estimator_settings` arguments, `MPCConfig.estimate_wind`).
@@ -93,6 +99,19 @@ def _timed_flight(controller, x0, plant, steps, ts, wind):
     return run, compile_s, time.perf_counter() - start
 
 
+def default_config(scenario: str = "hover", solver: ilqr.ILQRConfig | None = None,
+                   steps: int | None = None) -> mpc.MPCConfig:
+    """The receding horizon's settings for `scenario`: `MPCConfig()` with `solver` (default
+    `ILQRConfig()`), `TRACKING_ITERATIONS` per re-plan on the tracking scenarios, the horizon and the
+    re-plan interval cut to `steps` for a flight shorter than the horizon."""
+    default = mpc.MPCConfig()
+    horizon = default.horizon if steps is None else min(default.horizon, steps)
+    return dataclasses.replace(default, horizon=horizon,
+                               replan_interval=min(default.replan_interval, horizon),
+                               iterations=1 if scenario == "hover" else TRACKING_ITERATIONS,
+                               solver=solver or ilqr.ILQRConfig())
+
+
 def fly(scenario: str = "hover", *, payload: float = 380.0, wind: str = "none", duration: float = 50.0,
         ts: float = scenarios.DEFAULT_TS, config: mpc.MPCConfig | None = None,
         estimator: mpc.EstimatorSettings | None = None, offline: bool = True) -> dict:
@@ -104,7 +123,7 @@ def fly(scenario: str = "hover", *, payload: float = 380.0, wind: str = "none", 
         wind: "none" or a case of `wind.PAPER_WIND_CASES`; the design model has no wind.
         duration: flight time, s.
         ts: sampling time, s (the design model's and the plant's).
-        config: the controller's settings; default `MPCConfig` at `ts`.
+        config: the controller's settings; default `default_config(scenario, ts)`.
         estimator: default `mpc.estimator_settings()`.
         offline: also fly the offline iLQR law of the whole flight.
 
@@ -118,7 +137,7 @@ def fly(scenario: str = "hover", *, payload: float = 380.0, wind: str = "none", 
         raise ValueError(f"wind {wind!r} is unknown: use one of {WINDS}")
     plant = Params(m3=payload)
     require_feasible_payload(plant)
-    config = config or mpc.MPCConfig(solver=ilqr.ILQRConfig(ts=ts))
+    config = config or default_config(scenario, ilqr.ILQRConfig(ts=ts))
     problem = scenarios.scenario_problem(scenario, duration=duration, ts=ts)
     steps = problem.control_ref.shape[0]
     profile = None if wind == "none" else paper_wind_profiles()[wind]

@@ -14,6 +14,7 @@ from .estimator import estimator_settings as estimator_settings
 from .terminal import HoverLQR as HoverLQR
 from .terminal import hover_lqr as hover_lqr
 from .terminal import solve_dare as solve_dare
+from .terminal import tail_targets as tail_targets
 
 __all__ = [
     "TERMINAL_COSTS",
@@ -30,4 +31,5 @@ __all__ = [
     "receding_horizon",
     "shift_plan",
     "solve_dare",
+    "tail_targets",
 ]

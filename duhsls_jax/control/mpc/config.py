@@ -6,7 +6,7 @@ import dataclasses
 
 from ..ilqr import ILQRConfig
 
-TERMINAL_COSTS = ("lqr", "stage")
+TERMINAL_COSTS = ("lqr", "lqr-hold", "stage")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -22,8 +22,12 @@ class MPCConfig:
             real-time iteration). A re-plan stops earlier when it converges.
         warmup_iterations: the budget of the first plan, solved before the
             first sample from the first measurement.
-        terminal: "lqr" (default): F = the stationary LQR value of the
-            design model at hover (`terminal.hover_lqr`); "stage": F = Q.
+        terminal: "lqr" (default): F = the stationary LQR value P of the
+            design model at hover (`terminal.hover_lqr`), its target the
+            LQR value of tracking the rest of the flight's command
+            (`terminal.tail_targets`); "lqr-hold": the same P, its target
+            the command at the horizon's end (as if held from there);
+            "stage": F = Q, the same target.
         estimate_wind: the estimator estimates the wind speed beside the
             payload, and the prediction model has drag (`estimator`); False:
             the payload alone, and the design model has no drag.

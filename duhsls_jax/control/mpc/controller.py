@@ -49,7 +49,7 @@ from .estimator import (
     prediction_model,
     update_estimate,
 )
-from .terminal import hover_lqr
+from .terminal import hover_lqr, tail_targets
 
 
 class Plan(NamedTuple):
@@ -104,7 +104,7 @@ def shift_plan(plan: Plan, shift, tail: Plan) -> Plan:
 
 @functools.partial(jax.tree_util.register_dataclass,
                    data_fields=["reference", "control_ref", "weights", "params", "control_lower",
-                                "control_upper", "terminal_gain", "estimator"],
+                                "control_upper", "terminal_gain", "terminal_targets", "estimator"],
                    meta_fields=["config"])
 @dataclasses.dataclass(frozen=True)
 class RecedingHorizon:
@@ -118,6 +118,7 @@ class RecedingHorizon:
     control_lower: jnp.ndarray  # (4,)
     control_upper: jnp.ndarray  # (4,)
     terminal_gain: jnp.ndarray  # (4, 14) stationary LQR gain at hover: the first plan's guess
+    terminal_targets: jnp.ndarray  # (N + 1, 14) the terminal cost's target of a plan ending at each sample
     estimator: EstimatorSettings
     config: MPCConfig
 
@@ -129,8 +130,13 @@ class RecedingHorizon:
                 self.control_ref[jnp.minimum(k + jnp.arange(H), n - 1)])
 
     def problem(self, k, measurement, estimate: Estimate) -> ILQRProblem:
-        """The tracking problem of the plan made at sample k from `measurement`, as the estimate sees it."""
+        """The tracking problem of the plan made at sample k from `measurement`, as the estimate sees it.
+
+        Its last reference row is the terminal cost's target (`terminal_targets`).
+        """
         reference, control_ref = self._window(k)
+        n = self.control_ref.shape[0]
+        reference = reference.at[-1].set(self.terminal_targets[jnp.minimum(k + self.config.horizon, n)])
         reference = reference.at[:, POSITION].add(estimate.position_bias)
         dtype = measurement.dtype
         hover = hover_control(self.params.replace(m3=estimate.parameters[0]), dtype)
@@ -227,6 +233,8 @@ def receding_horizon(problem: ILQRProblem, config: MPCConfig = MPCConfig(),
             check_finite(f"estimator setting {name}", value)
     lqr = hover_lqr(config.solver.step, problem.weights, problem.params)
     weights = problem.weights if config.terminal == "stage" else problem.weights._replace(F=lqr.P)
+    targets = (tail_targets(config.solver.step, problem.weights, problem.params, lqr, problem.reference)
+               if config.terminal == "lqr" else problem.reference)
     return RecedingHorizon(problem.reference, problem.control_ref, weights, problem.params,
-                           problem.control_lower, problem.control_upper, lqr.K.astype(dtype), estimator,
-                           config)
+                           problem.control_lower, problem.control_upper, lqr.K.astype(dtype), targets,
+                           estimator, config)

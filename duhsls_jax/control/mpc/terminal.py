@@ -5,6 +5,12 @@ the cost of everything after it. With F = P, the solution of the discrete
 algebraic Riccati equation (DARE) of the design model linearised at hover,
 the horizon's cost is the infinite-horizon LQR cost of its end state, and
 the plan's last gains are the stationary LQR gains.
+
+A moving command (the ellipse) is not over at the horizon's end: the cost
+of what follows depends on where the command goes next. `tail_targets`
+gives the LQR value of tracking the rest of the flight's reference from a
+plan's end state, V(x) = 1/2 (x - x_t)' P (x - x_t) + const, as the target
+x_t of the terminal cost; for a constant command it is the command itself.
 """
 
 from __future__ import annotations
@@ -62,3 +68,38 @@ def hover_lqr(step, weights, params) -> HoverLQR:
     P = solve_dare(A, B, weights.Q, weights.R)
     K = -jnp.linalg.solve(weights.R + B.T @ P @ B, B.T @ P @ A)
     return HoverLQR(P, K)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def tail_targets(step, weights, params, lqr: HoverLQR, reference):
+    """Terminal targets (N + 1, 14): x_t[k] for a plan that ends at sample k of `reference`.
+
+    The LQR value of the rest of the flight, the design model linearised at
+    hover (positions enter it only through their rates, so one linearisation
+    holds along any path): with e = x - x_eq, V_k(e) = 1/2 e' P e + s_k' e,
+    s_k = (A + B K)' s_{k+1} - Q (r_k - x_eq) backwards from
+    s_N = -P (r_N - x_eq) (the command held after its end), and
+    x_t[k] = x_eq - P^-1 s_k. A constant command that is an equilibrium is
+    its own target.
+
+    Args:
+        step: the design model's `Discretisation` (static).
+        weights: Q (and R, through `lqr`) of the plans.
+        params: the design model.
+        lqr: `hover_lqr(step, weights, params)`.
+        reference: (N + 1, 14) the flight's command.
+    """
+    dtype = reference.dtype
+    x_eq, u_eq = hover_state(dtype=dtype), hover_control(params, dtype)
+    A, B = jax.jacfwd(step, argnums=(0, 1))(x_eq, u_eq, jnp.zeros((), dtype), params)
+    closed_loop = (A + B @ lqr.K).T
+    offsets = reference - x_eq[None]
+
+    def back(s_next, offset):
+        s = closed_loop @ s_next - weights.Q @ offset
+        return s, s
+
+    s_end = -lqr.P @ offsets[-1]
+    _, s = jax.lax.scan(back, s_end, offsets[:-1], reverse=True)
+    s = jnp.concatenate([s, s_end[None]])
+    return x_eq[None] - jnp.linalg.solve(lqr.P, s.T).T

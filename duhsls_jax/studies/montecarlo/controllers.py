@@ -16,13 +16,12 @@ is one entry here; the CLI's `--controllers` choices come from this table.
   (`LMCGains()`), its gravity compensation for the nominal payload;
 - "mpc": the receding-horizon iLQR (`control.mpc`) on the nominal design
   model with its offset-free estimate, re-planning as it flies each run's
-  plant; `MPCConfig()`'s horizon and re-plan interval, cut to the flight's
-  length for flights shorter than the horizon.
+  plant; `mpc_flight.default_config`: `MPCConfig()`'s horizon and re-plan
+  interval, cut to the flight's length for flights shorter than the horizon.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -30,6 +29,7 @@ from ...control import ilqr, mpc
 from ...control.lqr import design_lqr, lqr_policy
 from ...control.lyapunov import LMCGains, lmc_policy
 from ...model.dynamics import hover_control, hover_state
+from ..mpc_flight import default_config
 
 
 class Controller(NamedTuple):
@@ -69,12 +69,7 @@ def _lmc_policy(data, solution):
 
 
 def _mpc_design(problem, solver):
-    steps = problem.control_ref.shape[0]
-    default = mpc.MPCConfig()
-    horizon = min(default.horizon, steps)
-    config = dataclasses.replace(default, horizon=horizon,
-                                 replan_interval=min(default.replan_interval, horizon), solver=solver)
-    return mpc.receding_horizon(problem, config)
+    return mpc.receding_horizon(problem, default_config("hover", solver, problem.control_ref.shape[0]))
 
 
 def _mpc_policy(data, solution):

@@ -169,18 +169,24 @@ def report_markdown(results: dict) -> str:
             "## Payload robustness (Figure 11)",
             "",
             "Terminal position error (m) on plants of each payload: the iLQR designed for 300 kg (the "
-            "paper's robustness reading), and a design that knows the plant's payload (solved again, "
-            "warm-started).",
+            "paper's robustness reading), a design that knows the plant's payload (solved again, "
+            "warm-started), and the receding-horizon iLQR (MPC) on the 300 kg design model with its "
+            "estimate of the payload (docs/mpc.md).",
             "",
-            "| plant payload (kg) | 300 kg design | payload-aware design | aware design status, iterations |",
-            "|---|---|---|---|",
+            "| plant payload (kg) | 300 kg design | payload-aware design | aware design status, iterations "
+            "| MPC | MPC payload estimate (kg), fallbacks |",
+            "|---|---|---|---|---|---|",
         ]
         for m, v in results["payload"].items():
             aware = v.get("ilqr_aware", {})
             design = aware.get("design", {})
+            receding = v.get("mpc", {})
             lines.append(f"| {m} | {_fmt(v['ilqr']['terminal_position_error_m'], 4)} | "
                          f"{_fmt(aware.get('terminal_position_error_m'), 4)} | "
-                         f"{design.get('status', '-')}, {design.get('iterations', '-')} |")
+                         f"{design.get('status', '-')}, {design.get('iterations', '-')} | "
+                         f"{_fmt(receding.get('terminal_position_error_m'), 4)} | "
+                         f"{_fmt(receding.get('payload_mass_estimate_kg'), 1)}, "
+                         f"{receding.get('replans', {}).get('fallbacks', '-')} |")
         lines += ["", "The paper shows the 240 / 380 kg curves nearly identical to nominal (no numbers); "
                   + _resembles(results["payload"], "terminal_position_error_m", "ilqr_aware",
                                "the payload-aware design", "the 300 kg design") + ".", ""]
@@ -190,13 +196,15 @@ def report_markdown(results: dict) -> str:
             "",
             f"Means over the last {s['wind_window_s']} s; % of the initial deviation. "
             "The paper says all stay within 5 %. \"no-wind design\": the paper's Eq. (10) model, flown in "
-            "Appendix A's drag; \"wind-aware\": the design model includes that drag under the same profile.",
+            "Appendix A's drag; \"wind-aware\": the design model includes that drag under the same profile; "
+            "\"MPC\": the receding-horizon iLQR on the no-wind design model with its estimate of a steady "
+            "wind.",
             "",
             "| wind | design | x_ss error (m) | (%) | theta1_ss error (deg) | (%) |",
             "|---|---|---|---|---|---|",
         ]
         for name, v in results["wind"].items():
-            for key, label in (("ilqr", "no-wind design"), ("ilqr_wind_aware", "wind-aware")):
+            for key, label in (("ilqr", "no-wind design"), ("ilqr_wind_aware", "wind-aware"), ("mpc", "MPC")):
                 w = v.get(key)
                 if w is None:
                     continue
@@ -205,7 +213,8 @@ def report_markdown(results: dict) -> str:
                     f"| {_fmt(w['theta1_ss_error_deg'], 3)} | {_fmt(w['theta1_ss_error_percent'], 1)} |"
                 )
         counts = []
-        for key, label in (("ilqr", "no-wind design"), ("ilqr_wind_aware", "wind-aware design")):
+        for key, label in (("ilqr", "no-wind design"), ("ilqr_wind_aware", "wind-aware design"),
+                           ("mpc", "MPC")):
             cases = [v[key] for v in results["wind"].values() if key in v]
             counts.append(f"{label} {sum(_within(c, 5.0) for c in cases)} of {len(cases)}")
         lines += ["", "Within the paper's 5 % (x_ss): " + ", ".join(counts) + ".", ""]
@@ -220,9 +229,10 @@ def report_markdown(results: dict) -> str:
             "|---|---|---|---|---|---|---|",
         ]
         for cond, v in results["tracking"].items():
-            for c in CONTROLLERS:
+            for c in CONTROLLERS + (("mpc",) if "mpc" in v else ()):
                 lines.append(
-                    f"| {cond} | {c} | {_fmt(v[c]['e_ss_m'], 3)} | {_fmt(PAPER_TRACKING_ESS[cond][c], 2)} | "
+                    f"| {cond} | {c} | {_fmt(v[c]['e_ss_m'], 3)} | "
+                    f"{_fmt(PAPER_TRACKING_ESS[cond].get(c), 2)} | "
                     f"{_fmt(v[c]['var_ss_m2'], 3)} | {_fmt(v[c]['e_ss_whole_run_m'], 3)} | "
                     f"{_fmt(v[c]['var_ss_whole_run_m2'], 3)} |"
                 )

@@ -3,9 +3,11 @@
 Stages (each timed, each written as soon as it is done): hover (Figures 8-10,
 Table 5), payload robustness (Figure 11), wind (Figures 13-14), trajectory
 tracking (Figures 15-19, Eq. 44), each flight with its smallest cable
-tension, and, when requested, the Monte Carlo stages (`table6`: the
-exact-model sweeps, the sweeps on sampled plants, the robustness curve;
-Table 6, Figure 12). Settings the paper leaves open are in
+tension, the payload, wind and tracking stages with the receding-horizon
+iLQR (`control.mpc`, `mpc_flight.default_config`) beside the offline law,
+and, when requested, the Monte Carlo stages (`table6`: the exact-model
+sweeps, the sweeps on sampled plants, the robustness curve; Table 6,
+Figure 12). Settings the paper leaves open are in
 `ReproduceConfig` and are written into `results.json` and `report.md`.
 """
 
@@ -22,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ... import provenance
-from ...control import ilqr
+from ...control import ilqr, mpc
 from ...control.cost import CostWeights, paper_weights
 from ...control.lqr import design_lqr, lqr_policy
 from ...control.lyapunov import LMCGains, lmc_policy
@@ -34,7 +36,7 @@ from ...model.tension import tension_history
 from ...model.uncertainty import load_uncertainty
 from ...model.wind import paper_wind_profiles, tabulate, with_wind
 from ...validation import check_count, horizon_steps
-from .. import metrics, plotting, scenarios
+from .. import metrics, mpc_flight, plotting, scenarios
 from ..files import write_json, write_text
 from ..montecarlo.permass import continuation_guess
 from ..progress import ProgressCallback, notify
@@ -187,6 +189,19 @@ def _design(name, config: ReproduceConfig, params: Params):
     return problem, solution, controller, solve_s
 
 
+def _mpc(scenario, problem, config: ReproduceConfig):
+    """The receding-horizon controller of `problem` (its design model, the stage's solver settings)."""
+    return mpc.receding_horizon(problem, mpc_flight.default_config(scenario, config.solver(), config.steps))
+
+
+def _mpc_summary(run) -> dict:
+    """A receding-horizon flight's re-plans (`mpc_flight.replan_summary`) and its last estimates."""
+    record = run["controller_outputs"]
+    return {"replans": mpc_flight.replan_summary(record),
+            "payload_mass_estimate_kg": float(record.payload_mass[-1]),
+            "wind_speed_estimate_m_s": float(record.wind_speed[-1])}
+
+
 def _policies(problem, solution, controller, params):
     return {
         "ilqr": ilqr.ilqr_policy(solution),
@@ -205,7 +220,8 @@ def _run(policy, x0, params, config, wind=None):
     """A flight's arrays (`SimulationResult` fields, NumPy) and its cables' smallest tensions (2,), N."""
     run = simulate(policy, x0, params, steps=config.steps, dt=config.ts, wind=wind, method=config.integrator,
                    memory_limit_gb=config.memory_limit_gb)
-    flight = {key: np.asarray(value) for key, value in run._asdict().items()}
+    flight = {key: np.asarray(value) for key, value in run._asdict().items() if key != "controller_outputs"}
+    flight["controller_outputs"] = jax.tree.map(np.asarray, run.controller_outputs)
     flight["cable_minima"] = np.asarray(_cable_minima(run.states, run.controls, params, wind, config.ts))
     return flight
 
@@ -298,23 +314,27 @@ def stage_payload(config, out, design):
     """
     problem, solution = design
     ilqr_config = config.solver()
-    runs, aware_runs, result = {}, {}, {}
+    receding = _mpc("hover", problem, config)
+    runs, aware_runs, mpc_runs, result = {}, {}, {}, {}
     for mass in (240, 300, 380):
         plant = problem.params.replace(m3=float(mass))
         run = _run(ilqr.ilqr_policy(solution), problem.initial_state, plant, config)
+        mpc_run = _run(receding, problem.initial_state, plant, config)
         aware = (solution if mass == 300 else _warm_solve(
             _problem("hover", config, plant), solution, ilqr_config, config.memory_limit_gb, problem.params))
         aware_run = _run(ilqr.ilqr_policy(aware), problem.initial_state, plant, config)
         runs[f"{mass} kg"] = (run["times"], run["states"])
         aware_runs[f"{mass} kg"] = (aware_run["times"], aware_run["states"])
+        mpc_runs[f"{mass} kg"] = (mpc_run["times"], mpc_run["states"])
         result[str(mass)] = {
             name: {
                 "terminal_position_error_m": _terminal_error(r, scenarios.HOVER_COMMAND),
                 "finite": bool(np.all(np.isfinite(r["states"]))),
             } | _tension(r)
-            for name, r in (("ilqr", run), ("ilqr_aware", aware_run))
+            for name, r in (("ilqr", run), ("ilqr_aware", aware_run), ("mpc", mpc_run))
         }
         result[str(mass)]["ilqr_aware"]["design"] = _design_summary(aware)
+        result[str(mass)]["mpc"] |= _mpc_summary(mpc_run)
     plotting.compare_states_figure(
         runs,
         ("x_s", "y_s", "theta1", "theta2"),
@@ -326,6 +346,12 @@ def stage_payload(config, out, design):
         ("x_s", "y_s", "theta1", "theta2"),
         out / "fig11_payload_aware.png",
         "iLQR designed for each plant's payload: 240 / 300 / 380 kg (Figure 11, payload known)",
+    )
+    plotting.compare_states_figure(
+        mpc_runs,
+        ("x_s", "y_s", "theta1", "theta2"),
+        out / "fig11_payload_mpc.png",
+        "Receding-horizon iLQR on the 300 kg design model, plants of 240 / 300 / 380 kg (Figure 11)",
     )
     return result
 
@@ -353,20 +379,28 @@ def stage_wind(config, out, design):
     under the same wind profile in the design model (the profile tabulated at
     the horizon's RK4 stage times, `wind.tabulate`: exact there, and one
     compiled solve for every profile), warm-started from the no-wind one.
+    "mpc" is the receding-horizon iLQR on the no-wind model with its estimate
+    of a steady wind, flown in the same tabulated wind (the plant's RK4 reads
+    the wind at those times only, so the flight is the profile's; one
+    compiled flight for every profile).
     """
     problem, solution = design
     aware_config = config.solver()
-    runs, aware_runs, result = {}, {}, {}
+    receding = _mpc("hover", problem, config)
+    runs, aware_runs, mpc_runs, result = {}, {}, {}, {}
     for name, profile in paper_wind_profiles(config.gust_reading).items():
         run = _run(ilqr.ilqr_policy(solution), problem.initial_state, problem.params, config, wind=profile)
         table = tabulate(profile, config.steps, config.ts, problem.initial_state.dtype)
+        mpc_run = _run(receding, problem.initial_state, problem.params, config, wind=table)
+        mpc_runs[name] = (mpc_run["times"], mpc_run["states"])
         aware = _warm_solve(problem._replace(params=with_wind(problem.params, table)), solution, aware_config,
                             config.memory_limit_gb)
         aware_run = _run(ilqr.ilqr_policy(aware), problem.initial_state, problem.params, config, wind=profile)
         runs[name] = (run["times"], run["states"])
         aware_runs[name] = (aware_run["times"], aware_run["states"])
         aware_errors = _wind_errors(config, aware_run) | {"design": _design_summary(aware)}
-        result[name] = {"ilqr": _wind_errors(config, run), "ilqr_wind_aware": aware_errors}
+        result[name] = {"ilqr": _wind_errors(config, run), "ilqr_wind_aware": aware_errors,
+                        "mpc": _wind_errors(config, mpc_run) | _mpc_summary(mpc_run)}
     reference = np.asarray(problem.reference)
     plotting.trajectory_figure(
         runs, reference, out / "fig13a_wind_trajectory.png", "Load path in wind (Figure 13a)"
@@ -381,6 +415,10 @@ def stage_wind(config, out, design):
         aware_runs, ("x_s", "y_s", "theta1", "theta2"), out / "fig13_wind_aware.png",
         "iLQR designed with the drag of each wind: position and swing (Figures 13-14, wind known)"
     )
+    plotting.compare_states_figure(
+        mpc_runs, ("x_s", "y_s", "theta1", "theta2"), out / "fig13_wind_mpc.png",
+        "Receding-horizon iLQR on the no-wind design model in each wind: position and swing (Figures 13-14)"
+    )
     return result
 
 
@@ -390,10 +428,8 @@ def stage_tracking(config, out, params):
     for condition, figures in (("condition1", ("fig15", "fig16")), ("condition2", ("fig17", "fig18"))):
         name = "tracking" + condition[-1]
         problem, solution, controller, solve_s = _design(name, config, params)
-        runs = {
-            c: _run(p, problem.initial_state, params, config)
-            for c, p in _policies(problem, solution, controller, params).items()
-        }
+        laws = _policies(problem, solution, controller, params) | {"mpc": _mpc(name, problem, config)}
+        runs = {c: _run(p, problem.initial_state, params, config) for c, p in laws.items()}
         reference = np.asarray(problem.reference)
         result[condition] = {"solver": _solver_summary(solution, solve_s)}
         for c, run in runs.items():
@@ -406,7 +442,7 @@ def stage_tracking(config, out, params):
                 "e_ss_whole_run_m": whole.mean,
                 "var_ss_whole_run_m2": whole.variance,
                 "finite": bool(np.all(np.isfinite(run["states"]))),
-            } | _tension(run)
+            } | _tension(run) | (_mpc_summary(run) if c == "mpc" else {})
             errors[f"{c.upper()} {condition}"] = (run["times"], e)
         labelled = {c.upper(): (run["times"], run["states"]) for c, run in runs.items()}
         plotting.trajectory_figure(
