@@ -20,11 +20,13 @@ On `--cores` cores (default 1: the process pins itself before JAX starts):
 Settings: horizon 200 samples (2 s), a re-plan every 10 samples (10 Hz),
 one iteration per re-plan (the tracking targets: at most
 `--tracking-iterations`, default `mpc_flight.TRACKING_ITERATIONS`, each
-re-plan stopping when it converges), Ts = 0.01 s, RK4, float64, terminal cost the stationary LQR
-value at hover with the rest of the command's LQR value as its target, the
-payload and wind estimated. Compared (`--no-compare` leaves them out): F = Q
+re-plan stopping when it converges), Ts = 0.01 s, RK4 plants, plans
+predicting with Euler steps (`--prediction-integrator`), float64, terminal
+cost the stationary LQR value at hover with the rest of the command's LQR
+value as its target, the payload and wind estimated. Compared (`--no-compare` leaves them out): F = Q
 on the 380 kg hover; the command at the horizon's end as the terminal
-target on tracking 1; one iteration per re-plan on tracking 1 and 2;
+target on tracking 1; one iteration per re-plan on tracking 1 and 2; RK4
+plans on the 380 kg hover and tracking 1 and 2, and their re-plan latency;
 integral action on the load position alone, and no estimate, on the 380 kg
 hover and in the constant 10 m/s wind. Writes benchmarks/results/mpc.json
 (`--output`).
@@ -60,6 +62,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--horizon", type=int, default=200)
     parser.add_argument("--replan-interval", type=int, default=10)
     parser.add_argument("--iterations", type=int, default=1)
+    parser.add_argument("--prediction-integrator", default="euler", choices=("euler", "rk4"),
+                        help="the plans' model step (the plants integrate with RK4; default euler)")
     parser.add_argument("--tracking-iterations", type=int,
                         help="the iteration cap of the tracking targets' re-plans (default "
                              "studies.mpc_flight.TRACKING_ITERATIONS)")
@@ -146,7 +150,8 @@ def run(args, log=print) -> dict:
     from duhsls_jax.control import ilqr, mpc
 
     config = mpc.MPCConfig(horizon=args.horizon, replan_interval=args.replan_interval,
-                           iterations=args.iterations, solver=ilqr.ILQRConfig(ts=0.01))
+                           iterations=args.iterations,
+                           solver=ilqr.ILQRConfig(ts=0.01, integrator=args.prediction_integrator))
     names = args.targets.split(",") if args.targets else []
     from duhsls_jax.studies import mpc_flight
 
@@ -155,7 +160,8 @@ def run(args, log=print) -> dict:
     results = {"settings": {"horizon": config.horizon, "replan_interval": config.replan_interval,
                             "iterations": config.iterations, "tracking_iterations": tracking.iterations,
                             "warmup_iterations": config.warmup_iterations,
-                            "terminal": config.terminal, "ts": 0.01, "integrator": "rk4", "dtype": "float64",
+                            "terminal": config.terminal, "ts": 0.01, "integrator": "rk4",
+                            "prediction_integrator": config.solver.integrator, "dtype": "float64",
                             "duration_s": args.duration, "cores": args.cores,
                             "design_model": "300 kg, no wind"},
                "targets": {}}
@@ -165,6 +171,8 @@ def run(args, log=print) -> dict:
             results["targets"][name] = _target(name, scenario, payload, wind, measure, flown, args, log)
     if args.compare:
         stage = dataclasses.replace(config, terminal="stage")
+        rk4 = dataclasses.replace(config, solver=dataclasses.replace(config.solver, integrator="rk4"))
+        rk4_tracking = dataclasses.replace(rk4, iterations=tracking.iterations)
         hold = dataclasses.replace(tracking, terminal="lqr-hold")
         results["compared"] = {
             "terminal_stage_payload_380": _target("terminal F = Q, payload_380", "hover", 380.0, "none",
@@ -174,6 +182,10 @@ def run(args, log=print) -> dict:
             **{f"iterations_1_{name}": _target(f"one iteration, {name}", scenario, payload, wind, measure,
                                                config, args, log)
                for name, scenario, payload, wind, measure in TARGETS if scenario != "hover"},
+            **{f"prediction_rk4_{name}": _target(f"RK4 plans, {name}", scenario, payload, wind, measure,
+                                                 rk4 if scenario == "hover" else rk4_tracking, args, log)
+               for name, scenario, payload, wind, measure in TARGETS
+               if name in ("payload_380", "tracking1_380", "tracking2_380")},
             **{f"estimator_{estimator}_{name}": _target(f"estimator {estimator}, {name}", scenario, payload,
                                                         wind, measure, config, args, log, estimator)
                for estimator in ("integral", "off")
@@ -186,6 +198,8 @@ def run(args, log=print) -> dict:
                                 "per_sample_ms": timing["per_sample_ms"]}
     if args.latency_duration > 0:
         results["latency"] = _latency(config, args, log)
+        if args.compare and config.solver.integrator != "rk4":
+            results["compared"]["latency_prediction_rk4"] = _latency(rk4, args, log)
     return results
 
 

@@ -1039,7 +1039,9 @@ def mpc_targets() -> str:
                      ratio(target["timing"]["real_time_factor"])])
     s = data["settings"]
     lines = [f"Horizon {s['horizon']} samples ({s['horizon'] * s['ts']:g} s), a re-plan every "
-             f"{s['replan_interval']} samples, Ts = {s['ts']} s, {s['integrator'].upper()}, {s['dtype']}, "
+             f"{s['replan_interval']} samples, Ts = {s['ts']} s, {s['integrator'].upper()} plants, plans "
+             f"predicting with {s.get('prediction_integrator', s['integrator']).upper()} steps, "
+             f"{s['dtype']}, "
              f"{s['duration_s']:g} s flights against the {s['design_model']} design model, "
              f"{s['cores']} core.", ""]
     lines += table(["plant (key under `targets`)", "measure", "MPC", "offline law", "target",

@@ -34,6 +34,8 @@ def add_parser(sub) -> None:
                         help="terminal cost: lqr (the stationary LQR value at hover, its target the LQR "
                              "value of the rest of the command), lqr-hold (the same value, the command "
                              "at the horizon's end as its target) or stage (F = Q); default %(default)s")
+    parser.add_argument("--prediction-integrator", choices=("euler", "rk4"), default=d.solver.integrator,
+                        help="the plans' model step (the plant integrates with RK4); default %(default)s")
     parser.add_argument("--estimator", choices=tuple(mpc_flight.ESTIMATORS), default="mass-wind",
                         help="offset-free estimate: payload mass and wind speed (mass-wind), the mass alone, "
                              "integral action on the load position alone, or none (default %(default)s)")
@@ -55,7 +57,7 @@ def run(args, progress) -> int:
     config = mpc.MPCConfig(horizon=args.horizon, replan_interval=args.replan_interval,
                            iterations=iterations, warmup_iterations=args.warmup_iterations,
                            terminal=args.terminal, estimate_wind=estimate_wind,
-                           solver=ilqr.ILQRConfig(ts=args.ts))
+                           solver=ilqr.ILQRConfig(ts=args.ts, integrator=args.prediction_integrator))
     say(f"mpc: {args.scenario}, plant {args.payload:g} kg, wind {args.wind}, {args.duration:g} s; horizon "
         f"{args.horizon} samples, re-plan every {args.replan_interval}, at most {iterations} iteration(s)")
     estimator = mpc.estimator_settings(**settings)

@@ -77,21 +77,21 @@ def replan_summary(record: mpc.MPCRecord) -> dict:
 COMPILED_FLIGHTS: dict = {}
 
 
-def _timed_flight(controller, x0, plant, steps, ts, wind):
-    """(run, compile_s, run_s) of one compiled flight; the plant integrates as the design model does.
+def _timed_flight(controller, x0, plant, steps, ts, wind, integrator):
+    """(run, compile_s, run_s) of one compiled flight; the plant integrates with `integrator`.
 
     Compiled once per process for each structure (the controller's settings,
     the kind of wind, the shapes); compile_s is 0 when it was compiled before.
     """
     args = (controller, x0, plant, wind)
     shapes = [(np.shape(a), str(jnp.result_type(a))) for a in jax.tree.leaves(args)]
-    key = (str(jax.tree.structure(args)), str(shapes), steps, ts)
+    key = (str(jax.tree.structure(args)), str(shapes), steps, ts, integrator)
     compile_s = 0.0
     if key not in COMPILED_FLIGHTS:
         start = time.perf_counter()
         COMPILED_FLIGHTS[key] = jax.jit(
             lambda c, x, p, w: simulate_unchecked(c, x, p, steps=steps, dt=ts, wind=w, substeps=1,
-                                                  method=controller.config.solver.integrator)
+                                                  method=integrator)
         ).lower(*args).compile()
         compile_s = time.perf_counter() - start
     start = time.perf_counter()
@@ -102,19 +102,22 @@ def _timed_flight(controller, x0, plant, steps, ts, wind):
 def default_config(scenario: str = "hover", solver: ilqr.ILQRConfig | None = None,
                    steps: int | None = None) -> mpc.MPCConfig:
     """The receding horizon's settings for `scenario`: `MPCConfig()` with `solver` (default
-    `ILQRConfig()`), `TRACKING_ITERATIONS` per re-plan on the tracking scenarios, the horizon and the
-    re-plan interval cut to `steps` for a flight shorter than the horizon."""
+    `ILQRConfig()`) predicting with `mpc.PREDICTION_INTEGRATOR`, `TRACKING_ITERATIONS` per re-plan on
+    the tracking scenarios, the horizon and the re-plan interval cut to `steps` for a flight shorter
+    than the horizon."""
     default = mpc.MPCConfig()
     horizon = default.horizon if steps is None else min(default.horizon, steps)
     return dataclasses.replace(default, horizon=horizon,
                                replan_interval=min(default.replan_interval, horizon),
                                iterations=1 if scenario == "hover" else TRACKING_ITERATIONS,
-                               solver=solver or ilqr.ILQRConfig())
+                               solver=dataclasses.replace(solver or ilqr.ILQRConfig(),
+                                                          integrator=mpc.PREDICTION_INTEGRATOR))
 
 
 def fly(scenario: str = "hover", *, payload: float = 380.0, wind: str = "none", duration: float = 50.0,
         ts: float = scenarios.DEFAULT_TS, config: mpc.MPCConfig | None = None,
-        estimator: mpc.EstimatorSettings | None = None, offline: bool = True) -> dict:
+        estimator: mpc.EstimatorSettings | None = None, offline: bool = True,
+        integrator: str = "rk4") -> dict:
     """The receding horizon (and the offline law) flown on a plant with `payload` kg in the `wind` case.
 
     Args:
@@ -125,7 +128,10 @@ def fly(scenario: str = "hover", *, payload: float = 380.0, wind: str = "none", 
         ts: sampling time, s (the design model's and the plant's).
         config: the controller's settings; default `default_config(scenario, ts)`.
         estimator: default `mpc.estimator_settings()`.
-        offline: also fly the offline iLQR law of the whole flight.
+        offline: also fly the offline iLQR law of the whole flight (designed
+            with `integrator`).
+        integrator: the plant's integrator (and the offline design's);
+            the plans predict with `config.solver.integrator`.
 
     Returns:
         {"report": JSON-ready results, "arrays": NumPy histories}.
@@ -142,7 +148,8 @@ def fly(scenario: str = "hover", *, payload: float = 380.0, wind: str = "none", 
     steps = problem.control_ref.shape[0]
     profile = None if wind == "none" else paper_wind_profiles()[wind]
     controller = mpc.receding_horizon(problem, config, estimator)
-    run, compile_s, run_s = _timed_flight(controller, problem.initial_state, plant, steps, ts, profile)
+    run, compile_s, run_s = _timed_flight(controller, problem.initial_state, plant, steps, ts, profile,
+                                          integrator)
     record = run.controller_outputs
     every = max(1, int(round(ESTIMATE_EVERY_S / ts)))
     report = {
@@ -152,7 +159,7 @@ def fly(scenario: str = "hover", *, payload: float = 380.0, wind: str = "none", 
                      "replan_interval": config.replan_interval, "iterations": config.iterations,
                      "warmup_iterations": config.warmup_iterations, "terminal": config.terminal,
                      "estimate_wind": config.estimate_wind,
-                     "integrator": config.solver.integrator,
+                     "prediction_integrator": config.solver.integrator, "plant_integrator": integrator,
                      "estimator": {k: np.asarray(v).tolist()
                                    for k, v in controller.estimator._asdict().items()}},
         "mpc": flight_metrics(scenario, run.times, run.states, problem.reference) | replan_summary(record),
@@ -172,7 +179,7 @@ def fly(scenario: str = "hover", *, payload: float = 380.0, wind: str = "none", 
               "position_bias": np.asarray(record.position_bias),
               "status": np.asarray(record.status), "replanned": np.asarray(record.replanned)}
     if offline:
-        solver = ilqr.ILQRConfig(ts=ts)
+        solver = ilqr.ILQRConfig(ts=ts, integrator=integrator)
         solution = ilqr.solve(problem, ilqr.initial_guess(problem, "lqr", solver), solver)
         law = simulate_unchecked(ilqr.ilqr_policy(solution), problem.initial_state, plant, steps=steps, dt=ts,
                                  wind=profile, substeps=1, method=solver.integrator)

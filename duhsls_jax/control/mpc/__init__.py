@@ -1,5 +1,6 @@
 """Receding-horizon iLQR (MPC): re-plans as it flies, with an offset-free estimate of payload and bias."""
 
+from .config import PREDICTION_INTEGRATOR as PREDICTION_INTEGRATOR
 from .config import TERMINAL_COSTS as TERMINAL_COSTS
 from .config import MPCConfig as MPCConfig
 from .controller import MPCRecord as MPCRecord
@@ -17,6 +18,7 @@ from .terminal import solve_dare as solve_dare
 from .terminal import tail_targets as tail_targets
 
 __all__ = [
+    "PREDICTION_INTEGRATOR",
     "TERMINAL_COSTS",
     "Estimate",
     "EstimatorSettings",

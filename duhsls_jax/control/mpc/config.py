@@ -7,6 +7,11 @@ import dataclasses
 from ..ilqr import ILQRConfig
 
 TERMINAL_COSTS = ("lqr", "lqr-hold", "stage")
+# The plans predict with explicit Euler steps of Ts (Eq. 13) whatever the plant integrates with: one re-plan
+# (horizon 200, one iteration, float64, one idle core) took 2.2-2.3 ms with Euler against 5.6 ms with RK4,
+# and on the RK4 plant the flights land as close or closer (the estimate absorbs the integration error):
+# benchmarks/results/mpc.json, `compared.prediction_rk4_*`.
+PREDICTION_INTEGRATOR = "euler"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,6 +38,7 @@ class MPCConfig:
             the payload alone, and the design model has no drag.
         solver: the iLQR settings of every plan (`ts`, integrator, line
             search, limits); its `max_iterations` is replaced by the budgets.
+            Default: `ILQRConfig()` with `PREDICTION_INTEGRATOR` (Euler).
     """
 
     horizon: int = 200
@@ -41,7 +47,7 @@ class MPCConfig:
     warmup_iterations: int = 50
     terminal: str = "lqr"
     estimate_wind: bool = True
-    solver: ILQRConfig = ILQRConfig()
+    solver: ILQRConfig = ILQRConfig(integrator=PREDICTION_INTEGRATOR)
 
     def __post_init__(self):
         for name in ("horizon", "replan_interval", "iterations", "warmup_iterations"):
