@@ -1024,6 +1024,47 @@ MPC_TARGETS = {  # target name -> (plant, the measure's words, its bound)
 }
 
 
+INTEGRATORS = {"rk4": "RK4", "euler": "Euler"}
+MPC_COMPARED = {  # compared key -> (what differs from the default, the target it is compared with)
+    "terminal_stage_payload_380": ("terminal cost F = Q (`terminal=\"stage\"`)", "payload_380"),
+    "terminal_hold_tracking1_380": ("terminal target the command at the horizon's end (`\"lqr-hold\"`)",
+                                    "tracking1_380"),
+    "iterations_1_tracking1_380": ("one iteration per re-plan", "tracking1_380"),
+    "iterations_1_tracking2_380": ("one iteration per re-plan", "tracking2_380"),
+    "prediction_rk4_payload_380": ("plans predicting with RK4 steps", "payload_380"),
+    "prediction_rk4_tracking1_380": ("plans predicting with RK4 steps", "tracking1_380"),
+    "prediction_rk4_tracking2_380": ("plans predicting with RK4 steps", "tracking2_380"),
+    "estimator_integral_payload_380": ("integral action on the load position, no estimate", "payload_380"),
+    "estimator_integral_wind_constant10": ("integral action on the load position, no estimate",
+                                           "wind_constant10"),
+    "estimator_off_payload_380": ("no estimate, no integral action", "payload_380"),
+    "estimator_off_wind_constant10": ("no estimate, no integral action", "wind_constant10"),
+}
+
+
+def mpc_compared() -> str:
+    """docs/mpc.md's alternatives: each compared flight beside the default's flight of the same target."""
+    data = load(MPC)["mpc"]
+    compared, targets = data.get("compared", {}), data["targets"]
+    rows = []
+    for key, (what, target) in MPC_COMPARED.items():
+        if key in compared and target in targets:
+            flown = compared[key]
+            rows.append([f"`{key}`", what, MPC_TARGETS[target][1], sig(flown["mpc"]), sig(targets[target]["mpc"]),
+                         ratio(flown["timing"]["real_time_factor"]),
+                         ratio(targets[target]["timing"]["real_time_factor"])])
+    lines = table(["compared (key under `compared`)", "what differs", "measure", "it", "default",
+                   "its real time", "default's real time"], rows)
+    rk4 = compared.get("latency_prediction_rk4")
+    if rk4:
+        lines += ["", f"One re-plan with RK4 plans (`compared.latency_prediction_rk4`): median "
+                  f"{sig(rk4['median_ms'])} ms, 99th percentile {sig(rk4['p99_ms'])} ms, against "
+                  f"{sig(data['latency']['median_ms'])} ms and {sig(data['latency']['p99_ms'])} ms with "
+                  "Euler plans (`latency`), the same flight."]
+    lines += ["", f"Source: `{MPC}` (`mpc.compared`, `mpc.targets`), the run above."]
+    return "\n".join(lines)
+
+
 def mpc_targets() -> str:
     """docs/mpc.md's targets: each flight's measure, MPC beside the offline law, its settings and speed."""
     data = load(MPC)["mpc"]
@@ -1039,8 +1080,8 @@ def mpc_targets() -> str:
                      ratio(target["timing"]["real_time_factor"])])
     s = data["settings"]
     lines = [f"Horizon {s['horizon']} samples ({s['horizon'] * s['ts']:g} s), a re-plan every "
-             f"{s['replan_interval']} samples, Ts = {s['ts']} s, {s['integrator'].upper()} plants, plans "
-             f"predicting with {s.get('prediction_integrator', s['integrator']).upper()} steps, "
+             f"{s['replan_interval']} samples, Ts = {s['ts']} s, {INTEGRATORS[s['integrator']]} plants, plans "
+             f"predicting with {INTEGRATORS[s.get('prediction_integrator', s['integrator'])]} steps, "
              f"{s['dtype']}, "
              f"{s['duration_s']:g} s flights against the {s['design_model']} design model, "
              f"{s['cores']} core.", ""]
@@ -1086,6 +1127,7 @@ BLOCKS = (
     Block("docs/reproduce.md", "timing", reproduce_timing),
     Block("docs/tuning.md", "heldout", tuning_heldout),
     Block("docs/mpc.md", "targets", mpc_targets),
+    Block("docs/mpc.md", "compared", mpc_compared),
 )
 
 

@@ -151,7 +151,6 @@ def test_a_failed_replan_falls_back_to_the_previous_plan_and_is_counted():
     (dict(horizon=5, replan_interval=6), "replan_interval = 6 must be at most horizon = 5"),
     (dict(iterations=1.5), "MPCConfig.iterations = 1.5 must be an integer >= 1"),
     (dict(terminal="zero"), "MPCConfig.terminal = 'zero' is unknown"),
-    (dict(solver=ilqr.ILQRConfig(differentiable=True)), "differentiable = True is not supported"),
 ])
 def test_bad_configs_are_refused(settings, message):
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
@@ -187,6 +186,29 @@ def test_the_terminal_cost_solves_the_riccati_equation():
     residual = A.T @ P @ A - A.T @ P @ B @ jnp.linalg.solve(R + B.T @ P @ B, B.T @ P @ A) + Q - P
     assert float(jnp.max(jnp.abs(residual))) < 1e-7 * float(jnp.max(jnp.abs(P)))
     assert float(jnp.max(jnp.abs(jnp.linalg.eigvals(A + B @ lqr.K)))) < 1.0
+
+
+@pytest.mark.extended
+def test_the_closed_loops_gradient_wrt_a_weight_matches_central_differences():
+    # Four samples on a 340 kg plant, a re-plan every two, one unrolled iteration each (the differentiable
+    # solver): the mean squared load-position error against the log of a scale on Q, P and the terminal
+    # targets built from the scaled Q inside the function. Compiling the reverse pass takes minutes.
+    config = mpc.MPCConfig(horizon=4, replan_interval=2, iterations=1, warmup_iterations=1,
+                           estimate_wind=False, solver=ilqr.ILQRConfig(ts=TS, differentiable=True))
+    problem = _problem(1.0)
+    command = jnp.asarray(scenarios.HOVER_COMMAND)
+
+    def objective(log_scale):
+        weights = problem.weights._replace(Q=problem.weights.Q * jnp.exp(log_scale))
+        controller = mpc.receding_horizon(problem._replace(weights=weights), config)
+        run = simulate(controller, problem.initial_state, dj.Params(m3=340.0), steps=4, dt=TS)
+        return jnp.mean(jnp.sum((run.states[:, POSITION] - command[None]) ** 2, axis=1))
+
+    value, gradient = jax.jit(jax.value_and_grad(objective))(jnp.zeros(()))
+    assert np.isfinite(float(value)) and abs(float(gradient)) > 1e-3
+    step = 1e-3
+    central = (jax.jit(objective)(step) - jax.jit(objective)(-step)) / (2 * step)
+    np.testing.assert_allclose(gradient, central, rtol=1e-3)
 
 
 def test_the_terminal_target_is_the_lqr_value_of_the_rest_of_the_command():

@@ -28,9 +28,9 @@ STEADY_WINDOW_S = 10.0  # the wind table's window: means over the last 10 s
 TRACKING_STEADY_S = 10.0  # e_ss of Eq. (44) over t >= 10 s, as `duhsls reproduce` reports it
 ESTIMATE_EVERY_S = 0.1  # the estimates over time are written at this spacing
 # The tracking flights' iteration cap per re-plan (each re-plan stops earlier when it converges). On the
-# 380 kg plant, horizon 200, a re-plan every 10 samples: tracking 2's e_ss is 0.21 m with one iteration,
-# 0.12 m with two and 0.039 m with five (benchmarks/results/mpc.json, `compared`, `targets`); hover
-# flights converge in one or two, and keep the real-time iteration.
+# 380 kg plant, horizon 200, a re-plan every 10 samples: tracking 2's e_ss is 0.23 m with one iteration
+# and 0.030 m with five (benchmarks/results/mpc.json, `compared.iterations_1_tracking2_380`,
+# `targets.tracking2_380`); the hover flights keep the real-time iteration.
 TRACKING_ITERATIONS = 5
 WINDS = ("none",) + PAPER_WIND_CASES
 _FROZEN = {"mass_variance": 0.0, "mass_drift": 0.0}

@@ -8,9 +8,9 @@ from ..ilqr import ILQRConfig
 
 TERMINAL_COSTS = ("lqr", "lqr-hold", "stage")
 # The plans predict with explicit Euler steps of Ts (Eq. 13) whatever the plant integrates with: one re-plan
-# (horizon 200, one iteration, float64, one idle core) took 2.2-2.3 ms with Euler against 5.6 ms with RK4,
-# and on the RK4 plant the flights land as close or closer (the estimate absorbs the integration error):
-# benchmarks/results/mpc.json, `compared.prediction_rk4_*`.
+# (horizon 200, one iteration, float64, one core) took 1.9 ms median with Euler against 3.7 ms with RK4,
+# and on the RK4 plant the flights land as close (the estimate absorbs the integration error):
+# benchmarks/results/mpc.json, `latency`, `compared.latency_prediction_rk4`, `compared.prediction_rk4_*`.
 PREDICTION_INTEGRATOR = "euler"
 
 
@@ -38,6 +38,10 @@ class MPCConfig:
             the payload alone, and the design model has no drag.
         solver: the iLQR settings of every plan (`ts`, integrator, line
             search, limits); its `max_iterations` is replaced by the budgets.
+            With `differentiable=True` every re-plan runs its budget as an
+            unrolled scan, and the whole closed loop is differentiable with
+            respect to the controller's data (weights, design model,
+            reference) by reverse mode.
             Default: `ILQRConfig()` with `PREDICTION_INTEGRATOR` (Euler).
     """
 
@@ -62,9 +66,6 @@ class MPCConfig:
                              f"{TERMINAL_COSTS}")
         if not isinstance(self.solver, ILQRConfig):
             raise ValueError(f"MPCConfig.solver = {self.solver!r} must be an ILQRConfig")
-        if self.solver.differentiable:
-            raise ValueError("MPCConfig.solver.differentiable = True is not supported: the receding "
-                             "horizon's re-plans use the solver's while loop")
 
     @property
     def replan_solver(self) -> ILQRConfig:
