@@ -84,7 +84,10 @@ def _sweep(config, root: Path, name: str, log) -> dict:
               "chunk_size": config.chunk_size, "runs_per_s": config.num_runs / timing["simulate"],
               "flights_per_s": flights / timing["simulate"], "peak_rss_mb": _peak_rss_mb(),
               "load_average_before": load, "load_average_after": os.getloadavg(),
-              "not_stable": {mass: row["failures"]["not_stable"] for mass, row in report["masses"].items()}}
+              "not_stable": {mass: row["failures"]["not_stable"] for mass, row in report["masses"].items()},
+              "rules": {rule: sum(row["rules"].get(rule, 0) for row in report["masses"].values())
+                        for rule in sorted({r for row in report["masses"].values() for r in row["rules"]})},
+              "replan_fallbacks": sum(row.get("replan_fallbacks", 0) for row in report["masses"].values())}
     log(f"{name}: {config.num_runs} runs x {len(config.controllers)} controllers of {config.steps} steps: "
         f"{wall:.1f} s (design {timing['design']:.1f}, compile {timing['compile']:.1f}, simulate "
         f"{timing['simulate']:.1f}); peak RSS {record['peak_rss_mb']:.0f} MB")

@@ -41,7 +41,7 @@ def _made_runs():
         diverged=np.zeros(n, bool), converged=k % 5 != 4, solver_status=np.where(k % 5 == 4, 1, 0),
         solver_iterations=(10 + 3 * k).astype(int), min_tension_N=1400.0 + 10.0 * k,
         plant=np.tile([getattr(Params(), name) for name in PHYSICAL_PARAMETERS], (n, 1)),
-        mean_wind_m_s=np.zeros(n))
+        mean_wind_m_s=np.zeros(n), replan_fallbacks=(k == 3).astype(int))
     cases = {  # run: {metric: value} hitting one rule each (marginal_position_error_m 5 m)
         5: dict(position_error_m=np.nan, theta1_error_deg=np.nan, max_angle_deg=np.nan, diverged=True,
                 max_thrust_N=(np.nan, np.nan), converged=False, solver_status=2),
@@ -86,7 +86,8 @@ def test_derived_columns_keys_and_rules_are_the_documented_ones():
         "run_index", "payload_mass_kg", "run", "controller", "position_error_m", "theta1_error_deg",
         "max_P1_N", "max_P2_N", "max_angle_deg", "saturation_fraction", "saturated", "diverged", "converged",
         "solver_status", "solver_iterations", "min_tension_N",
-        *(f"plant_{name}" for name in PHYSICAL_PARAMETERS), "mean_wind_m_s", "design_mass_kg", "verdict",
+        *(f"plant_{name}" for name in PHYSICAL_PARAMETERS), "mean_wind_m_s", "replan_fallbacks",
+        "design_mass_kg", "verdict",
         "verdict_rule", "initial_0", "initial_1")
     assert mc.RunMetrics._fields == tuple(metric.name for metric in mc.METRICS)
     assert [(rule.name, mc.VERDICTS[rule.verdict]) for rule in mc.RULES] == [
@@ -111,7 +112,8 @@ def test_a_metric_added_by_one_entry_reaches_the_csv_the_json_and_table6(monkeyp
     assert report["masses"]["300"]["payload_swing_deg"]["mean"] == 0.25 * 5.5
     csv = sweep_report.runs_csv(MADE, runs, _made_states(MADE.num_runs), mc.run_masses(MADE), report)
     header, first = csv.splitlines()[:2]
-    assert header.split(",")[32] == "payload_swing_deg" and first.split(",")[32] == "0.0"
+    column = header.split(",").index("mean_wind_m_s") + 2  # after the last metric, replan_fallbacks
+    assert header.split(",")[column] == "payload_swing_deg" and first.split(",")[column] == "0.0"
     table = mc.table6_markdown(report)
     assert "| swing ours (deg) | CI ours | swing paper | CI paper | status ours |" in table
     assert "| 1.38 ± 0.28 | [1.1, 1.65] | n/a | n/a | model invalid | stable |" in table

@@ -138,7 +138,7 @@ def test_statistics_on_hand_made_runs():
                 max_angle_deg=np.array([10.0, 95.0, 10.0, np.nan]),
                 saturation_fraction=np.array([0.0, 0.0, 0.5, 0.0]), saturated=np.array([0, 0, 1, 0]),
                 diverged=np.array([False, False, False, True]), converged=np.ones(4, bool),
-                min_tension_N=np.array([1400.0, 1300.0, 1200.0, np.nan]))
+                min_tension_N=np.array([1400.0, 1300.0, 1200.0, np.nan]), replan_fallbacks=np.zeros(4, int))
     np.testing.assert_array_equal(sweep_report.classify_runs(config, runs), [sweep_report.STABLE,
                                   sweep_report.UNSTABLE, sweep_report.MARGINAL, sweep_report.UNSTABLE])
     swung = runs | dict(max_angle_deg=np.array([70.0, 10.0, 10.0, 10.0]))  # past 60 deg, not 90: marginal

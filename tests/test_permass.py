@@ -159,7 +159,7 @@ def _made_runs(error, theta1, angle, saturation, diverged=False):
                 max_angle_deg=np.array(angle, float), saturation_fraction=np.array(saturation, float),
                 diverged=np.array(diverged, bool), max_thrust_N=np.full((len(error), 2), 5000.0),
                 converged=np.ones(len(error), bool), saturated=np.zeros(len(error), bool),
-                min_tension_N=np.full(len(error), 1400.0))
+                min_tension_N=np.full(len(error), 1400.0), replan_fallbacks=np.zeros(len(error), int))
 
 
 def test_verdict_rules_on_made_runs(config):

@@ -187,7 +187,8 @@ def test_failure_bounds_are_clopper_pearson():
     runs = dict(position_error_m=np.full(n, 0.01), theta1_error_deg=np.full(n, 1e-4),
                 max_thrust_N=np.full((n, 2), 5000.0), max_angle_deg=np.full(n, 10.0),
                 saturation_fraction=np.zeros(n), saturated=np.zeros(n, bool), diverged=np.zeros(n, bool),
-                converged=np.ones(n, bool), min_tension_N=np.full(n, 1400.0))
+                converged=np.ones(n, bool), min_tension_N=np.full(n, 1400.0),
+                replan_fallbacks=np.zeros(n, int))
     failures = mc.summarise(config, runs)["300"]["failures"]
     assert failures["not_stable"] == {"count": 0, "upper_bound_95": pytest.approx(0.139, abs=5e-4)}
     assert metrics.failure_upper_bound(0, 700) == pytest.approx(0.0043, abs=5e-5)

@@ -156,7 +156,8 @@ def run_batch(config: SweepConfig, solver: ilqr.ILQRConfig, design, laws, initia
             run = simulate_unchecked(policy, x0, plant, steps=config.steps, dt=config.ts, substeps=1,
                                      method=config.integrator, tensions=True, **flight)
             flown.append(run_metrics(FlownRun(run.states, run.controls, plant, command, window, solution,
-                                              flight["wind"], config.ts, run.tensions)))
+                                              flight["wind"], config.ts, run.tensions,
+                                              run.controller_outputs)))
         return jax.tree.map(lambda *values: jnp.stack(values), *flown)
 
     if config.mode != "redesign":

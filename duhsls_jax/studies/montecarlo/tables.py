@@ -41,6 +41,7 @@ class FlownRun(NamedTuple):
     wind: Any = None  # the run's wind profile (`wind.TabulatedWind`), or None: still air
     dt: float = 0.01  # the sampling time, s
     tensions: Any = None  # (N, 2) the flight's cable tensions, N (`simulate(..., tensions=True)`)
+    controller_outputs: Any = ()  # the controller's record per sample (`SimulationResult.controller_outputs`)
 
 
 class Table6Columns(NamedTuple):
@@ -135,6 +136,11 @@ def _mean_wind(run: FlownRun) -> jnp.ndarray:
     return jnp.mean(run.wind(times)).astype(run.states.dtype)
 
 
+def _fallbacks(run: FlownRun) -> jnp.ndarray:
+    fallback = getattr(run.controller_outputs, "fallback", None)
+    return jnp.zeros((), jnp.int32) if fallback is None else jnp.sum(fallback.astype(jnp.int32))
+
+
 def _saturated(run: FlownRun) -> jnp.ndarray:
     thrusts = _thrusts(run)
     return jnp.any((thrusts >= run.params.thrust_max) | (thrusts <= run.params.thrust_min))
@@ -187,6 +193,9 @@ METRICS = (
            _plant, csv=tuple(f"plant_{name}" for name in PHYSICAL_PARAMETERS)),
     Metric("mean_wind_m_s", "m/s", "mean V_air over the run (drawn mean wind plus turbulence)", _mean_wind,
            csv=("mean_wind_m_s",)),
+    Metric("replan_fallbacks", "1", "failed re-plans of a receding-horizon law, each flown on with the "
+           "previous plan's law (0 for a law that never re-plans)", _fallbacks, csv=("replan_fallbacks",),
+           csv_format=_whole, per_mass=_count),
 )
 
 RunMetrics = NamedTuple("RunMetrics", [(metric.name, jnp.ndarray) for metric in METRICS])
