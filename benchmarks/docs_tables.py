@@ -148,6 +148,7 @@ SWEEPS = "benchmarks/results/sweeps.json"
 TUNING = "benchmarks/results/tuning/tuning.json"
 GRADIENT = "benchmarks/results/gradient.json"
 MPC = "benchmarks/results/mpc.json"
+UNCERTAIN_MPC = "benchmarks/results/uncertain_mpc.json"
 
 
 def _same_run(*files: dict[str, Any]) -> bool:
@@ -1050,7 +1051,8 @@ def mpc_compared() -> str:
     for key, (what, target) in MPC_COMPARED.items():
         if key in compared and target in targets:
             flown = compared[key]
-            rows.append([f"`{key}`", what, MPC_TARGETS[target][1], sig(flown["mpc"]), sig(targets[target]["mpc"]),
+            rows.append([f"`{key}`", what, MPC_TARGETS[target][1], sig(flown["mpc"]),
+                         sig(targets[target]["mpc"]),
                          ratio(flown["timing"]["real_time_factor"]),
                          ratio(targets[target]["timing"]["real_time_factor"])])
     lines = table(["compared (key under `compared`)", "what differs", "measure", "it", "default",
@@ -1063,6 +1065,26 @@ def mpc_compared() -> str:
                   "Euler plans (`latency`), the same flight."]
     lines += ["", f"Source: `{MPC}` (`mpc.compared`, `mpc.targets`), the run above."]
     return "\n".join(lines)
+
+
+def mpc_montecarlo() -> str:
+    """docs/mpc.md's Monte Carlo: the receding horizon on the sampled plants of the paper's 700 runs."""
+    data = load(UNCERTAIN_MPC)
+    u = data["uncertain"]
+    flown, baseline, s = u["controllers"], u["baseline"], u["settings"]
+    t = flown["timing_s"]
+    rules = ", ".join(f"{name} {count}" for name, count in flown["rules"].items())
+    return "\n".join([
+        f"{flown['runs']} runs ({len(s['masses'])} payloads x {s['runs_per_mass']}) of {s['duration']:g} s "
+        "on "
+        f"`{s['uncertainty']}` plants, the receding horizon alone, {flown['chunk_size']} runs per chunk on "
+        f"{data['provenance']['jax']['device_count']} CPU devices: simulate {t['simulate']:.0f} s, compile "
+        f"{t['compile']:.0f} s, {t['total']:.0f} s in all (target: at most 600 s); "
+        f"{flown['replan_fallbacks']} re-plan fallbacks; verdict rules: {rules}. The exact-model iLQR sweep "
+        f"of the same runs in the same run: simulate {baseline['timing_s']['simulate']:.1f} s.",
+        "",
+        f"Source: `{UNCERTAIN_MPC}` (`uncertain.controllers`: `timing_s`, `replan_fallbacks`, `rules`; "
+        f"`uncertain.baseline`). Run: {run_of(data)}."])
 
 
 def mpc_targets() -> str:
@@ -1080,7 +1102,8 @@ def mpc_targets() -> str:
                      ratio(target["timing"]["real_time_factor"])])
     s = data["settings"]
     lines = [f"Horizon {s['horizon']} samples ({s['horizon'] * s['ts']:g} s), a re-plan every "
-             f"{s['replan_interval']} samples, Ts = {s['ts']} s, {INTEGRATORS[s['integrator']]} plants, plans "
+             f"{s['replan_interval']} samples, Ts = {s['ts']} s, {INTEGRATORS[s['integrator']]} plants, "
+             "plans "
              f"predicting with {INTEGRATORS[s.get('prediction_integrator', s['integrator'])]} steps, "
              f"{s['dtype']}, "
              f"{s['duration_s']:g} s flights against the {s['design_model']} design model, "
@@ -1128,6 +1151,7 @@ BLOCKS = (
     Block("docs/tuning.md", "heldout", tuning_heldout),
     Block("docs/mpc.md", "targets", mpc_targets),
     Block("docs/mpc.md", "compared", mpc_compared),
+    Block("docs/mpc.md", "montecarlo", mpc_montecarlo),
 )
 
 
