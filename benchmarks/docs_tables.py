@@ -818,8 +818,11 @@ def reproduce_results() -> str:
               f"{control['lambda1_deg']:.1f} / {control['lambda2_deg']:.1f} (limits +-25)",
               f"{paper['lambda1_deg']} / {paper['lambda2_deg']}"]]
     payload = results["payload"]
-    designs = (("ilqr", "the 300 kg iLQR design"), ("ilqr_aware", "a design that knows the payload"))
+    designs = (("ilqr", "the 300 kg iLQR design"), ("ilqr_aware", "a design that knows the payload"),
+               ("mpc", "the receding-horizon iLQR on the 300 kg model (ours, not in the paper)"))
     for design, what in designs:
+        if design not in payload["240"]:
+            continue
         errors = [payload[m][design]["terminal_position_error_m"] for m in ("240", "380")]
         rows.append([f"payload 240 / 380 kg, terminal position error, {what}",
                      f"{sig(errors[0])} / {sig(errors[1])} m", "\"nearly identical\" curves"])
@@ -830,10 +833,17 @@ def reproduce_results() -> str:
                  f"({abs(constant[0]['x_ss_error_percent']):.0f} % / "
                  f"{abs(constant[1]['x_ss_error_percent']):.0f} % of the initial deviation)",
                  "\"within 5 %\""])
-    within = {d: sum(_within(v[d], 5.0) for v in wind.values()) for d in ("ilqr", "ilqr_wind_aware")}
+    within = {d: sum(_within(v[d], 5.0) for v in wind.values() if d in v)
+              for d in ("ilqr", "ilqr_wind_aware", "mpc")}
+    receding = (f"; the receding-horizon iLQR on the no-wind model {within['mpc']} of {len(wind)}"
+                if all("mpc" in v for v in wind.values()) else "")
     rows.append(["wind, the five profiles, x_s error within 5 %",
                  f"no-wind design {within['ilqr']} of {len(wind)}; design with the drag in its model "
-                 f"{within['ilqr_wind_aware']} of {len(wind)}", "\"within 5 %\""])
+                 f"{within['ilqr_wind_aware']} of {len(wind)}{receding}", "\"within 5 %\""])
+    if all("mpc" in t[k] for k in ("condition1", "condition2")):
+        ours = [t[k]["mpc"]["e_ss_m"] for k in ("condition1", "condition2")]
+        rows.append(["tracking e_ss, condition 1 / 2, the receding-horizon iLQR (ours, not in the paper)",
+                     f"{ours[0]:.3f} / {ours[1]:.3f} m", "-"])
     for c in ("ilqr", "lqr", "lmc"):
         ours = [t[k][c]["e_ss_m"] for k in ("condition1", "condition2")]
         paper = [PAPER_TRACKING_ESS[k][c] for k in ("condition1", "condition2")]
