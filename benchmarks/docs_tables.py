@@ -17,6 +17,7 @@ tests/test_docs_tables.py runs the check.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
 import re
@@ -149,6 +150,7 @@ TUNING = "benchmarks/results/tuning/tuning.json"
 GRADIENT = "benchmarks/results/gradient.json"
 MPC = "benchmarks/results/mpc.json"
 UNCERTAIN_MPC = "benchmarks/results/uncertain_mpc.json"
+MPC_SWEEP = "benchmarks/results/mpc_montecarlo"
 
 
 def _same_run(*files: dict[str, Any]) -> bool:
@@ -1094,7 +1096,35 @@ def mpc_montecarlo() -> str:
         f"of the same runs in the same run: simulate {baseline['timing_s']['simulate']:.1f} s.",
         "",
         f"Source: `{UNCERTAIN_MPC}` (`uncertain.controllers`: `timing_s`, `replan_fallbacks`, `rules`; "
-        f"`uncertain.baseline`). Run: {run_of(data)}."])
+        f"`uncertain.baseline`). Run: {run_of(data)}.",
+        "", mpc_fallbacks()])
+
+
+def mpc_fallbacks() -> str:
+    """Which runs of the same sweep, run by the CLI with its files kept, re-planned in vain: their plants."""
+    report = load(f"{MPC_SWEEP}/montecarlo.json")
+    params = report["settings"]["params"]
+    with (ROOT / MPC_SWEEP / "montecarlo_runs.csv").open() as handle:
+        runs = list(csv.DictReader(handle))
+
+    def above_hover_limit(run) -> bool:  # the plant's hover thrust (m_i + m3 / 2) g above P_max
+        half = float(run["plant_m3"]) / 2
+        return max(float(run["plant_m1"]), float(run["plant_m2"])) + half > params["thrust_max"] / params["g"]
+
+    above = [run for run in runs if above_hover_limit(run)]
+    fell_back = [run for run in runs if int(run["replan_fallbacks"])]
+    rules = ", ".join(f"{rule} {sum(r['verdict_rule'] == rule for r in above)}"
+                      for rule in sorted({r["verdict_rule"] for r in above}))
+    where = "; ".join(f"{r['payload_mass_kg']} kg run {r['run']}: plant m3 {float(r['plant_m3']):.1f} kg, "
+                      f"m1 {float(r['plant_m1']):.1f} kg, "
+                      f"{'above' if above_hover_limit(r) else 'within'} the hover limit" for r in fell_back)
+    feasible = sum(int(r["replan_fallbacks"]) for r in runs if not above_hover_limit(r))
+    return (f"The same {len(runs)} runs flown by `duhsls montecarlo` with its files kept "
+            f"(`{MPC_SWEEP}/`, `montecarlo_runs.csv`: `replan_fallbacks`, `plant_*`, `verdict_rule`): "
+            f"{len(fell_back)} runs fell back ({where or 'none'}). {len(above)} of the drawn plants need a "
+            f"hover thrust (m_i + m3 / 2) g above P_max = {params['thrust_max']:g} N ({rules}): no "
+            f"controller can hold them. On the {len(runs) - len(above)} plants within the limit: {feasible} "
+            f"fallbacks. Run: {run_of(report)}.")
 
 
 def mpc_targets() -> str:
