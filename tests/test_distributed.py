@@ -136,6 +136,7 @@ def _chunk(path):
 
 
 @pytest.mark.slow
+@pytest.mark.extended
 def test_two_processes_write_what_one_process_writes_and_resume_after_a_kill(tmp_path):
     out, records, cache = tmp_path / "sweep", tmp_path / "records", tmp_path / "cache"
     records.mkdir()
