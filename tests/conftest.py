@@ -133,10 +133,12 @@ def generic_control() -> np.ndarray:
     return np.array([5600.0, 5200.0, 0.1, -0.05])
 
 
-# The files that take longest (minutes of compiling), collected first, so that the two xdist workers
-# (pyproject `addopts`) start on them and the short files fill the rest of the time.
-_LONGEST_FIRST = ("test_tuning.py", "test_gradient.py", "test_permass.py", "test_examples.py",
-                  "test_benchmarks_smoke.py", "test_reproduce.py", "test_distributed.py")
+# The files that take longest (minutes of compiling), collected first and longest first, so that the two
+# xdist workers (pyproject `addopts`) start on them and the short files fill the rest of the time: the
+# order of their measured times in a cold run (about 170 s down to 25 s each).
+_LONGEST_FIRST = ("test_gradient.py", "test_reproduce.py", "test_ilqr.py", "test_tuning.py", "test_mpc.py",
+                  "test_uncertain_sweep.py", "test_fast_path.py", "test_examples.py", "test_permass.py",
+                  "test_discretisation.py", "test_cli.py", "test_benchmarks_smoke.py", "test_wind.py")
 
 
 def pytest_collection_modifyitems(config, items):
