@@ -8,11 +8,15 @@ from .common import OK, count, no_repeats, non_negative, positive, say
 def add_parser(sub) -> None:
     from ..control.ilqr import GRADIENTS
     from ..control.ilqr.kkt import UNVERIFIED
-    from ..studies.tuning import TuningConfig
+    from ..studies.tuning import CONTROLLERS, TuningConfig
 
     d = TuningConfig()
     parser = sub.add_parser("tune", help="gradient-based tuning of Q, R, F through iLQR and the closed loop")
     parser.add_argument("--out", default="tuning", help="output directory (default %(default)s)")
+    parser.add_argument("--controller", choices=CONTROLLERS, default="ilqr",
+                        help="the weights tuned: ilqr, the offline design flown with its law (default); "
+                             "mpc, the receding horizon, the gradient through its whole closed loop "
+                             "(default settings: hover, 10 s, 10 steps; docs/tuning.md)")
     for flag, kind, what in (("--steps", count, "optimiser steps"),
                              ("--learning-rate", positive, "Adam step, log-weight units"),
                              ("--duration", positive, "horizon of every scenario, s"),
@@ -75,9 +79,11 @@ def run(args, progress) -> int:
     """Run `run_tuning` with the options; print the held-out totals."""
     import dataclasses
 
-    from ..studies.tuning import QUICK, TuningConfig, run_tuning
+    from ..studies.tuning import MPC_TUNING, QUICK, TuningConfig, run_tuning
 
-    config = QUICK if args.quick else TuningConfig()
+    mpc = args.controller == "mpc"
+    config = (dataclasses.replace(QUICK, controller="mpc") if mpc else QUICK) if args.quick else (
+        MPC_TUNING if mpc else TuningConfig())
     changes = {"steps": args.steps, "learning_rate": args.learning_rate, "duration": args.duration,
                "ts": args.ts, "gradient": args.gradient, "scenarios": args.scenarios,
                "unverified": args.unverified, "smooth_limits": args.smooth_limits}

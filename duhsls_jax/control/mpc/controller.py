@@ -189,7 +189,10 @@ class RecedingHorizon:
                                                wind_speed=estimate.parameters[1],
                                                position_bias=estimate.position_bias)
 
-        plan, record = jax.lax.cond((k > 0) & (k % r == 0), replan, keep, state.plan)
+        # Reverse mode recomputes a re-plan rather than keeping its intermediates at every sample (a cond's
+        # residuals are kept for both branches): on a 2 s hover (horizon 200, one unrolled iteration) the
+        # closed loop's gradient took 2.4 s against 7.0 s without it (docs/tuning.md).
+        plan, record = jax.lax.cond((k > 0) & (k % r == 0), jax.checkpoint(replan), keep, state.plan)
         j = k % r
         control = plan.controls[j] + plan.gains[j] @ (measurement - plan.states[j])
         control = jnp.clip(control, self.control_lower, self.control_upper)

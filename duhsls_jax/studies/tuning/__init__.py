@@ -1,4 +1,4 @@
-"""Tuning Q, R, F by gradient through the iLQR design and the closed loop: the objective and the run."""
+"""Tuning Q, R, F by gradient through the iLQR design (or the receding horizon) and the closed loop."""
 
 from .objective import ClosedLoopTerms as ClosedLoopTerms
 from .objective import LogWeights as LogWeights
@@ -11,6 +11,8 @@ from .objective import objective_value as objective_value
 from .objective import optimise as optimise
 from .objective import paper_log_weights as paper_log_weights
 from .objective import weighted_objective as weighted_objective
+from .run import CONTROLLERS as CONTROLLERS
+from .run import MPC_TUNING as MPC_TUNING
 from .run import QUICK as QUICK
 from .run import TuningConfig as TuningConfig
 from .run import run_tuning as run_tuning
@@ -20,6 +22,8 @@ from .step import no_gradient_reason as no_gradient_reason
 from .step import unverified_designs as unverified_designs
 
 __all__ = [
+    "CONTROLLERS",
+    "MPC_TUNING",
     "QUICK",
     "ClosedLoopTerms",
     "LogWeights",

@@ -25,7 +25,7 @@ import numpy as np
 
 from ...control import ilqr
 from ...control.cost import CostWeights, paper_weights
-from ...control.ilqr.gradient import Design, design
+from ...control.ilqr.gradient import design
 from ...model.dynamics import hover_control
 from ...model.geometry import POSITION, THRUST_ANGLES, THRUSTS, State
 from ...model.params import DEG, Params, control_limits
@@ -138,20 +138,22 @@ def with_design_params(problem: ilqr.ILQRProblem, weights: CostWeights, params: 
                             control_upper=control_limits(params, dtype)[1])
 
 
-def closed_loop_objective(design_: Design, problem: ilqr.ILQRProblem, plant: Params, coefficients, *,
+def closed_loop_objective(controller, problem: ilqr.ILQRProblem, plant: Params, coefficients, *,
                           ts: float, integrator: str = "rk4", initial_offset=None, wind=None):
-    """The weighted objective of one closed-loop run of the design's online law on `plant`.
+    """The weighted objective of one closed-loop run of `controller` on `plant`.
 
-    Returns (objective, ClosedLoopTerms). The plant starts at the problem's
-    initial state plus `initial_offset` (14,), optionally in `wind`.
+    `controller`: a policy or a `simulation.Controller` (a design's online law
+    `ilqr.ilqr_policy(design)`, a receding horizon). The plant starts at the
+    problem's initial state plus `initial_offset` (14,), optionally in
+    `wind`. Returns (objective, ClosedLoopTerms, the `SimulationResult`).
     """
     x0 = problem.initial_state if initial_offset is None else problem.initial_state + initial_offset
-    run = simulate(ilqr.ilqr_policy(design_), x0, plant, steps=problem.control_ref.shape[0],
-                   dt=ts, method=integrator, wind=wind)
+    run = simulate(controller, x0, plant, steps=problem.control_ref.shape[0], dt=ts, method=integrator,
+                   wind=wind)
     hover = hover_control(plant, x0.dtype)[THRUSTS]
     terms = closed_loop_terms(run.states, run.controls, problem.reference, hover, ts,
                               coefficients.temperature, coefficients.settle_time)
-    return weighted_objective(terms, coefficients), terms
+    return weighted_objective(terms, coefficients), terms, run
 
 
 def training_objective(log_weights: LogWeights, design_params: Params, problems: ilqr.ILQRProblem,
@@ -195,8 +197,8 @@ def training_objective(log_weights: LogWeights, design_params: Params, problems:
 
         def one_plant(m3):
             plant = dataclasses.replace(design_params, m3=m3)
-            return closed_loop_objective(design_, problem, plant, coefficients, ts=config.ts,
-                                         integrator=config.integrator)[0]
+            return closed_loop_objective(ilqr.ilqr_policy(design_), problem, plant, coefficients,
+                                         ts=config.ts, integrator=config.integrator)[0]
 
         guess = jax.lax.stop_gradient(ilqr.InitialGuess.from_solution(design_))
         return jnp.mean(jax.vmap(one_plant)(plant_payloads)), guess, design_.status, design_.kkt_residual

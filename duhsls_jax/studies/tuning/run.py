@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ... import provenance
-from ...control import ilqr
+from ...control import ilqr, mpc
 from ...control.ilqr.gradient import GRADIENTS, design
 from ...control.ilqr.kkt import UNVERIFIED
 from ...model.geometry import ANGLES, NUM_STATES, POSITION
@@ -35,6 +35,7 @@ from ...validation import check_memory, check_real_number, horizon_steps, solve_
 from .. import run_folder, scenarios
 from ..files import strict_json, write_json, write_text
 from ..progress import ProgressCallback, notify
+from . import mpc as mpc_tuning
 from .objective import (
     LogWeights,
     ObjectiveCoefficients,
@@ -47,12 +48,28 @@ from .objective import (
 )
 from .step import TrainingState, training_step, unverified_designs
 
+CONTROLLERS = ("ilqr", "mpc")
+# The receding horizon of a `controller="mpc"` tuning: `MPCConfig()` (horizon 200, a re-plan every 10
+# samples, one iteration each, 50 for the first plan) with every re-plan an unrolled scan, so that the
+# closed loop is differentiable (its line search tries every step size at once: `ILQRConfig.differentiable`).
+TUNED_MPC = mpc.MPCConfig(solver=ilqr.ILQRConfig(integrator=mpc.PREDICTION_INTEGRATOR, differentiable=True))
+
 
 @dataclasses.dataclass(frozen=True)
 class TuningConfig:
     """Settings of `run_tuning` (all written into tuning.json).
 
     Attributes:
+        controller: "ilqr" (default): the weights of the paper's iLQR
+            design, flown with its online law; "mpc": the weights Q, R of
+            the receding horizon `mpc` (F is its LQR value), flown as it
+            re-plans, the gradient through its whole closed loop
+            (`tuning.mpc`; `gradient`, `unverified`, `retries`,
+            `max_iterations`, `tolerance` and `unrolled_iterations` are then
+            unused).
+        mpc: the receding horizon's settings (`controller="mpc"`); its
+            solver must be `differentiable`, its ts is replaced by `ts`, its
+            horizon and re-plan interval are cut to the flight's length.
         scenarios: training scenarios (`scenarios.SCENARIOS` names), each
             solved and differentiated on its own (one compiled program for
             all: they have the same shapes). At the paper's 50 s, Ts = 0.01 s
@@ -97,6 +114,8 @@ class TuningConfig:
         seed: of the Monte Carlo disturbances.
     """
 
+    controller: str = "ilqr"
+    mpc: mpc.MPCConfig = TUNED_MPC
     scenarios: tuple[str, ...] = ("hover", "tracking1", "tracking2")
     heldout_scenarios: tuple[str, ...] = ("hover", "tracking1", "tracking2")
     plant_payloads: tuple[float, ...] = (300.0, 270.0, 330.0)
@@ -124,6 +143,14 @@ class TuningConfig:
     seed: int = 0
 
     def __post_init__(self):
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller {self.controller!r} is unknown: use one of {CONTROLLERS}")
+        if self.controller == "mpc" and not self.mpc.solver.differentiable:
+            raise ValueError("an MPC tuning needs mpc.solver.differentiable = True: the gradient goes "
+                             "through every re-plan's unrolled iterations")
+        if self.controller == "mpc" and self.smooth_limits is not None:
+            raise ValueError(f"smooth_limits = {self.smooth_limits!r} shapes iLQR designs; the receding "
+                             "horizon's plans have box limits: leave it None with controller='mpc'")
         if self.gradient not in GRADIENTS:
             raise ValueError(f"gradient {self.gradient!r} is unknown: use one of {GRADIENTS}")
         if self.unverified not in UNVERIFIED:
@@ -149,13 +176,24 @@ class TuningConfig:
         return ilqr.ILQRConfig(ts=self.ts, integrator=self.integrator, max_iterations=iterations,
                                tolerance=self.tolerance)
 
+    def mpc_config(self) -> mpc.MPCConfig:
+        """The receding horizon flown (`controller="mpc"`): `mpc` at `ts`, cut to the flight's samples."""
+        horizon = min(self.mpc.horizon, horizon_steps(self.duration, self.ts, at_least=2))
+        return dataclasses.replace(self.mpc, horizon=horizon,
+                                   replan_interval=min(self.mpc.replan_interval, horizon),
+                                   solver=dataclasses.replace(self.mpc.solver, ts=self.ts))
+
 
 # A smoke run (`duhsls tune --quick`): the hover only, 1 s at Ts = 0.1 s, one plant, three steps, a small
 # held-out set without the wind cases. The tests use the same setting, so they compile its objective once.
 QUICK = TuningConfig(scenarios=("hover",), plant_payloads=(330.0,), duration=1.0, ts=0.1, steps=3,
                      checkpoint_every=1, max_iterations=40, tolerance=1e-12, unrolled_iterations=10,
                      heldout_scenarios=("hover",), heldout_payloads=(240.0,), montecarlo_payloads=(300.0,),
-                     montecarlo_draws=1, winds=False)
+                     montecarlo_draws=1, winds=False,
+                     mpc=dataclasses.replace(TUNED_MPC, horizon=4, replan_interval=2, warmup_iterations=5))
+# `duhsls tune --controller mpc` without --quick: the hover's first 10 s on the training plants, ten steps.
+# A gradient of the 50 s closed loop takes minutes per plant on one core (docs/tuning.md).
+MPC_TUNING = TuningConfig(controller="mpc", scenarios=("hover",), duration=10.0, steps=10)
 
 
 def stack_trees(trees):
@@ -177,25 +215,30 @@ def skipped_wind_cases(config: TuningConfig) -> list[str]:
 
 
 @functools.partial(jax.jit, static_argnames=("ts", "integrator"))
-def _evaluate(design_, problem, plants, offsets, coefficients, *, ts, integrator, wind=None):
-    """Closed-loop objectives of one design on a batch of (plant, initial offset) pairs."""
+def _evaluate(controller, problem, plants, offsets, coefficients, *, ts, integrator, wind=None):
+    """Closed-loop objectives (B,) of one controller on a batch of (plant, initial offset) pairs, and the
+    batch's re-plan fallbacks (0 for a controller that does not re-plan)."""
     def one(plant, offset):
-        return closed_loop_objective(design_, problem, plant, coefficients, ts=ts, integrator=integrator,
-                                     initial_offset=offset, wind=wind)[0]
+        value, _, run = closed_loop_objective(controller, problem, plant, coefficients, ts=ts,
+                                              integrator=integrator, initial_offset=offset, wind=wind)
+        fallbacks = (jnp.sum(run.controller_outputs.fallback)
+                     if isinstance(controller, mpc.RecedingHorizon) else jnp.zeros((), jnp.int32))
+        return value, fallbacks
 
-    return jax.vmap(one)(plants, offsets)
+    values, fallbacks = jax.vmap(one)(plants, offsets)
+    return values, jnp.sum(fallbacks)
 
 
 class HeldOut(NamedTuple):
     """`heldout_evaluation`'s result."""
 
     values: dict  # {case: objective}
-    design_status: dict  # {scenario: the design's `SolverStatus` name}
+    design_status: dict  # {scenario: the design's `SolverStatus` name; MPC: its flights' re-plan fallbacks}
 
 
 def heldout_evaluation(log_weights: LogWeights, config: TuningConfig,
                        params: Params | None = None) -> HeldOut:
-    """Objective values of the design with `log_weights` on cases the tuning did not see.
+    """Objective values of the controller with `log_weights` on cases the tuning did not see.
 
     Cases: each held-out and training scenario on plants with m3 = `heldout_payloads`
     ("<scenario>_payload<m3>"), hover in each of the paper's wind profiles
@@ -207,44 +250,66 @@ def heldout_evaluation(log_weights: LogWeights, config: TuningConfig,
     scenario's design is solved once with the tuning's solver settings; its
     status is returned with the values (a tracking design at 50 s stops at
     the iteration cap: its law is flown all the same and the status says so).
+    With `controller="mpc"` the receding horizon (`config.mpc_config()`)
+    flies every case instead, and the status counts its re-plan fallbacks.
     """
     params = params or Params()
     solver = dataclasses.replace(config.solver(), max_iterations=config.max_iterations, differentiable=False)
     weights = log_weights.to_weights()
-    zero = jnp.zeros((1, 14))
+    zero = jnp.zeros((1, NUM_STATES))
     out, status = {}, {}
     names = tuple(dict.fromkeys(config.scenarios + config.heldout_scenarios + ("hover",)))
     for name in names:
         problem = scenarios.scenario_problem(name, duration=config.duration, ts=config.ts, params=params,
                                              weights=weights)
-        guess = ilqr.initial_guess(problem, "lqr", solver)
-        design_ = _design_jit(problem, solver, "implicit", initial=guess, smooth_limits=config.smooth_limits)
-        status[name] = ilqr.status_name(design_.status)
-        kwargs = {"ts": config.ts, "integrator": config.integrator}
+        controller, status[name] = _controller(config, problem, solver)
+        fallbacks = 0
+
+        def evaluate(plants, offsets, wind=None):
+            nonlocal fallbacks
+            values, failed = _evaluate(controller, problem, plants, offsets, config.coefficients,
+                                       ts=config.ts, integrator=config.integrator, wind=wind)
+            fallbacks += int(failed)
+            return values
+
         if name in config.scenarios + config.heldout_scenarios:
             for m3 in config.heldout_payloads:
                 plant = stack_trees([params.replace(m3=m3)])
-                out[f"{name}_payload{m3:g}"] = float(_evaluate(design_, problem, plant, zero,
-                                                               config.coefficients, **kwargs)[0])
-        if name != "hover":
-            continue
-        if config.winds:
-            for wind_name, wind in paper_wind_profiles().items():
-                if f"hover_wind_{wind_name}" in skipped_wind_cases(config):
-                    continue  # its disturbance starts after the horizon: not a test of it
-                out[f"hover_wind_{wind_name}"] = float(_evaluate(
-                    design_, problem, stack_trees([params]), zero, config.coefficients, wind=wind,
-                    **kwargs)[0])
-        rng = np.random.default_rng(config.seed)
-        n = config.montecarlo_draws
-        offsets = np.zeros((n, NUM_STATES))
-        offsets[:, POSITION] = rng.uniform(-config.montecarlo_position, config.montecarlo_position, (n, 2))
-        offsets[:, ANGLES] = rng.uniform(-config.montecarlo_angle, config.montecarlo_angle, (n, 5))
-        plants = stack_trees([params.replace(m3=m3) for m3 in config.montecarlo_payloads for _ in range(n)])
-        offsets = jnp.asarray(np.tile(offsets, (len(config.montecarlo_payloads), 1)))
-        values = _evaluate(design_, problem, plants, offsets, config.coefficients, **kwargs)
-        out["montecarlo"] = float(jnp.mean(values))
+                out[f"{name}_payload{m3:g}"] = float(evaluate(plant, zero)[0])
+        if name == "hover":
+            out |= _hover_cases(config, params, evaluate)
+        if config.controller == "mpc":
+            status[name] = f"{fallbacks} re-plan fallbacks"
     return HeldOut(out, status)
+
+
+def _controller(config: TuningConfig, problem, solver):
+    """(controller, status) flown in the held-out cases: the receding horizon, or the design's online law."""
+    if config.controller == "mpc":
+        return mpc.receding_horizon(problem, config.mpc_config()), ""
+    guess = ilqr.initial_guess(problem, "lqr", solver)
+    design_ = _design_jit(problem, solver, "implicit", initial=guess, smooth_limits=config.smooth_limits)
+    return ilqr.ilqr_policy(design_), ilqr.status_name(design_.status)
+
+
+def _hover_cases(config: TuningConfig, params: Params, evaluate) -> dict:
+    """The hover's held-out wind cases and reduced Monte Carlo (`heldout_evaluation`)."""
+    out = {}
+    zero = jnp.zeros((1, NUM_STATES))
+    if config.winds:
+        for wind_name, wind in paper_wind_profiles().items():
+            if f"hover_wind_{wind_name}" in skipped_wind_cases(config):
+                continue  # its disturbance starts after the horizon: not a test of it
+            out[f"hover_wind_{wind_name}"] = float(evaluate(stack_trees([params]), zero, wind)[0])
+    rng = np.random.default_rng(config.seed)
+    n = config.montecarlo_draws
+    offsets = np.zeros((n, NUM_STATES))
+    offsets[:, POSITION] = rng.uniform(-config.montecarlo_position, config.montecarlo_position, (n, 2))
+    offsets[:, ANGLES] = rng.uniform(-config.montecarlo_angle, config.montecarlo_angle, (n, 5))
+    plants = stack_trees([params.replace(m3=m3) for m3 in config.montecarlo_payloads for _ in range(n)])
+    offsets = jnp.asarray(np.tile(offsets, (len(config.montecarlo_payloads), 1)))
+    out["montecarlo"] = float(jnp.mean(evaluate(plants, offsets)))
+    return out
 
 
 def _plot_objective(history, path) -> None:
@@ -280,7 +345,7 @@ def _summary(result: dict) -> str:
         "# Weight tuning",
         "",
         f"Training: {', '.join(s['scenarios'])} on plants m3 = {s['plant_payloads']} kg, "
-        f"{s['duration']} s at Ts {s['ts']} s, {s['gradient']} gradients, {len(result['history'])} steps "
+        f"{s['duration']} s at Ts {s['ts']} s, {_trained(s)}, {len(result['history'])} steps "
         f"({sum(h['skipped'] for h in result['history'])} skipped).",
         f"Training objective: {hist[0]['objective']:.6g} (paper weights) -> best "
         f"{min(h['objective'] for h in hist):.6g}." if hist else "No finite step.",
@@ -304,17 +369,33 @@ def _summary(result: dict) -> str:
            if result.get("heldout_skipped") else ", which holds each wind case's disturbance (the step "
            "at 25 s, the gust at 20-25 s)." if s["winds"] else "; no wind cases (winds off)."),
         _gradient_line(result),
-        "Held-out designs (solver status): " + "; ".join(
+        ("Held-out flights (re-plan fallbacks): " if s.get("controller") == "mpc" else
+         "Held-out designs (solver status): ") + "; ".join(
             f"{which} weights: " + ", ".join(f"{k} {v}" for k, v in statuses.items())
             for which, statuses in result["heldout_design_status"].items())
-        + ". A design stopped at the iteration cap is flown as it stands.",
+        + ("." if s.get("controller") == "mpc" else ". A design stopped at the iteration cap is flown as it "
+           "stands."),
         "",
     ]
     return "\n".join(lines)
 
 
+def _trained(settings: dict) -> str:
+    """What was trained, for the summary's first line."""
+    if settings.get("controller") != "mpc":
+        return f"{settings['gradient']} gradients"
+    m = settings["mpc"]
+    return (f"the receding horizon's Q and R (horizon {m['horizon']}, a re-plan every {m['replan_interval']} "
+            f"samples, {m['iterations']} iteration each)")
+
+
 def _gradient_line(result: dict) -> str:
     """How many training designs had an exact gradient (verified optima), from `design_status_per_step`."""
+    if result["settings"].get("controller") == "mpc":
+        fallbacks = sum(int(d.split()[0]) for step in result["design_status_per_step"]
+                        for attempt in step for d in attempt)
+        return ("Gradients: through the receding horizon's whole closed loop (every re-plan unrolled); "
+                f"{fallbacks} re-plan fallbacks in the training flights of the steps this run made.")
     if result["settings"]["gradient"] != "implicit":
         return f"Gradients: {result['settings']['gradient']}, through the solver's iterations."
     last = [attempts[-1] for attempts in result["design_status_per_step"] if attempts]
@@ -332,6 +413,10 @@ def settings_dict(config: TuningConfig, dtype) -> dict:
     """The settings that shape a tuning's result (tuning.json's `settings` without the device)."""
     settings = {k: (v._asdict() if isinstance(v, ObjectiveCoefficients) else v)
                 for k, v in dataclasses.asdict(config).items()}
+    if config.controller == "ilqr":  # an iLQR tuning's settings (and hash) name no receding horizon
+        del settings["controller"], settings["mpc"]
+    else:
+        settings["mpc"] = dataclasses.asdict(config.mpc_config())
     return settings | {"coefficients": config.coefficients._asdict(), "dtype": str(np.dtype(dtype))}
 
 
@@ -348,7 +433,8 @@ def _save_checkpoint(folder: run_folder.RunFolder, state: OptimiserState, carrie
               "stopped": state.stopped, "solver_status": carried.status,
               "history": [r._asdict() for r in state.history], "best_weights": state.best.to_dict()}
     folder.save_npz(folder.path / CHECKPOINT, settings=_json_text(folder.settings), state=_json_text(record),
-                    **{f"guess_{k}": np.asarray(v) for k, v in carried.guess._asdict().items()},
+                    **{f"guess_{k}": np.asarray(v) for k, v in
+                       (carried.guess._asdict() if carried.guess is not None else {}).items()},
                     **{f"weights_{i}": np.asarray(v) for i, v in enumerate(state.weights)},
                     **{f"best_{i}": np.asarray(v) for i, v in enumerate(state.best)},
                     **{f"optimizer_{i}": np.asarray(v) for i, v in enumerate(leaves)})
@@ -358,10 +444,15 @@ def _json_text(data) -> str:
     return json.dumps(strict_json(data), allow_nan=False)
 
 
-def _load_checkpoint(folder: run_folder.RunFolder, template: OptimiserState, recompute_corrupt: bool = False):
-    """(OptimiserState, warm start, solver status) from checkpoint.npz; None when it holds no such run."""
+def _load_checkpoint(folder: run_folder.RunFolder, template: OptimiserState, recompute_corrupt: bool = False,
+                     warm_start: bool = True):
+    """(OptimiserState, warm start, solver status) from checkpoint.npz; None when it holds no such run.
+
+    `warm_start`: the checkpoint holds one (an iLQR tuning's designs); False: the warm start is None.
+    """
     treedef = jax.tree_util.tree_structure(template.optimizer_state)
-    names = ("state", *(f"guess_{k}" for k in ilqr.InitialGuess._fields),
+    guess_fields = ilqr.InitialGuess._fields if warm_start else ()
+    names = ("state", *(f"guess_{k}" for k in guess_fields),
              *(f"{part}_{i}" for part in ("weights", "best") for i in range(3)),
              *(f"optimizer_{i}" for i in range(treedef.num_leaves)))
     arrays = folder.read_npz(folder.path / CHECKPOINT, names, recompute_corrupt)
@@ -371,7 +462,8 @@ def _load_checkpoint(folder: run_folder.RunFolder, template: OptimiserState, rec
     weights, best = (LogWeights(*(jnp.asarray(arrays[f"{part}_{i}"]) for i in range(3)))
                      for part in ("weights", "best"))
     leaves = [jnp.asarray(arrays[f"optimizer_{i}"]) for i in range(treedef.num_leaves)]
-    guess = ilqr.InitialGuess(*(jnp.asarray(arrays[f"guess_{k}"]) for k in ilqr.InitialGuess._fields))
+    guess = (ilqr.InitialGuess(*(jnp.asarray(arrays[f"guess_{k}"]) for k in guess_fields))
+             if warm_start else None)
     history = tuple(StepRecord(**{k: (math.nan if v is None else v) for k, v in r.items()})
                     for r in data["history"])
     best_value = math.inf if data["best_value"] is None else data["best_value"]
@@ -402,6 +494,17 @@ def _training_objective(log_weights, guess, *, config: TuningConfig, solver, par
     return value, aux, grads
 
 
+def _mpc_training_objective(log_weights, *, config: TuningConfig, params, problems, payloads):
+    """(objective, fallbacks (S, P), gradient) of an MPC tuning, summed over the scenarios (one call
+    each, one program: they have the same shapes)."""
+    parts = [mpc_tuning.objective_and_grad(log_weights, params, problem, payloads, config.coefficients,
+                                           config=config.mpc_config(), integrator=config.integrator)
+             for problem in problems]
+    value = sum(float(value) for (value, _), _ in parts)
+    fallbacks = np.stack([np.asarray(aux["fallbacks"]) for (_, aux), _ in parts])
+    return value, fallbacks, jax.tree.map(lambda *g: sum(g), *(grads for _, grads in parts))
+
+
 class _Steps:
     """`optimise`'s value_and_grad: a `training_step` per call, what it hands the next kept here.
 
@@ -414,11 +517,12 @@ class _Steps:
     def __init__(self, evaluate, state: TrainingState, config: TuningConfig, progress):
         self.evaluate, self.state, self.config, self.progress = evaluate, state, config, progress
         self.attempts, self.seconds = [], []
+        self.step = (mpc_tuning.training_step if config.controller == "mpc" else
+                     functools.partial(training_step, gradient=config.gradient, retries=config.retries))
 
     def __call__(self, log_weights):
         t0 = time.perf_counter()
-        outcome = training_step(self.evaluate, log_weights, self.state, names=self.config.scenarios,
-                                gradient=self.config.gradient, retries=self.config.retries)
+        outcome = self.step(self.evaluate, log_weights, self.state, names=self.config.scenarios)
         for message in outcome.messages:  # total 0: a line of its own, not a bar's text
             notify(self.progress, "tune", 0, 0, "step", message)
         self.state = outcome.state
@@ -457,8 +561,13 @@ def run_tuning(config: TuningConfig, out_dir, *, progress: ProgressCallback | No
     `provenance.start()` of the calling command, defaults to now).
     """
     steps = horizon_steps(config.duration, config.ts, at_least=2)
-    check_memory(f"the tuning's {len(config.scenarios)} designs of {steps} steps",
-                 len(config.scenarios) * solve_memory_bytes(steps), memory_limit_gb)
+    if config.controller == "mpc":
+        check_memory(f"the closed-loop gradient of {len(config.plant_payloads)} receding-horizon flights of "
+                     f"{steps} steps", mpc_tuning.memory_bytes(config.mpc_config(), steps,
+                                                               len(config.plant_payloads)), memory_limit_gb)
+    else:
+        check_memory(f"the tuning's {len(config.scenarios)} designs of {steps} steps",
+                     len(config.scenarios) * solve_memory_bytes(steps), memory_limit_gb)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     started = started or provenance.start()
@@ -473,9 +582,12 @@ def _tune(config: TuningConfig, out: Path, progress, overwrite: bool, recompute_
     solver = config.solver()
     problems = [scenarios.scenario_problem(n, duration=config.duration, ts=config.ts, params=params)
                 for n in config.scenarios]
-    guess_solver = dataclasses.replace(solver, differentiable=False)
-    guess = stack_trees([ilqr.initial_guess(p, "lqr", guess_solver) for p in problems])
-    settings = settings_dict(config, guess.controls.dtype)
+    if config.controller == "mpc":
+        guess = None  # every flight starts its own plans: there is no warm start to carry
+    else:
+        guess_solver = dataclasses.replace(solver, differentiable=False)
+        guess = stack_trees([ilqr.initial_guess(p, "lqr", guess_solver) for p in problems])
+    settings = settings_dict(config, problems[0].initial_state.dtype)
     folder = run_folder.RunFolder(out, run_folder.settings_hash({"settings": settings}), settings, "tuning")
     folder.claim(_RESULT_FILES, overwrite)
     initial = paper_log_weights()
@@ -483,14 +595,19 @@ def _tune(config: TuningConfig, out: Path, progress, overwrite: bool, recompute_
 
     optimizer_state = optax.adam(config.learning_rate).init(initial)
     template = OptimiserState(0, initial, optimizer_state, initial, math.inf, 0, (), False)
-    loaded = None if overwrite else _load_checkpoint(folder, template, recompute_corrupt)
+    loaded = None if overwrite else _load_checkpoint(folder, template, recompute_corrupt, guess is not None)
     resume, carried = None, TrainingState(guess, None, [])
     if loaded is not None:
         resume, guess, status = loaded
         carried = TrainingState(guess, status, [])
         notify(progress, "tune", resume.step, config.steps, "step", f"resumed after step {resume.step}")
-    evaluate = functools.partial(_training_objective, config=config, solver=solver, params=params,
-                                 problems=stack_trees(problems), payloads=jnp.asarray(config.plant_payloads))
+    payloads = jnp.asarray(config.plant_payloads)
+    if config.controller == "mpc":
+        evaluate = functools.partial(_mpc_training_objective, config=config, params=params, problems=problems,
+                                     payloads=payloads)
+    else:
+        evaluate = functools.partial(_training_objective, config=config, solver=solver, params=params,
+                                     problems=stack_trees(problems), payloads=payloads)
     steps = _Steps(evaluate, carried, config, progress)
     best, history = optimise(steps, initial, steps=config.steps, learning_rate=config.learning_rate,
                              patience=config.patience, checkpoint=steps.checkpoint(folder),
