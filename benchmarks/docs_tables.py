@@ -147,6 +147,8 @@ MONTE_CARLO = "benchmarks/results/monte_carlo.json"
 PEERS = "benchmarks/results/peers.json"
 SWEEPS = "benchmarks/results/sweeps.json"
 TUNING = "benchmarks/results/tuning/tuning.json"
+TUNING_MPC = "benchmarks/results/tuning_mpc/tuning.json"
+TUNING_MPC_GRADIENT = "benchmarks/results/tuning_mpc_gradient.json"
 GRADIENT = "benchmarks/results/gradient.json"
 MPC = "benchmarks/results/mpc.json"
 UNCERTAIN_MPC = "benchmarks/results/uncertain_mpc.json"
@@ -986,8 +988,9 @@ def montecarlo_sweeps() -> str:
     return "\n".join(lines)
 
 
-def tuning_heldout() -> str:
-    data = load(TUNING)
+def tuning_heldout(relative: str = TUNING) -> str:
+    """docs/tuning.md's held-out table of one committed tuning (`relative`), with its run's timing."""
+    data = load(relative)
     rows = [
         [case.replace("_", " "), f"{v['paper']:.6g}", f"{v['tuned']:.6g}", f"{v['tuned'] / v['paper']:.2f}"]
         for case, v in data["heldout"].items()
@@ -1002,8 +1005,31 @@ def tuning_heldout() -> str:
         f"with its compile {timing['first_step_with_compile']:.0f} s, later steps "
         f"{timing['per_step_after_first']:.1f} s each (mean), total {timing['total'] / 60:.1f} min.",
         "",
-        source([(TUNING, "`heldout.*.paper`, `.tuned`, `timing_s`")], data),
+        source([(relative, "`heldout.*.paper`, `.tuned`, `timing_s`")], data),
     ]
+    return "\n".join(lines)
+
+
+def tuning_mpc_gradient() -> str:
+    """docs/tuning.md's closed-loop gradient of the receding horizon against central differences."""
+    data = load(TUNING_MPC_GRADIENT)
+    steps = list(next(iter(data["entries"].values()))["central_differences"])
+    rows = [[f"`{name}`", sig(entry["gradient"], 4)]
+            + [sig(entry["central_differences"][h], 4) for h in steps]
+            for name, entry in data["entries"].items()]
+    s = data["settings"]
+    lines = [f"Hover, {s['duration_s']:g} s at Ts = {s['ts']} s on a {s['plant_payload_kg']:g} kg plant, the "
+             f"paper's weights, horizon {s['mpc']['horizon']}, a re-plan every {s['mpc']['replan_interval']} "
+             f"samples, {s['mpc']['iterations']} iteration each; objective {sig(data['objective'], 6)}, "
+             f"thrust angles at a limit in {100 * data['thrust_angle_samples_at_a_limit']:.0f} % of the "
+             "samples.", ""]
+    lines += table(["entry", "gradient"] + [f"central difference, step {h}" for h in steps], rows)
+    lines += ["", f"Value: {seconds(data['value'])}, compiled in {data['value']['compile_s']:.0f} s; value "
+              f"and gradient: {seconds(data['value_and_grad'])}, compiled in "
+              f"{data['value_and_grad']['compile_s']:.0f} s ({data['gradient_over_value_median']:.1f}x the "
+              "value, medians of one run).", "",
+              source([(TUNING_MPC_GRADIENT, "`entries`, `value`, `value_and_grad`, "
+                       "`thrust_angle_samples_at_a_limit`")], data)]
     return "\n".join(lines)
 
 
@@ -1189,6 +1215,8 @@ BLOCKS = (
     Block("docs/reproduce.md", "results", reproduce_results),
     Block("docs/reproduce.md", "timing", reproduce_timing),
     Block("docs/tuning.md", "heldout", tuning_heldout),
+    Block("docs/tuning.md", "heldout-mpc", lambda: tuning_heldout(TUNING_MPC)),
+    Block("docs/tuning.md", "mpc-gradient", tuning_mpc_gradient),
     Block("docs/mpc.md", "targets", mpc_targets),
     Block("docs/mpc.md", "compared", mpc_compared),
     Block("docs/mpc.md", "montecarlo", mpc_montecarlo),

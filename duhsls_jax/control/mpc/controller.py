@@ -189,9 +189,8 @@ class RecedingHorizon:
                                                wind_speed=estimate.parameters[1],
                                                position_bias=estimate.position_bias)
 
-        # Reverse mode recomputes a re-plan rather than keeping its intermediates at every sample (a cond's
-        # residuals are kept for both branches): on a 2 s hover (horizon 200, one unrolled iteration) the
-        # closed loop's gradient took 2.4 s against 7.0 s without it (docs/tuning.md).
+        # Reverse mode recomputes a re-plan rather than keeping its intermediates: a cond's residuals are
+        # kept at every sample, for the re-plans and the samples between them alike.
         plan, record = jax.lax.cond((k > 0) & (k % r == 0), jax.checkpoint(replan), keep, state.plan)
         j = k % r
         control = plan.controls[j] + plan.gains[j] @ (measurement - plan.states[j])
