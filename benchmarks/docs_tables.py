@@ -999,8 +999,14 @@ def tuning_heldout(relative: str = TUNING) -> str:
     cases = sum(1 for k in data["heldout"] if k != "total")
     lines = table(["held-out case", "objective, paper's weights", "tuned", "tuned / paper"], rows)
     timing = data["timing_s"]
+    steps = [h for h in data["history"] if not h["skipped"]]
+    norms = [h["grad_norm"] for h in steps]
     lines += [
         "",
+        f"Training objective (`history[].objective`) {sig(steps[0]['objective'], 6)} at the paper's weights, "
+        f"best {sig(min(h['objective'] for h in steps), 6)} in {len(data['history'])} steps "
+        f"({len(data['history']) - len(steps)} skipped); the gradient's norm (`history[].grad_norm`) from "
+        f"{sig(min(norms))} to {sig(max(norms))}.",
         f"The tuned weights are lower on {better} of {cases} cases. Timing of this run: first step "
         f"with its compile {timing['first_step_with_compile']:.0f} s, later steps "
         f"{timing['per_step_after_first']:.1f} s each (mean), total {timing['total'] / 60:.1f} min.",

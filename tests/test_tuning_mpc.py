@@ -9,16 +9,19 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from duhsls_jax.control import mpc
 from duhsls_jax.model.params import Params
-from duhsls_jax.studies import scenarios, tuning
+from duhsls_jax.studies import run_folder, scenarios, tuning
 from duhsls_jax.studies.tuning import mpc as mpc_tuning
-from duhsls_jax.studies.tuning.run import settings_dict
+from duhsls_jax.studies.tuning.run import CHECKPOINT, _load_checkpoint, _save_checkpoint, settings_dict
+from duhsls_jax.studies.tuning.step import TrainingState
 
 QUICK_MPC = dataclasses.replace(tuning.QUICK, controller="mpc")
 
@@ -49,6 +52,33 @@ def test_the_memory_check_refuses_a_closed_loop_gradient_that_does_not_fit(tmp_p
     with pytest.raises(ValueError, match="receding-horizon flights of 5000 steps"):
         tuning.run_tuning(dataclasses.replace(tuning.MPC_TUNING, duration=50.0), tmp_path,
                           memory_limit_gb=0.5)
+
+
+def test_an_mpc_tuning_checkpoint_holds_no_warm_start_and_resumes(tmp_path):
+    import optax
+
+    start = tuning.paper_log_weights()
+
+    def quadratic(weights):  # a stand-in objective: the optimiser's state is what the checkpoint keeps
+        value = sum(jnp.sum((w - 0.3) ** 2) for w in weights)
+        return value, jax.tree.map(lambda w: 2 * (w - 0.3), weights)
+
+    folder = run_folder.RunFolder(tmp_path, run_folder.settings_hash({"controller": "mpc"}), {}, "tuning")
+    carried = TrainingState(None, None, [])
+
+    def run(steps, resume=None):
+        return tuning.optimise(quadratic, start, steps=steps, learning_rate=0.05, patience=5, resume=resume,
+                               checkpoint=lambda state: _save_checkpoint(folder, state, carried),
+                               checkpoint_every=1)
+
+    _, whole = run(4)
+    run(2)
+    with np.load(tmp_path / CHECKPOINT) as held:
+        assert not [name for name in held.files if name.startswith("guess_")]
+    template = tuning.OptimiserState(0, start, optax.adam(0.05).init(start), start, math.inf, 0, (), False)
+    state, guess, _ = _load_checkpoint(folder, template, warm_start=False)
+    assert guess is None and state.step == 2
+    assert run(4, resume=state)[1] == whole
 
 
 @pytest.mark.extended
