@@ -148,6 +148,7 @@ PEERS = "benchmarks/results/peers.json"
 SWEEPS = "benchmarks/results/sweeps.json"
 TUNING = "benchmarks/results/tuning/tuning.json"
 TUNING_MPC = "benchmarks/results/tuning_mpc/tuning.json"
+GAUSS_NEWTON = "benchmarks/results/gauss_newton.json"
 TUNING_MPC_GRADIENT = "benchmarks/results/tuning_mpc_gradient.json"
 GRADIENT = "benchmarks/results/gradient.json"
 MPC = "benchmarks/results/mpc.json"
@@ -708,6 +709,58 @@ def _gradient_summary(relative: str) -> tuple[dict, str, int, int, float, list[s
     return data, record["scenario"], len(errors), len(errors) - len(outliers), bound, described
 
 
+def tuning_gradient(relative: str) -> str:
+    """docs/tuning.md's gradient at the paper's scale, one `bench_gradient` file: costs, accuracy, minima."""
+    data = load(relative)
+    record = data["records"][0]
+    solve, forward, both = record["solve"], record["forward"], record["value_and_gradient"]
+    base = record["base"]
+    rows = [
+        [f"solve from the LQR guess (tolerance {record['solver_tolerance']:g})",
+         f"{seconds(solve)}, {solve['iterations']} iterations, {solve['status']}; "
+         f"compile {solve['compile_s']:.1f} s"],
+        ["forward: solve, Newton polish, gains, closed loop",
+         f"{seconds(forward)}; compile {forward['compile_s']:.1f} s"],
+        ["value and gradient", f"{seconds(both)} = {both['ratio_to_forward']:.2f} x the forward; compile "
+                               f"{both['compile_s']:.1f} s"],
+        ["peak RSS (compilation included)",
+         f"{both['peak_rss_mb'] / 1e3:.1f} GB after the gradient (`value_and_gradient.peak_rss_mb`), "
+         f"{record['peak_rss_mb_after_fd'] / 1e3:.1f} GB after the differences (`peak_rss_mb_after_fd`)"
+         + (f", {data['peak_rss_mb'] / 1e3:.1f} GB at the end (`peak_rss_mb`)"
+            if "peak_rss_mb" in data else "")],
+        ["controls at a limit in the design (the gradient's)",
+         str(base["gradient_program"]["controls_at_limit"])],
+    ]
+    shooting = record.get("shooting")
+    if shooting:
+        worst = max(max(e["relative_error_per_step"]) for e in shooting["entries"].values())
+        rows.append(["single shooting (`gradient=\"shooting\"`), same objective",
+                     f"{seconds(shooting)}, compile {shooting['compile_s']:.0f} s; objective "
+                     f"{shooting['value']:.4g} (the open-loop replay of the controls); gradient off by up to "
+                     f"{worst:.0e} (relative)"])
+    s = record
+    lines = [f"{s['scenario']}, {s['duration_s']:g} s at Ts = {s['ts']} s (N = {s['horizon']}), "
+             f"{s['dtype']}, "
+             f"the law flown on a {s['plant_payload_kg']:g} kg plant.", ""]
+    lines += table(["figure", "measured"], rows)
+    errors = {k: v["best_relative_error"] for k, v in record["finite_differences"].items()}
+    changes = sum(f["active_set_changes"] for v in record["finite_differences"].values() for f in v["fd"])
+    listed = ", ".join(f"{k} {e:.1e}" for k, e in errors.items())
+    lines += ["", f"KKT gradient against central differences of re-solves, the best of "
+              f"{len(next(iter(record['finite_differences'].values()))['fd'])} steps per entry (relative "
+              f"error): {listed}; {changes} active-set changes in all the re-solves. The forward program "
+              "from "
+              f"the LQR guess ended at objective {base['forward_program_from_lqr_guess']['objective']:.7g} "
+              f"({base['forward_program_from_lqr_guess']['controls_at_limit']} controls at a limit), the "
+              f"gradient's program at {base['gradient_program']['objective']:.7g} "
+              f"({base['gradient_program']['controls_at_limit']}); the differences are re-solves "
+              "warm-started at the gradient's design (`base`).",
+              "", source([(relative, "`records[0].solve`, `.forward`, `.value_and_gradient`, "
+                                     "`.finite_differences.*.best_relative_error`, `.base`, `.shooting`")],
+                         data)]
+    return "\n".join(lines)
+
+
 def readme_gradients() -> str:
     hover, name_h, n_h, ok_h, bound_h, out_h = _gradient_summary(GRADIENT)
     tuned, name_t, n_t, ok_t, bound_t, out_t = _gradient_summary(GRADIENT_TUNED)
@@ -1016,6 +1069,31 @@ def tuning_heldout(relative: str = TUNING) -> str:
     return "\n".join(lines)
 
 
+def tuning_gauss_newton() -> str:
+    """docs/tuning.md's Gauss-Newton direction beside the exact gradient, per scenario, and its run."""
+    data = load(GAUSS_NEWTON)
+    rows = []
+    for name, case in data["scenarios"].items():
+        differences = ", ".join(f"{sig(v, 5)} (h = {h})" for h, v in sorted(case["differences"].items(),
+                                                                           key=lambda item: float(item[0])))
+        if case["exact"]:
+            rows.append([f"{name} (verified optimum, KKT residual {case['kkt_residual']:.1e})",
+                         f"{sig(case['slope'], 5)} along its own direction",
+                         f"cosine {case['gauss_newton_cosine']:.3f} with the exact, "
+                         f"{case['gauss_newton_length_ratio']:.2f} of its length", differences])
+        else:
+            rows.append([f"{name} ({case['status']}, KKT residual {case['kkt_residual']:.1f})",
+                         "none (NaN: not a stationary point)",
+                         f"{sig(case['slope'], 5)} along its own direction",
+                         differences + ", re-solved from the same start"])
+    lines = table(["", "exact (KKT)", "Gauss-Newton", "central difference of the objective along -g/\\|g\\|"],
+                  rows)
+    lines += ["", source([(GAUSS_NEWTON, "`scenarios.<name>.slope`, `.differences`, "
+                                         "`.gauss_newton_cosine`, `.gauss_newton_length_ratio`, "
+                                         "`.kkt_residual`")], data)]
+    return "\n".join(lines)
+
+
 def tuning_mpc_gradient() -> str:
     """docs/tuning.md's closed-loop gradient of the receding horizon against central differences."""
     data = load(TUNING_MPC_GRADIENT)
@@ -1220,6 +1298,10 @@ BLOCKS = (
     Block("docs/montecarlo.md", "experiments", montecarlo_experiments),
     Block("docs/reproduce.md", "results", reproduce_results),
     Block("docs/reproduce.md", "timing", reproduce_timing),
+    Block("docs/tuning.md", "gauss-newton", tuning_gauss_newton),
+    Block("docs/tuning.md", "gradient-hover", lambda: tuning_gradient("benchmarks/results/gradient.json")),
+    Block("docs/tuning.md", "gradient-tracking",
+          lambda: tuning_gradient("benchmarks/results/gradient_tracking_tuned.json")),
     Block("docs/tuning.md", "heldout", tuning_heldout),
     Block("docs/tuning.md", "heldout-mpc", lambda: tuning_heldout(TUNING_MPC)),
     Block("docs/tuning.md", "mpc-gradient", tuning_mpc_gradient),

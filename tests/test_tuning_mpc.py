@@ -104,11 +104,16 @@ def test_an_mpc_tuning_runs_and_its_gradient_matches_central_differences(tmp_pat
     start = tuning.paper_log_weights()
     _, grads = value_and_grad(start)
     assert float(jnp.max(jnp.abs(grads.log_f))) == 0.0  # F is unused: the terminal cost is P of Q and R
-    step = 1e-4
+    # The loop is piecewise smooth (a clamped control, a step size chosen): the best of three steps.
     for field, index in (("log_q", 0), ("log_r", 0)):
-        shifted = [start._replace(**{field: getattr(start, field).at[index].add(s)}) for s in (step, -step)]
-        central = (value_and_grad(shifted[0])[0] - value_and_grad(shifted[1])[0]) / (2 * step)
-        np.testing.assert_allclose(float(getattr(grads, field)[index]), central, rtol=1e-4)
+        errors = []
+        for step in (1e-3, 1e-4, 1e-5):
+            shifted = [start._replace(**{field: getattr(start, field).at[index].add(sign * step)})
+                       for sign in (1, -1)]
+            central = (value_and_grad(shifted[0])[0] - value_and_grad(shifted[1])[0]) / (2 * step)
+            errors.append(abs(float(getattr(grads, field)[index]) - central) / abs(central))
+        print(field, index, float(getattr(grads, field)[index]), errors)
+        assert min(errors) < 1e-5, (field, errors)
 
 
 def math_finite(value) -> bool:
