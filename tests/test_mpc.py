@@ -252,11 +252,14 @@ def test_the_terminal_target_is_the_lqr_value_of_the_rest_of_the_command():
 @pytest.mark.parametrize("argv, message", [
     (["--horizon", "5", "--replan-interval", "10"], "replan_interval = 10 must be at most horizon = 5"),
     (["--payload", "600"], "payload m3 = 600.0 kg is infeasible"),
+    (["--weights", "WEIGHTS"], "holds no 'weights' diagonals"),
 ])
 def test_the_cli_refuses_bad_settings_before_flying(argv, message, tmp_path, capsys):
     from duhsls_jax.cli.main import build_parser, main
 
-    assert main(["mpc", *argv, "--out", str(tmp_path)]) == 2
+    (tmp_path / "tuning.json").write_text('{"history": []}')  # no weights: not a tuning's result
+    argv = [str(tmp_path / "tuning.json") if a == "WEIGHTS" else a for a in argv]
+    assert main(["mpc", *argv, "--out", str(tmp_path / "out")]) == 2
     assert message in capsys.readouterr().err
     with pytest.raises(SystemExit):
         build_parser().parse_args(["mpc", "--help"])

@@ -201,3 +201,19 @@ class ProgressBars:
         for bar in self._bars.values():
             bar.close()
         self._bars.clear()
+
+
+def tuned_weights(path) -> dict:
+    """The "weights" of a `duhsls tune` result file; ValueError naming --weights and the path otherwise."""
+    from ..studies.files import load_json
+    from ..studies.reproduce.run import check_weight_diagonals
+
+    tuned = load_json(path, "the --weights file")
+    if not isinstance(tuned, dict) or not isinstance(tuned.get("weights"), dict):
+        raise ValueError(f"--weights {path} holds no 'weights' diagonals (a tuning.json of `duhsls tune` "
+                         "does)")
+    try:
+        check_weight_diagonals(tuned["weights"])
+    except (ValueError, TypeError) as error:
+        raise ValueError(f"--weights {path}: {error}") from None
+    return tuned["weights"]

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from .. import provenance
 from ..studies.files import save_npz, write_json
-from .common import FAILED, OK, add_horizon, count, default_of, output_folder, positive, say
+from .common import FAILED, OK, add_horizon, count, default_of, output_folder, positive, say, tuned_weights
 
 
 def add_parser(sub) -> None:
@@ -39,6 +41,9 @@ def add_parser(sub) -> None:
     parser.add_argument("--estimator", choices=tuple(mpc_flight.ESTIMATORS), default="mass-wind",
                         help="offset-free estimate: payload mass and wind speed (mass-wind), the mass alone, "
                              "integral action on the load position alone, or none (default %(default)s)")
+    parser.add_argument("--weights", default=None, metavar="TUNING_JSON",
+                        help="Q and R (and F for the offline law) of a `duhsls tune` result, e.g. of "
+                             "`duhsls tune --controller mpc` (default: the paper's)")
     parser.add_argument("--no-offline", action="store_true", help="do not fly the offline law beside it")
     parser.add_argument("--out", required=True)
     parser.set_defaults(func=run)
@@ -48,10 +53,12 @@ def add_parser(sub) -> None:
 
 def run(args, progress) -> int:
     from ..control import ilqr, mpc
+    from ..control.cost import CostWeights
     from ..studies import mpc_flight, plotting
 
     out = output_folder(args.out)
     started = provenance.start()
+    weights = None if args.weights is None else tuned_weights(Path(args.weights))
     settings, estimate_wind = mpc_flight.ESTIMATORS[args.estimator]
     iterations = args.iterations or mpc_flight.default_config(args.scenario).iterations
     config = mpc.MPCConfig(horizon=args.horizon, replan_interval=args.replan_interval,
@@ -63,8 +70,11 @@ def run(args, progress) -> int:
     estimator = mpc.estimator_settings(**settings)
     flown = mpc_flight.fly(args.scenario, payload=args.payload, wind=args.wind, duration=args.duration,
                            ts=args.ts, config=config, estimator=estimator,
-                           offline=not args.no_offline)
+                           offline=not args.no_offline,
+                           weights=None if weights is None else CostWeights.from_diagonals(weights))
     report, arrays = flown["report"], flown["arrays"]
+    report["settings"]["weights"] = ("the paper's Q and R" if weights is None
+                                     else f"tuned, from {args.weights}")
     report["settings"]["estimator_mode"] = args.estimator
     runs = {"MPC": (arrays["times"], arrays["states"])}
     if "offline_states" in arrays:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .common import FAILED, OK, count, positive, say
+from .common import FAILED, OK, count, positive, say, tuned_weights
 
 
 def add_parser(sub) -> None:
@@ -49,7 +49,7 @@ def run(args, progress) -> int:
     config = reproduce.QUICK if args.quick else reproduce.ReproduceConfig()
     overrides = {k: v for k, v in (("duration", args.duration), ("ts", args.ts)) if v is not None}
     if args.weights is not None:
-        overrides |= {"weights": _tuned_weights(Path(args.weights)),
+        overrides |= {"weights": tuned_weights(Path(args.weights)),
                       "weights_source": f"tuned, from {args.weights}"}
     try:
         config = dataclasses.replace(config, montecarlo=not args.skip_montecarlo,
@@ -97,19 +97,3 @@ def _uncertainty(text: str) -> str:
     except ValueError as error:
         raise argparse.ArgumentTypeError(str(error)) from None
     return text
-
-
-def _tuned_weights(path) -> dict:
-    """The "weights" of a `duhsls tune` result file; ValueError naming --weights and the path otherwise."""
-    from ..studies.files import load_json
-    from ..studies.reproduce.run import check_weight_diagonals
-
-    tuned = load_json(path, "the --weights file")
-    if not isinstance(tuned, dict) or not isinstance(tuned.get("weights"), dict):
-        raise ValueError(f"--weights {path} holds no 'weights' diagonals (a tuning.json of `duhsls tune` "
-                         "does)")
-    try:
-        check_weight_diagonals(tuned["weights"])
-    except (ValueError, TypeError) as error:
-        raise ValueError(f"--weights {path}: {error}") from None
-    return tuned["weights"]

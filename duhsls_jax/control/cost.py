@@ -32,6 +32,11 @@ class CostWeights(NamedTuple):
     R: jnp.ndarray
     F: jnp.ndarray
 
+    @classmethod
+    def from_diagonals(cls, diagonals: dict, dtype=None) -> CostWeights:
+        """Diagonal weights from {"Q": 14, "R": 4, "F": 14 numbers} (a tuning.json's `weights`)."""
+        return cls(*(jnp.diag(jnp.asarray(diagonals[k], dtype=dtype or float)) for k in ("Q", "R", "F")))
+
 
 def paper_weights(terminal_scale: float = 1.0, dtype=None) -> CostWeights:
     """The paper's hover weights (Section 4.1); F = terminal_scale * Q.

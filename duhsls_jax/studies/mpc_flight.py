@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..control import ilqr, mpc
+from ..control.cost import CostWeights
 from ..model.geometry import POSITION, State
 from ..model.params import Params, require_feasible_payload
 from ..model.simulation import simulate_unchecked
@@ -117,7 +118,7 @@ def default_config(scenario: str = "hover", solver: ilqr.ILQRConfig | None = Non
 def fly(scenario: str = "hover", *, payload: float = 380.0, wind: str = "none", duration: float = 50.0,
         ts: float = scenarios.DEFAULT_TS, config: mpc.MPCConfig | None = None,
         estimator: mpc.EstimatorSettings | None = None, offline: bool = True,
-        integrator: str = "rk4") -> dict:
+        integrator: str = "rk4", weights: CostWeights | None = None) -> dict:
     """The receding horizon (and the offline law) flown on a plant with `payload` kg in the `wind` case.
 
     Args:
@@ -132,6 +133,8 @@ def fly(scenario: str = "hover", *, payload: float = 380.0, wind: str = "none", 
             with `integrator`).
         integrator: the plant's integrator (and the offline design's);
             the plans predict with `config.solver.integrator`.
+        weights: Q, R (the plans' and the offline design's) and F (the
+            offline design's); default the paper's (`scenarios.scenario_problem`).
 
     Returns:
         {"report": JSON-ready results, "arrays": NumPy histories}.
@@ -144,7 +147,7 @@ def fly(scenario: str = "hover", *, payload: float = 380.0, wind: str = "none", 
     plant = Params(m3=payload)
     require_feasible_payload(plant)
     config = config or default_config(scenario, ilqr.ILQRConfig(ts=ts))
-    problem = scenarios.scenario_problem(scenario, duration=duration, ts=ts)
+    problem = scenarios.scenario_problem(scenario, duration=duration, ts=ts, weights=weights)
     steps = problem.control_ref.shape[0]
     profile = None if wind == "none" else paper_wind_profiles()[wind]
     controller = mpc.receding_horizon(problem, config, estimator)

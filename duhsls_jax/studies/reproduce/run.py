@@ -129,7 +129,7 @@ class ReproduceConfig:
         """The designs' weights: the paper's (F = terminal_scale * Q) or `weights`."""
         if self.weights is None:
             return paper_weights(self.terminal_scale)
-        return CostWeights(*(jnp.diag(jnp.asarray(self.weights[k], dtype=float)) for k in ("Q", "R", "F")))
+        return CostWeights.from_diagonals(self.weights)
 
     def solver(self) -> ilqr.ILQRConfig:
         """The iLQR settings of every stage's designs."""
