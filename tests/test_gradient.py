@@ -191,7 +191,7 @@ def test_an_unverified_design_gets_gauss_newton_cotangents_only_when_asked(lq):
 @pytest.mark.slow
 def test_the_gauss_newton_cotangents_are_exact_on_linear_dynamics_only(lq, hover):
     # The Gauss-Newton KKT system drops the dynamics' second derivatives: nothing on linear dynamics,
-    # a different but aligned direction on the DUH-SLS (50 s hover, tuning objective: cosine 0.994).
+    # a different direction on the DUH-SLS (its cosine on the 50 s hover: results/gauss_newton.json).
     def both(problem, step, design_, seed):
         terms = kkt.second_order_terms(step, problem, design_.states, design_.controls)
         rng = np.random.default_rng(seed)

@@ -86,8 +86,8 @@ class TuningConfig:
         unverified: the reverse pass of a design that is not a verified
             optimum ("implicit" only; `ilqr.design`): "gauss_newton" (default),
             the Gauss-Newton KKT system's cotangents, an approximate descent
-            direction (on the 50 s hover, cosine 0.994 with the exact
-            gradient and a quarter of its length); "nan", no gradient (the
+            direction (its cosine with the exact gradient on the 50 s
+            hover: benchmarks/results/gauss_newton.json); "nan", no gradient (the
             step is retried, then skipped). Which designs got it is in
             `design_status_per_step` and the progress output.
         steps, learning_rate, patience, checkpoint_every: the optax loop.
