@@ -6,11 +6,13 @@ The objective of `duhsls tune --controller mpc` (`tuning.mpc.training_objective`
 the hover of Table 4 flown by the receding horizon of `tuning.MPC_TUNING`,
 cut to `--duration`, on one plant of `--payload` kg, scored by
 `ObjectiveCoefficients()`) at the paper's weights. Reports the compile and
-call times of its value and of its value and gradient, the gradient's
-entries for log Q[0, 0] and log R[2, 2], and the central differences of the
-value along each for steps 1e-6 to 1e-2 (log units), with the share of the
-samples whose thrust angles sit at a limit. Writes
-benchmarks/results/tuning_mpc_gradient.json (`--output`).
+call times of its value and of its value and gradient, the gradient's norm
+(over log Q and log R) and its entries for log Q[0, 0] and log R[2, 2], and
+the central differences of the value along each for steps 1e-6 to 1e-2 (log
+units), with the share of the samples whose thrust angles sit at a limit.
+Writes benchmarks/results/tuning_mpc_gradient.json (`--output`);
+`--duration 10 --output benchmarks/results/tuning_mpc_gradient_10s.json`
+is the default tuning's flight length.
 """
 
 from __future__ import annotations
@@ -87,6 +89,7 @@ def main(argv=None) -> int:
         "value": value_timing,
         "value_and_grad": grad_timing,
         "gradient_over_value_median": grad_timing["median_s"] / value_timing["median_s"],
+        "gradient_norm": float(jnp.sqrt(jnp.sum(grads.log_q**2) + jnp.sum(grads.log_r**2))),
         "entries": entries,
         "thrust_angle_samples_at_a_limit": float(np.mean(np.any(at_limit, axis=1))),
         "notes": "central differences of the flown loop's value; the gradient holds each re-plan's "
