@@ -150,6 +150,7 @@ TUNING = "benchmarks/results/tuning/tuning.json"
 TUNING_MPC = "benchmarks/results/tuning_mpc/tuning.json"
 GAUSS_NEWTON = "benchmarks/results/gauss_newton.json"
 TUNING_MPC_GRADIENT = "benchmarks/results/tuning_mpc_gradient.json"
+TUNING_MPC_GRADIENT_10S = "benchmarks/results/tuning_mpc_gradient_10s.json"
 GRADIENT = "benchmarks/results/gradient.json"
 MPC = "benchmarks/results/mpc.json"
 UNCERTAIN_MPC = "benchmarks/results/uncertain_mpc.json"
@@ -1095,25 +1096,33 @@ def tuning_gauss_newton() -> str:
 
 
 def tuning_mpc_gradient() -> str:
-    """docs/tuning.md's closed-loop gradient of the receding horizon against central differences."""
+    """docs/tuning.md's closed-loop gradient of the receding horizon against central differences, and its
+    norm and cost at each flight length measured."""
     data = load(TUNING_MPC_GRADIENT)
+    files = [(TUNING_MPC_GRADIENT, data)]
+    if (ROOT / TUNING_MPC_GRADIENT_10S).exists():
+        files.append((TUNING_MPC_GRADIENT_10S, load(TUNING_MPC_GRADIENT_10S)))
     steps = list(next(iter(data["entries"].values()))["central_differences"])
-    rows = [[f"`{name}`", sig(entry["gradient"], 4)]
-            + [sig(entry["central_differences"][h], 4) for h in steps]
-            for name, entry in data["entries"].items()]
     s = data["settings"]
-    lines = [f"Hover, {s['duration_s']:g} s at Ts = {s['ts']} s on a {s['plant_payload_kg']:g} kg plant, the "
-             f"paper's weights, horizon {s['mpc']['horizon']}, a re-plan every {s['mpc']['replan_interval']} "
-             f"samples, {s['mpc']['iterations']} iteration each; objective {sig(data['objective'], 6)}, "
-             f"thrust angles at a limit in {100 * data['thrust_angle_samples_at_a_limit']:.0f} % of the "
-             "samples.", ""]
-    lines += table(["entry", "gradient"] + [f"central difference, step {h}" for h in steps], rows)
-    lines += ["", f"Value: {seconds(data['value'])}, compiled in {data['value']['compile_s']:.0f} s; value "
-              f"and gradient: {seconds(data['value_and_grad'])}, compiled in "
-              f"{data['value_and_grad']['compile_s']:.0f} s ({data['gradient_over_value_median']:.1f}x the "
-              "value, medians of one run).", "",
-              source([(TUNING_MPC_GRADIENT, "`entries`, `value`, `value_and_grad`, "
-                       "`thrust_angle_samples_at_a_limit`")], data)]
+    lines = [f"Hover on a {s['plant_payload_kg']:g} kg plant at Ts = {s['ts']} s, the paper's weights, "
+             f"horizon {s['mpc']['horizon']}, a re-plan every {s['mpc']['replan_interval']} samples, "
+             f"{s['mpc']['iterations']} iteration each.", ""]
+    for relative, run in files:
+        rows = [[f"`{name}`", sig(entry["gradient"], 4)]
+                + [sig(entry["central_differences"][h], 4) for h in steps]
+                for name, entry in run["entries"].items()]
+        lines += [f"{run['settings']['duration_s']:g} s flight (`{Path(relative).name}`):", ""]
+        lines += table(["entry", "gradient"] + [f"central difference, step {h}" for h in steps], rows) + [""]
+    rows = [[f"{run['settings']['duration_s']:g} s", sig(run["objective"], 6),
+             f"{100 * run['thrust_angle_samples_at_a_limit']:.0f} %",
+             sig(run.get("gradient_norm")), seconds(run["value"]), f"{run['value']['compile_s']:.0f} s",
+             seconds(run["value_and_grad"]), f"{run['value_and_grad']['compile_s']:.0f} s"]
+            for _, run in files]
+    lines += table(["flight", "objective", "thrust angles at a limit, samples",
+                    "gradient norm (log Q, log R)", "value", "its compile", "value and gradient",
+                    "its compile"], rows)
+    keys = "`entries`, `gradient_norm`, `value`, `value_and_grad`, `thrust_angle_samples_at_a_limit`"
+    lines += [line for relative, run in files for line in ("", source([(relative, keys)], run))]
     return "\n".join(lines)
 
 
