@@ -81,9 +81,10 @@ def run(args, progress) -> int:
 
     from ..studies.tuning import MPC_TUNING, QUICK, TuningConfig, run_tuning
 
-    mpc = args.controller == "mpc"
-    config = (dataclasses.replace(QUICK, controller="mpc") if mpc else QUICK) if args.quick else (
-        MPC_TUNING if mpc else TuningConfig())
+    if args.quick:
+        config = dataclasses.replace(QUICK, controller=args.controller)
+    else:
+        config = MPC_TUNING if args.controller == "mpc" else TuningConfig()
     changes = {"steps": args.steps, "learning_rate": args.learning_rate, "duration": args.duration,
                "ts": args.ts, "gradient": args.gradient, "scenarios": args.scenarios,
                "unverified": args.unverified, "smooth_limits": args.smooth_limits}
