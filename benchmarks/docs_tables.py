@@ -148,6 +148,7 @@ PEERS = "benchmarks/results/peers.json"
 SWEEPS = "benchmarks/results/sweeps.json"
 TUNING = "benchmarks/results/tuning/tuning.json"
 TUNING_MPC = "benchmarks/results/tuning_mpc/tuning.json"
+TUNED_REPRODUCTION = "benchmarks/results/reproduce_tuned/results.json"
 GAUSS_NEWTON = "benchmarks/results/gauss_newton.json"
 TUNING_MPC_GRADIENT = "benchmarks/results/tuning_mpc_gradient.json"
 TUNING_MPC_GRADIENT_10S = "benchmarks/results/tuning_mpc_gradient_10s.json"
@@ -1070,6 +1071,76 @@ def tuning_heldout(relative: str = TUNING) -> str:
     return "\n".join(lines)
 
 
+def tuning_default_run() -> str:
+    """docs/tuning.md's figures of the default tuning: time, exact gradients, objective, weights."""
+    data = load(TUNING)
+    timing, history = data["timing_s"], data["history"]
+    statuses = [step[0] for step in data["design_status_per_step"]]  # per step, per scenario (one attempt)
+    names = data["settings"]["scenarios"]
+    exact = [[s.startswith("converged") for s in step] for step in statuses]
+    per_scenario = []
+    for i, name in enumerate(names):
+        count = sum(step[i] for step in exact)
+        first = next((k + 1 for k, step in enumerate(exact) if all(later[i] for later in exact[k:])), None)
+        since = "" if count in (0, len(exact)) or first is None else f", all from step {first} on"
+        per_scenario.append(f"{name.replace('tracking', 'tracking ')} {count} of {len(exact)}{since}")
+    total = sum(map(sum, exact))
+    designs = len(exact) * len(names)
+    skipped = sum(h["skipped"] for h in history)
+    last = [h["objective"] for h in history if not h["skipped"]][-2:]
+    falling = (last[0] - last[1]) / last[0]
+    rows = [
+        ["wall clock, everything",
+         f"{timing['total']:.0f} s, {timing['total'] / 60:.1f} min (`timing_s.total`)"],
+        ["first step: compile, three solves from the LQR guess, their gradients",
+         f"{timing['first_step_with_compile']:.1f} s (`timing_s.first_step_with_compile`)"],
+        ["later steps",
+         f"{timing['per_step_after_first']:.1f} s each on average (`timing_s.per_step_after_first`)"],
+        ["held-out evaluation (paper's and tuned weights)",
+         f"{timing['heldout']:.1f} s (`timing_s.heldout`)"],
+        ["designs with an exact gradient (verified optima; `design_status_per_step`)",
+         f"{total} of {designs}: " + "; ".join(per_scenario)
+         + f"; the other {designs - total} Gauss-Newton"],
+        ["steps skipped", f"{skipped} of {len(history)}"],
+        ["training objective (`history[].objective`)",
+         f"{sig(history[0]['objective'], 6)} (paper's weights) -> {sig(min(last), 6)}, the last step "
+         f"{100 * falling:.0f} % lower than the one before"],
+    ]
+    weights, paper = data["weights"], data["paper_weights"]
+    pairs = [("R on the thrusts", "R", (0, 1)), ("R on the thrust angles", "R", (2, 3)),
+             ("Q on x_s", "Q", (0,)), ("Q on y_s", "Q", (1,)), ("Q on theta2", "Q", (4,))]
+    for label, key, indices in pairs:
+        tuned = " / ".join(sig(weights[key][i], 3) for i in indices)
+        rows.append([f"{label} (`weights.{key}{list(indices)}`)",
+                     f"{tuned} (paper {' / '.join(sig(paper[key][i], 3) for i in indices)})"])
+    held = data["heldout_design_status"]
+    rows.append(["held-out designs' status (`heldout_design_status`)",
+                 "; ".join(f"{who}: " + ", ".join(f"{k} {v}" for k, v in held[who].items()) for who in held)])
+    lines = table(["figure (`tuning.json` key)", "measured"], rows)
+    lines += ["", source([(TUNING, "the keys named")], data)]
+    return "\n".join(lines)
+
+
+def tuning_reproduction() -> str:
+    """docs/tuning.md's ellipse tracking with the tuned weights (`reproduce --weights`) and the paper's."""
+    tuned, paper = load(TUNED_REPRODUCTION), load(REPRODUCE_FILES[0])
+    rows = []
+    for label, data in (("tuned (`reproduce_tuned/results.json`)", tuned),
+                        ("paper's (`reproduce/results.json`)", paper)):
+        t = data["tracking"]
+        rows.append([label, *(f"{t[c]['ilqr']['e_ss_m']:.3f} m ({t[c]['solver']['status']}, "
+                              f"{t[c]['solver']['iterations']} iterations)"
+                              for c in ("condition1", "condition2")),
+                     f"{data['hover']['solver']['iterations']} ({data['hover']['solver']['status']})"])
+    lines = table(["weights", "iLQR e_ss (Eq. 44, t >= 10 s), condition 1", "condition 2",
+                   "hover design's iterations"], rows)
+    lines += ["", source([(TUNED_REPRODUCTION, "`tracking.condition*.ilqr.e_ss_m`, `.solver`, "
+                           "`hover.solver`")], tuned),
+              f"The paper's weights: the committed reproduction, run {run_of(paper)}. The paper printed "
+              "0.02 / 0.14 m (its text on Fig. 19)."]
+    return "\n".join(lines)
+
+
 def tuning_gauss_newton() -> str:
     """docs/tuning.md's Gauss-Newton direction beside the exact gradient, per scenario, and its run."""
     data = load(GAUSS_NEWTON)
@@ -1311,7 +1382,9 @@ BLOCKS = (
     Block("docs/tuning.md", "gradient-hover", lambda: tuning_gradient("benchmarks/results/gradient.json")),
     Block("docs/tuning.md", "gradient-tracking",
           lambda: tuning_gradient("benchmarks/results/gradient_tracking_tuned.json")),
+    Block("docs/tuning.md", "default-run", tuning_default_run),
     Block("docs/tuning.md", "heldout", tuning_heldout),
+    Block("docs/tuning.md", "tuned-reproduction", tuning_reproduction),
     Block("docs/tuning.md", "heldout-mpc", lambda: tuning_heldout(TUNING_MPC)),
     Block("docs/tuning.md", "mpc-gradient", tuning_mpc_gradient),
     Block("docs/mpc.md", "targets", mpc_targets),
