@@ -115,15 +115,26 @@ def run_of(data: dict[str, Any]) -> str:
         return "the file records no command, date, commit or machine"
     command = (block.get("command") or data.get("command") or "command not recorded").strip()
     date = block.get("date_utc") or data.get("date_utc")
-    commit = (block.get("git") or {}).get("commit")
+    git = block.get("git") or {}
+    commit = git.get("commit")
     parts = [
         f"`{command}`",
         f"{date[:16].replace('T', ' ')} UTC" if date else "date not recorded",
-        f"commit {commit[:10]}" if commit else "commit not recorded",
+        f"commit {commit[:10]}{_changes(git)}" if commit else "commit not recorded",
         machine_of(data),
         load_of(data),
     ]
     return ", ".join(parts)
+
+
+def _changes(git: dict[str, Any]) -> str:
+    """How the run's tree differed from its commit: nothing, results and docs only, or code too."""
+    changed = git.get("changed") or []
+    if not git.get("dirty"):
+        return ""
+    if changed and all(path.startswith(("benchmarks/results/", "docs/")) for path in changed):
+        return " (its tree changed in results and docs files only)"
+    return f" with uncommitted changes ({', '.join(changed) or 'unlisted'})"
 
 
 def source(files: list[tuple[str, str]], run: dict[str, Any], note: str = "") -> str:
