@@ -21,7 +21,8 @@ unit in the last place, 1e-12 and 1e-9 relative. The same for the smooth
 design (`smooth_limits`, `--sharpness`), with its convergence to the
 box-limited design as the sharpness grows, and, on the first scenario, the
 central differences of the closed-loop tuning objective along the
-log-weights against its gradient for steps 1e-6 to 1e-2.
+log-weights against its gradient for steps 1e-6 to 1e-2 (each perturbed
+design solved from the LQR guess, and warm-started at the unperturbed one).
 
 `active_set_polish` compares the design with `ILQRConfig(active_set_polish=True)`
 against the default one.
@@ -89,8 +90,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--ts", type=float, default=0.01)
     parser.add_argument("--tolerance", type=float, default=1e-12)
     parser.add_argument("--max-iterations", type=int, default=200)
-    parser.add_argument("--sharpness", default="100,1000,10000",
-                        help="smooth_limits values; the first is the one perturbed and differentiated")
+    parser.add_argument("--sharpness", default="10:30,10,10:30:100",
+                        help="smooth_limits values, comma-separated, each one sharpness or a continuation "
+                             "of increasing ones joined by ':' (10:30); the first is the one perturbed "
+                             "and differentiated (default %(default)s)")
     parser.add_argument("--repeats", type=int, default=5, help="timed calls per design (box and smooth)")
     parser.add_argument("--parts", default=",".join(PARTS),
                         help="parts to run, comma-separated (default all: %(default)s)")
@@ -99,6 +102,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     if args.paper:
         args.duration = 50.0
     return args
+
+
+def _sharpness(text: str):
+    """One `--sharpness` item: a number, or a continuation 'b1:b2:...' as a tuple (`smooth_limits`)."""
+    stages = tuple(float(b) for b in text.split(":"))
+    return stages[0] if len(stages) == 1 else stages
+
+
+def _label(sharpness) -> str:
+    """A sharpness as written on the command line: '30', or '10:30' for a continuation."""
+    stages = sharpness if isinstance(sharpness, tuple) else (sharpness,)
+    return ":".join(f"{b:g}" for b in stages)
 
 
 def _inputs(problem):
@@ -269,7 +284,7 @@ def _smooth(problems, guesses, config, sharpness, log) -> dict:
             r = _record(rebuilt, d)
             span = np.asarray(problem.control_upper - problem.control_lower)
             gap = np.abs(np.asarray(d.controls) - np.asarray(box_design.controls)) / span
-            convergence[f"{b:g}"] = _compare(r, box_record) | {
+            convergence[_label(b)] = _compare(r, box_record) | {
                 "controls_difference_over_range": float(gap.max())}
             if b == sharpness[0]:
                 base = r
@@ -281,9 +296,10 @@ def _smooth(problems, guesses, config, sharpness, log) -> dict:
                 record = _record(_with_inputs(problem, *moved), d)
                 perturbations[f"{input_name}_{eps}"] = _compare(record, base)
         worst = max(abs(v["J_relative_difference"]) for v in perturbations.values())
-        log(f"{name} smooth b = {sharpness[0]:g}: perturbations' largest |dJ|/J {worst:.2e}; against the box "
+        log(f"{name} smooth b = {_label(sharpness[0])}: perturbations' largest |dJ|/J {worst:.2e}; "
+            "against the box "
             + ", ".join(f"b {k}: dJ/J {v['J_relative_difference']:.2e}" for k, v in convergence.items()))
-        results[name] = {"sharpness": sharpness[0], "perturbations": perturbations,
+        results[name] = {"sharpness": _label(sharpness[0]), "perturbations": perturbations,
                          "against_box_design": convergence}
     return results
 
@@ -323,7 +339,13 @@ def _speed(problem, guess, config, sharpness, repeats, log) -> dict:
 
 
 def _finite_differences(problem, config, sharpness, log, labels=("smooth",)) -> dict:
-    """Central differences of the closed-loop tuning objective along the log-weights vs its gradient."""
+    """Central differences of the closed-loop tuning objective along the log-weights vs its gradient.
+
+    Each step's two objectives are designed twice: from the LQR guess (as the
+    gradient's own design) and warm-started at the unperturbed design (a
+    continuation's last sharpness alone), which keeps a re-solve on that
+    design's branch of local minima.
+    """
     guess = ilqr.initial_guess(problem, "lqr", config)
     stack = lambda tree: jax.tree.map(lambda a: jnp.asarray(a)[None], tree)  # noqa: E731
     problems, initial = stack(problem), stack(guess)
@@ -337,22 +359,33 @@ def _finite_differences(problem, config, sharpness, log, labels=("smooth",)) -> 
     out = {}
     for label in labels:
         b = sharpness if label == "smooth" else None
-        (value, _), grads = objective_and_grad(weights, problem.params, problems, initial, payloads,
-                                               coefficients, config=config, argnums=(0,), unverified="nan",
-                                               smooth_limits=b)
+        (value, aux), grads = objective_and_grad(weights, problem.params, problems, initial, payloads,
+                                                 coefficients, config=config, argnums=(0,), unverified="nan",
+                                                 smooth_limits=b)
         slope = float(sum(jnp.sum(g * d) for g, d in zip(grads[0], direction)))
+
+        def central(h, start, smooth_limits):
+            f = [float(objective_value(jax.tree.map(lambda w, d: w + s * h * d, weights, direction),
+                                       problem.params, problems, start, payloads, coefficients,
+                                       config=config, smooth_limits=smooth_limits)[0]) for s in (1, -1)]
+            return (f[0] - f[1]) / (2 * h)
+
+        # Warm-started at the design, a continuation's earlier stages would leave it: its last stage alone.
+        last = b[-1] if isinstance(b, tuple) else b
         rows = []
         for h in FD_STEPS:
-            f = [float(objective_value(jax.tree.map(lambda w, d: w + s * h * d, weights, direction),
-                                       problem.params, problems, initial, payloads, coefficients,
-                                       config=config, smooth_limits=b)[0]) for s in (1, -1)]
-            fd = (f[0] - f[1]) / (2 * h)
+            fd, warm = central(h, initial, b), central(h, aux["guess"], last)
             rows.append({"step": h, "central_difference": fd,
-                         "relative_difference": abs(fd - slope) / abs(slope)})
+                         "relative_difference": abs(fd - slope) / abs(slope),
+                         "central_difference_warm": warm,
+                         "relative_difference_warm": abs(warm - slope) / abs(slope)})
         out[label] = {"objective": float(value), "gradient_along_direction": slope, "steps": rows,
-                      "sharpness": b}
-        log(f"finite differences, {label}: gradient {slope:.10g}; " + ", ".join(
-            f"h {r['step']:g}: {r['relative_difference']:.1e}" for r in rows))
+                      "sharpness": None if b is None else _label(b),
+                      "status": ilqr.status_name(aux["status"][0]),
+                      "kkt_residual": float(aux["kkt_residual"][0])}
+        log(f"finite differences, {label}: gradient {slope:.10g}; from the LQR guess " + ", ".join(
+            f"h {r['step']:g}: {r['relative_difference']:.1e}" for r in rows) + "; warm-started " + ", ".join(
+            f"h {r['step']:g}: {r['relative_difference_warm']:.1e}" for r in rows))
     return out
 
 
@@ -364,7 +397,7 @@ def main(argv=None) -> dict:
     log = lambda text: print(text, flush=True)  # noqa: E731
     config = ilqr.ILQRConfig(ts=args.ts, tolerance=args.tolerance, max_iterations=args.max_iterations)
     names = [n.strip() for n in args.scenarios.split(",") if n.strip()]
-    sharpness = [float(b) for b in args.sharpness.split(",")]
+    sharpness = [_sharpness(b) for b in args.sharpness.split(",")]
     problems = {n: scenarios.scenario_problem(n, duration=args.duration, ts=args.ts) for n in names}
     guesses = {n: ilqr.initial_guess(p, "lqr", config) for n, p in problems.items()}
     payload = {
@@ -372,7 +405,8 @@ def main(argv=None) -> dict:
         "date_utc": started.date_utc, "machine": machine_info(),
         "settings": {"scenarios": names, "duration_s": args.duration, "ts": args.ts,
                      "steps": int(round(args.duration / args.ts)), "tolerance": args.tolerance,
-                     "max_iterations": args.max_iterations, "sharpness": sharpness, "dtype": "float64",
+                     "max_iterations": args.max_iterations, "sharpness": [_label(b) for b in sharpness],
+                     "dtype": "float64",
                      "initial_guess": "lqr", "gradient": "implicit"},
         "notes": ("J_relative_difference: (J - J_ref)/J_ref, J the design's cost (Eq. 15), the reference "
                   "the eager design (contexts), the traced design at the unperturbed inputs "

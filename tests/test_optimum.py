@@ -5,12 +5,14 @@
   and the squashed field's Jacobians against `jax.jacfwd`.
 - `kkt.wrong_sign` and `kkt_residual(dual=True)` on multipliers set by hand.
 - The smooth design on a tiny horizon tends to the box-limited design as the
-  sharpness grows.
+  sharpness grows; a continuation in the sharpness is its stages, each
+  solved from the one before; bad sharpnesses are refused.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -21,7 +23,15 @@ from duhsls_jax.control import ilqr
 from duhsls_jax.control.ilqr import kkt
 from duhsls_jax.control.ilqr.gradient import design
 from duhsls_jax.control.ilqr.line_search import trajectory_cost
-from duhsls_jax.control.ilqr.smooth import SquashedField, SquashedParams, squash, squash_inverse
+from duhsls_jax.control.ilqr.smooth import (
+    SquashedField,
+    SquashedParams,
+    smooth_guess,
+    smooth_problem,
+    squash,
+    squash_inverse,
+    squashed_controls_and_gains,
+)
 from duhsls_jax.model.discretisation import ModelVectorField
 from duhsls_jax.model.dynamics import hover_control, hover_state
 from duhsls_jax.model.params import Params, control_limits
@@ -105,21 +115,50 @@ def test_bad_settings_are_refused_with_name_and_value():
         ilqr.ILQRConfig(active_set_margin=0.0)
     with pytest.raises(ValueError, match="smooth_limits = -1"):
         dataclasses.replace(tuning.QUICK, smooth_limits=-1.0)
+    with pytest.raises(ValueError, match="smooth_limits = -1"):
+        dataclasses.replace(tuning.QUICK, smooth_limits=(10.0, -1.0))
+    with pytest.raises(ValueError, match="polish_steps = 0"):
+        ilqr.ILQRConfig(polish_steps=0)
     problem = scenarios.scenario_problem("hover", duration=0.3, ts=0.1)
-    with pytest.raises(ValueError, match="smooth_limits = 0"):
-        design(problem, ilqr.ILQRConfig(ts=0.1), initial=problem.control_ref, smooth_limits=0.0)
+    for sharpness, message in ((0.0, "smooth_limits = 0"), ((30.0, 10.0), "must increase: .* 30.0 then 10.0"),
+                               ((), "holds no sharpness")):
+        with pytest.raises(ValueError, match=message):
+            design(problem, ilqr.ILQRConfig(ts=0.1), initial=problem.control_ref, smooth_limits=sharpness)
 
 
-@pytest.mark.extended
-def test_the_smooth_design_tends_to_the_box_one():
-    # The hover (0.6 s at Ts = 0.1 s) with the thrust angles limited to 0.3 of the LQR guess's largest,
-    # so that the box-limited design holds some of them at a limit.
+def _limited_hover():
+    """The hover (0.6 s at Ts = 0.1 s) with the thrust angles limited to 0.3 of the LQR guess's largest,
+    so that the box-limited design holds some of them at a limit; (problem, config, LQR guess)."""
     problem = scenarios.scenario_problem("hover", duration=0.6, ts=0.1)
     config = ilqr.ILQRConfig(ts=0.1, tolerance=1e-12, max_iterations=100)
     angle = 0.3 * float(jnp.max(jnp.abs(ilqr.initial_guess(problem, "lqr", config).controls[:, 2:])))
     problem = problem._replace(control_lower=problem.control_lower.at[2:].set(-angle),
                                control_upper=problem.control_upper.at[2:].set(angle))
-    guess = ilqr.initial_guess(problem, "lqr", config)
+    return problem, config, ilqr.initial_guess(problem, "lqr", config)
+
+
+@pytest.mark.extended
+def test_a_continuation_is_its_stages_each_solved_from_the_one_before():
+    # One iteration a solve and no Newton polish ("unrolled"): unfinished stages, so that each leaves its
+    # mark on the design (the polish takes this small problem to the same point from either start).
+    problem, config, guess = _limited_hover()
+    config = dataclasses.replace(config, max_iterations=1)
+    squashed, squashed_config = smooth_problem(problem, config, 10.0)
+    stage = ilqr.solve(squashed, smooth_guess(problem, 10.0, guess), squashed_config)
+    controls, gains = squashed_controls_and_gains(problem, 10.0, stage.controls, stage.gains)
+    jitted = jax.jit(functools.partial(design, gradient="unrolled"), static_argnames=("config",))
+    from_stage = ilqr.InitialGuess(controls, stage.states, gains)
+    chained = jitted(problem, config, initial=from_stage, smooth_limits=30.0)
+    continued = jitted(problem, config, initial=guess, smooth_limits=(10.0, 30.0))
+    direct = jitted(problem, config, initial=guess, smooth_limits=30.0)
+    span = (problem.control_upper - problem.control_lower)[None]
+    assert float(jnp.max(jnp.abs(continued.controls - chained.controls) / span)) < 1e-12
+    assert float(jnp.max(jnp.abs(continued.controls - direct.controls) / span)) > 1e-6
+
+
+@pytest.mark.extended
+def test_the_smooth_design_tends_to_the_box_one():
+    problem, config, guess = _limited_hover()
     jitted = jax.jit(design, static_argnames=("config",))
     box = jitted(problem, config, initial=guess)
     assert int(jnp.sum(~kkt.free_controls(problem, box.controls))) > 0

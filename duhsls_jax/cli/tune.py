@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+
 from .common import OK, count, no_repeats, non_negative, positive, say
 
 
@@ -21,7 +23,9 @@ def add_parser(sub) -> None:
                              ("--learning-rate", positive, "Adam step, log-weight units"),
                              ("--duration", positive, "horizon of every scenario, s"),
                              ("--ts", positive, "sampling time, s"),
-                             ("--scenarios", _scenarios, "training scenarios, comma-separated")):
+                             ("--scenarios", _scenarios, "training scenarios, comma-separated"),
+                             ("--max-iterations", count, "iteration cap of each design's solve"),
+                             ("--tolerance", positive, "each design's stopping tolerance")):
         parser.add_argument(flag, type=kind, default=None, help=f"{what} ({_defaults(flag)})")
     parser.add_argument("--gradient", choices=GRADIENTS, default=None,
                         help=f"gradient path ({_defaults('--gradient')})")
@@ -33,10 +37,11 @@ def add_parser(sub) -> None:
                         help="objective coefficient per m of Eq. (44) e_ss, "
                              f"t >= {d.coefficients.settle_time:g} s "
                              f"(default {d.coefficients.steady_tracking:g}, 0: off)")
-    parser.add_argument("--smooth-limits", type=positive, default=None, metavar="SHARPNESS",
+    parser.add_argument("--smooth-limits", type=_sharpnesses, default=None, metavar="B[,B...]",
                         help="design with the control limits as a smooth squashing of this sharpness "
-                             "(corners 1/SHARPNESS of each range wide): a differentiable design map "
-                             "(default: box limits; docs/solver.md)")
+                             "(corners 1/B of each range wide): a differentiable design map; "
+                             "increasing values, e.g. 10,30: a continuation, each solved from the one "
+                             "before (default: box limits; docs/solver.md)")
     parser.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace a tuning of other settings in --out (default: refuse)")
@@ -59,9 +64,15 @@ def _defaults(flag: str) -> str:
     return f"default {shown(default)}" + ("" if quick == default else f", --quick {shown(quick)}")
 
 
-def _scenarios(text: str) -> tuple[str, ...]:
-    import argparse
+def _sharpnesses(text: str) -> float | tuple[float, ...]:
+    """--smooth-limits: one sharpness, or increasing ones (a continuation), each a finite number > 0."""
+    values = tuple(positive(part) for part in text.split(","))
+    if any(a >= b for a, b in zip(values, values[1:])):
+        raise argparse.ArgumentTypeError(f"{text!r}: the sharpnesses of a continuation must increase")
+    return values[0] if len(values) == 1 else values
 
+
+def _scenarios(text: str) -> tuple[str, ...]:
     from ..studies.scenarios import SCENARIOS
 
     names = tuple(n.strip() for n in text.split(",") if n.strip())
@@ -87,7 +98,8 @@ def run(args, progress) -> int:
         config = MPC_TUNING if args.controller == "mpc" else TuningConfig()
     changes = {"steps": args.steps, "learning_rate": args.learning_rate, "duration": args.duration,
                "ts": args.ts, "gradient": args.gradient, "scenarios": args.scenarios,
-               "unverified": args.unverified, "smooth_limits": args.smooth_limits}
+               "unverified": args.unverified, "smooth_limits": args.smooth_limits,
+               "max_iterations": args.max_iterations, "tolerance": args.tolerance}
     config = dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
     if args.steady_tracking is not None:
         config = dataclasses.replace(config, coefficients=config.coefficients._replace(

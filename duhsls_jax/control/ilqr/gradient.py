@@ -211,7 +211,11 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
             u = s(v) with corners 1 / b of each channel's range wide
             (`smooth` module doc), a design that is a differentiable map of
             the problem wherever it is a strict local minimum; it tends to the
-            box-limited one as b grows. `initial` is then in u, as always.
+            box-limited one as b grows. Or a tuple of increasing sharpnesses
+            (e.g. (10, 30)): a continuation, each stage solved from the one
+            before, the design the last's (a sharp squashing solved from the
+            LQR guess directly stops far from an optimum; docs/solver.md).
+            `initial` is then in u, as always.
 
     Returns:
         Design(states, controls, gains, status, kkt_residual). Check
@@ -282,13 +286,46 @@ def design(problem: ILQRProblem, config: ILQRConfig, gradient: str = "implicit",
 
 
 
-def _smooth_design(problem, config, gradient, initial, unverified, memory_limit_gb, sharpness) -> Design:
-    """`design` with `smooth_limits`: the squashed problem in v designed, its law mapped back to u."""
-    if is_concrete(sharpness):
-        check_real_number("smooth_limits", sharpness, positive=True)
+def sharpness_stages(smooth_limits) -> tuple:
+    """`design`'s `smooth_limits` as its continuation's stages: a number, or increasing positive numbers.
+
+    Raises:
+        ValueError: an empty sequence, a concrete stage that is not a positive
+            number, or concrete stages that do not increase (each named).
+    """
+    stages = tuple(smooth_limits) if isinstance(smooth_limits, (tuple, list)) else (smooth_limits,)
+    if not stages:
+        raise ValueError("smooth_limits = () holds no sharpness: pass a number or increasing numbers")
+    for b in stages:
+        if is_concrete(b):
+            check_real_number("smooth_limits", b, positive=True)
+    for earlier, later in zip(stages, stages[1:]):
+        if is_concrete(earlier) and is_concrete(later) and not float(earlier) < float(later):
+            raise ValueError(f"smooth_limits = {stages!r} must increase: a continuation sharpens the "
+                             f"squashing, {float(earlier)!r} then {float(later)!r}")
+    return stages
+
+
+def _smooth_design(problem, config, gradient, initial, unverified, memory_limit_gb, smooth_limits) -> Design:
+    """`design` with `smooth_limits`: the squashed problem in v designed, its law mapped back to u.
+
+    Each stage but the last is a solve of the squashed problem at its
+    sharpness (no polish, no gradient), warm-starting the next.
+    """
+    *earlier, sharpness = sharpness_stages(smooth_limits)
     guess = initial if isinstance(initial, InitialGuess) else open_loop_guess(problem, initial)
+    for stage in earlier:  # no gradient flows through a warm start
+        guess = _smooth_stage(*jax.lax.stop_gradient((problem, guess, stage)), config)
     squashed, squashed_config = smooth_problem(problem, config, sharpness)
     inner = design(squashed, squashed_config, gradient, initial=smooth_guess(problem, sharpness, guess),
                    unverified=unverified, memory_limit_gb=memory_limit_gb)
     controls, gains = squashed_controls_and_gains(problem, sharpness, inner.controls, inner.gains)
     return inner._replace(controls=controls, gains=gains)
+
+
+def _smooth_stage(problem, guess: InitialGuess, sharpness, config) -> InitialGuess:
+    """One stage of the continuation: the squashed problem solved from `guess`, as a guess in u."""
+    squashed, squashed_config = smooth_problem(problem, config, sharpness)
+    solution = solve_unchecked(squashed, smooth_guess(problem, sharpness, guess), squashed_config)
+    controls, gains = squashed_controls_and_gains(problem, sharpness, solution.controls, solution.gains)
+    return InitialGuess(controls, solution.states, gains)

@@ -517,10 +517,16 @@ def _solve_and_polish(problem, initial, config):
     solution = solve_unchecked(problem, initial, forward_config(config))
     margin = config.active_set_margin if config.active_set_polish else None
     states, controls, terms, residual = newton_polish(
-        config.step, problem, solution.states, solution.controls,
-        ACTIVE_SET_STEPS if config.active_set_polish else NEWTON_STEPS, chunk=config.linearize_chunk,
-        margin=margin)
+        config.step, problem, solution.states, solution.controls, polish_steps(config),
+        chunk=config.linearize_chunk, margin=margin)
     return states, controls, solution.status, residual, terms
+
+
+def polish_steps(config: ILQRConfig) -> int:
+    """The most Newton steps of the polish: `config.polish_steps`, or `NEWTON_STEPS` (`ACTIVE_SET_STEPS`)."""
+    if config.polish_steps is not None:
+        return config.polish_steps
+    return ACTIVE_SET_STEPS if config.active_set_polish else NEWTON_STEPS
 
 
 UNVERIFIED = ("nan", "gauss_newton")  # the reverse pass of a design that is not a verified optimum

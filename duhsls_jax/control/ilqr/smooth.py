@@ -35,10 +35,15 @@ import jax
 import jax.numpy as jnp
 
 from ...model.discretisation import Discretisation
+from .kkt import polish_steps
 from .types import ILQRConfig, ILQRProblem, InitialGuess
 
 _INVERSE_BISECTIONS = 60  # `squash_inverse`: halves of the bracket, to round-off in float64
 _INVERSE_REACH = 10.0  # `squash_inverse`'s bracket: the box widened by this many corner widths 1 / b
+# The squashed problem's Newton polish: its corners bend the KKT system more than the box does. On the
+# 3 s hover (Ts = 0.01 s), from the solve at tolerance 1e-9: b = 10, 4 steps leave a residual of 4.2e-7,
+# 8 reach 4.5e-11; b = 30 warm-started from b = 10, 4 leave 1.2e-3, 16 reach 6.0e-11.
+SMOOTH_POLISH_STEPS = 16
 
 
 class SquashedParams(NamedTuple):
@@ -150,7 +155,8 @@ def smooth_problem(problem: ILQRProblem, config: ILQRConfig, sharpness) -> tuple
     inf = jnp.full_like(lower, jnp.inf)
     squashed = dataclasses.replace(step, vector_field=SquashedField(step.vector_field))
     return (problem._replace(params=params, control_lower=-inf, control_upper=inf),
-            dataclasses.replace(config, dynamics=squashed, enforce_limits=False))
+            dataclasses.replace(config, dynamics=squashed, enforce_limits=False,
+                                polish_steps=max(polish_steps(config), SMOOTH_POLISH_STEPS)))
 
 
 def smooth_guess(problem: ILQRProblem, sharpness, guess: InitialGuess) -> InitialGuess:

@@ -162,6 +162,11 @@ class ILQRConfig:
             stopped with such a control (docs/solver.md, "Which optimum").
         active_set_margin: that margin; a multiplier within it is a tie, and
             the control stays clamped.
+        polish_steps: the most Newton steps of `ilqr.design`'s polish
+            ("implicit", `kkt.newton_polish`): at least two, more only while
+            the KKT residual is above a tenth of its tolerance. None: 4
+            (`kkt.NEWTON_STEPS`; 12 with `active_set_polish`); the smooth
+            design takes at least `smooth.SMOOTH_POLISH_STEPS`.
         on_iteration: None, or a host function `f(attempt, cost, status)`
             called after every iteration (`jax.debug.callback`): progress of a
             long solve. It is part of the compiled code: a new function
@@ -196,6 +201,7 @@ class ILQRConfig:
     linearize_chunk: int = LINEARIZE_CHUNK
     active_set_polish: bool = False
     active_set_margin: float = 1e-8
+    polish_steps: int | None = None
     on_iteration: Callable | None = None
 
     def __post_init__(self):
@@ -205,6 +211,8 @@ class ILQRConfig:
             raise ValueError(f"integrator {self.integrator!r} is unknown: use one of {INTEGRATORS}")
         for name in ("max_iterations", "line_search_steps", "linearize_chunk"):
             check_count(f"ILQRConfig.{name}", getattr(self, name))
+        if self.polish_steps is not None:
+            check_count("ILQRConfig.polish_steps", self.polish_steps)
         for name in ("ts", "tolerance", "curvature_after", "armijo", "regularization_min",
                      "regularization_max", "regularization_factor", "active_set_margin"):
             check_real_number(f"ILQRConfig.{name}", getattr(self, name), positive=True)

@@ -26,12 +26,12 @@ import numpy as np
 
 from ... import provenance
 from ...control import ilqr, mpc
-from ...control.ilqr.gradient import GRADIENTS, design
+from ...control.ilqr.gradient import GRADIENTS, design, sharpness_stages
 from ...control.ilqr.kkt import UNVERIFIED
 from ...model.geometry import ANGLES, NUM_STATES, POSITION
 from ...model.params import DEG, Params
 from ...model.wind import paper_wind_profiles
-from ...validation import check_memory, check_real_number, horizon_steps, solve_memory_bytes
+from ...validation import check_memory, horizon_steps, solve_memory_bytes
 from .. import run_folder, scenarios
 from ..files import strict_json, write_json, write_text
 from ..progress import ProgressCallback, notify
@@ -101,7 +101,9 @@ class TuningConfig:
             `design_status_per_step`, for the steps this run made).
         unrolled_iterations: K of the unrolled solve ("unrolled").
         smooth_limits: None (box-limited designs) or the sharpness of the
-            smooth squashing of the control limits (`ilqr.design`'s
+            smooth squashing of the control limits, or a tuple of increasing
+            ones (a continuation, run once for the first warm starts; the
+            steps design at its last sharpness; `ilqr.design`'s
             `smooth_limits`): the training designs, and the held-out
             evaluation's, are then differentiable maps of the weights
             (docs/solver.md, "Which optimum").
@@ -132,7 +134,7 @@ class TuningConfig:
     retries: int = 1
     tolerance: float = 1e-9
     unrolled_iterations: int = 15
-    smooth_limits: float | None = None
+    smooth_limits: float | tuple[float, ...] | None = None
     coefficients: ObjectiveCoefficients = ObjectiveCoefficients()
     heldout_payloads: tuple[float, ...] = (240.0, 380.0)
     montecarlo_payloads: tuple[float, ...] = (250.0, 320.0, 370.0)
@@ -157,7 +159,13 @@ class TuningConfig:
             raise ValueError(f"unverified {self.unverified!r} is unknown: use one of {UNVERIFIED}")
         horizon_steps(self.duration, self.ts, at_least=2)
         if self.smooth_limits is not None:
-            check_real_number("smooth_limits", self.smooth_limits, positive=True)
+            sharpness_stages(self.smooth_limits)
+
+    @property
+    def training_sharpness(self) -> float | None:
+        """The training steps' smooth_limits: the continuation's last sharpness (each step is warm-started
+        from the designs before it; the continuation runs once, for the first warm starts), or None."""
+        return None if self.smooth_limits is None else sharpness_stages(self.smooth_limits)[-1]
         for name in ("scenarios", "heldout_scenarios"):
             unknown = [n for n in getattr(self, name) if n not in scenarios.SCENARIOS]
             if unknown or not self.scenarios:
@@ -472,6 +480,16 @@ def _load_checkpoint(folder: run_folder.RunFolder, template: OptimiserState, rec
     return state, guess, data["solver_status"]
 
 
+def _continued_guess(problems, guess, config: TuningConfig):
+    """The training's first warm starts with a continuation in the sharpness: each scenario's smooth
+    design through all its stages from the LQR guess, at the paper's weights (the steps then design at the
+    last sharpness alone, each from the one before: `TuningConfig.training_sharpness`)."""
+    solver = dataclasses.replace(config.solver(), differentiable=False)
+    designs = [_design_jit(p, solver, "implicit", initial=jax.tree.map(lambda a: a[i], guess),
+                           smooth_limits=config.smooth_limits) for i, p in enumerate(problems)]
+    return stack_trees([ilqr.InitialGuess.from_solution(d) for d in designs])
+
+
 def _training_objective(log_weights, guess, *, config: TuningConfig, solver, params, problems, payloads):
     """(objective, aux, gradient) summed over the training scenarios, one call each (one program).
 
@@ -485,7 +503,7 @@ def _training_objective(log_weights, guess, *, config: TuningConfig, solver, par
         return objective_and_grad(log_weights, params, pick(problems), pick(guess), payloads,
                                   config.coefficients, config=solver, gradient=config.gradient,
                                   unverified=config.unverified if config.gradient == "implicit" else "nan",
-                                  smooth_limits=config.smooth_limits)
+                                  smooth_limits=config.training_sharpness)
 
     parts = [one_scenario(i) for i in range(len(config.scenarios))]
     value = sum(float(value) for (value, _), _ in parts)
@@ -596,6 +614,8 @@ def _tune(config: TuningConfig, out: Path, progress, overwrite: bool, recompute_
     optimizer_state = optax.adam(config.learning_rate).init(initial)
     template = OptimiserState(0, initial, optimizer_state, initial, math.inf, 0, (), False)
     loaded = None if overwrite else _load_checkpoint(folder, template, recompute_corrupt, guess is not None)
+    if loaded is None and isinstance(config.smooth_limits, tuple):
+        guess = _continued_guess(problems, guess, config)
     resume, carried = None, TrainingState(guess, None, [])
     if loaded is not None:
         resume, guess, status = loaded
