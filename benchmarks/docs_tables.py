@@ -160,6 +160,7 @@ SWEEPS = "benchmarks/results/sweeps.json"
 TUNING = "benchmarks/results/tuning/tuning.json"
 TUNING_MPC = "benchmarks/results/tuning_mpc/tuning.json"
 TUNED_REPRODUCTION = "benchmarks/results/reproduce_tuned/results.json"
+OPTIMUM_SMOOTH = "benchmarks/results/optimum_smooth.json"
 GAUSS_NEWTON = "benchmarks/results/gauss_newton.json"
 TUNING_MPC_GRADIENT = "benchmarks/results/tuning_mpc_gradient.json"
 TUNING_MPC_GRADIENT_10S = "benchmarks/results/tuning_mpc_gradient_10s.json"
@@ -482,6 +483,26 @@ def _name(record) -> str:
     return f"{record['scenario'].replace('tracking1', 'tracking 1')}, {record['horizon']}"
 
 
+def _peer_scaling(records) -> str:
+    """How each solver's iteration grows with N, per problem, and the range of the iteration ratio."""
+    def theirs(record):
+        return record["diffilqrax"]["iteration_derived_median_s"]
+
+    ratios = [theirs(r) / r["ours"]["iteration"]["median_s"] for r in records]
+    parts = []
+    for scenario in dict.fromkeys(r["scenario"] for r in records):
+        runs = sorted((r for r in records if r["scenario"] == scenario), key=lambda r: r["horizon"])
+        low, high = runs[0], runs[-1]
+        growth = theirs(high) / theirs(low) / (high["horizon"] / low["horizon"])
+        how = ("less than linearly" if growth < 0.8 else "more than linearly" if growth > 1.25
+               else "about linearly")
+        parts.append(f"{how} on {_name(low).split(',')[0]} ({sig(1e3 * theirs(low))} to "
+                     f"{sig(1e3 * theirs(high))} ms from N = {low['horizon']} to {high['horizon']})")
+    return (f"Per iteration ours is {ratio(min(ratios))} to {ratio(max(ratios))} faster; diffilqrax's "
+            f"iteration grows {' and '.join(parts)} "
+            "(`peers.comparison[].diffilqrax.iteration_derived_median_s`).")
+
+
 def performance_peers() -> str:
     data = load(PEERS)
     rows, estimates = [], []
@@ -515,6 +536,7 @@ def performance_peers() -> str:
            "in the same alternating rounds (`equal_cost`)" if _how(estimates) == "timed" else
            "the iterations its cost history needs to reach it times its time per iteration within its solve "
            "(an estimate: this file predates the timed capped solves)")
+    lines += ["", _peer_scaling(data["peers"]["comparison"])]
     lines += [
         "",
         "diffilqrax's iteration is the median of its solve capped at 2 iterations minus capped at 1 "
@@ -1361,6 +1383,44 @@ def mpc_targets() -> str:
     lines += ["", f"Source: `{MPC}` (`mpc.targets.<name>.mpc`, `.offline`, `.mpc_flight`, `.timing`, "
               f"`mpc.latency`). Run: {run_of(load(MPC))}."]
     return "\n".join(lines)
+
+
+def solver_smooth() -> str:
+    """docs/solver.md's smooth design: per problem its perturbations, statuses and distance to the box
+    design; the closed-loop objective's central differences against its gradient, smooth and box."""
+    data = load(OPTIMUM_SMOOTH)
+    rows = []
+    for name, record in data["smooth"].items():
+        moved = record["perturbations"].values()
+        tiny = [v for k, v in record["perturbations"].items() if k.endswith(("1ulp", "1e-12"))]
+        statuses = sorted({v["status"] for v in moved})
+        residuals = [v["kkt_residual"] for v in moved]
+        against = "; ".join(f"b {b}: {v['J_relative_difference']:.1e} ({v['status']})"
+                            for b, v in record["against_box_design"].items())
+        rows.append([name, record["sharpness"],
+                     f"{max(abs(v['J_relative_difference']) for v in moved):.1e}",
+                     f"{max(abs(v['J_relative_difference']) for v in tiny):.1e}",
+                     f"{', '.join(statuses)}; {min(residuals):.0e} to {max(residuals):.0e}", against])
+    lines = table(["problem (3 s)", "b", "largest \\|dJ\\| / J, 12 perturbations",
+                   "of them 1 ulp and 1e-12", "their status; KKT residual", "J against the box design"], rows)
+    for label in ("smooth", "box"):
+        key = "finite_differences" if label == "smooth" else "finite_differences_box"
+        if key not in data:
+            continue
+        fd = data[key][label]
+        steps = ", ".join(f"{r['step']:g}: {_relative(r['relative_difference'])}" for r in fd["steps"])
+        lines += ["", f"Central differences of the closed-loop objective ({label} design"
+                  + (f", b = {fd['sharpness']}" if fd["sharpness"] else "") + f"; `{key}.{label}`): "
+                  "gradient along a random unit direction of the log-weights "
+                  f"{_relative(fd['gradient_along_direction'])}; "
+                  f"relative difference per step {steps}."]
+    lines += ["", source([(OPTIMUM_SMOOTH, "`smooth.<problem>.perturbations`, `.against_box_design`, "
+                           "`finite_differences*`")], data)]
+    return "\n".join(lines)
+
+
+def _relative(value) -> str:
+    return "NaN" if value is None else f"{value:.2g}"
 
 
 # --- the documents ---------------------------------------------------------------------------------
