@@ -17,6 +17,7 @@ tests/test_docs_tables.py runs the check.
 from __future__ import annotations
 
 import argparse
+import collections
 import csv
 import json
 import math
@@ -161,6 +162,7 @@ TUNING = "benchmarks/results/tuning/tuning.json"
 TUNING_MPC = "benchmarks/results/tuning_mpc/tuning.json"
 TUNED_REPRODUCTION = "benchmarks/results/reproduce_tuned/results.json"
 OPTIMUM_SMOOTH = "benchmarks/results/optimum_smooth.json"
+REDESIGN = "benchmarks/results/montecarlo_redesign/montecarlo.json"
 GAUSS_NEWTON = "benchmarks/results/gauss_newton.json"
 TUNING_MPC_GRADIENT = "benchmarks/results/tuning_mpc_gradient.json"
 TUNING_MPC_GRADIENT_10S = "benchmarks/results/tuning_mpc_gradient_10s.json"
@@ -1031,6 +1033,40 @@ def reproduce_timing() -> str:
 # --- studies ---------------------------------------------------------------------------------------
 
 
+def montecarlo_redesign() -> str:
+    """docs/montecarlo.md's redesign sweep at 2 runs per mass: its stages, solves and the 700-run estimate."""
+    data = load(REDESIGN)
+    timing, design, solves = data["timing_s"], data["design"], data["solves"]
+    iterations = solves["iterations"]
+    runs = data["settings"]["num_runs"]
+    scale = 700 / runs
+    rows = [
+        [f"designs ({design['solved']} of {design['designs']} masses solved, "
+         f"{data['settings']['design_chains']} chains; `timing_s.design`)", f"{timing['design']:.1f} s",
+         f"{timing['design']:.0f} s"],
+        ["compile (`timing_s.compile`)", f"{timing['compile']:.1f} s", f"{timing['compile']:.0f} s"],
+        ["solving and flying the runs (`timing_s.simulate`)", f"{timing['simulate']:.1f} s",
+         f"about {timing['simulate'] * scale:.0f} s"],
+        ["whole sweep (`timing_s.total`)", f"{timing['total']:.1f} s",
+         f"about {timing['total'] + timing['simulate'] * (scale - 1):.0f} s"],
+    ]
+    lines = table(["", f"{runs} runs, measured", "700 runs, the flying scaled by " + f"{scale:g}"], rows)
+    statuses = ", ".join(f"{v} {k}" for k, v in solves["statuses"].items())
+    lines += [
+        "",
+        f"The solves (`solves`): {solves['solved']} of {solves['runs']} runs solved ({statuses}), "
+        f"{iterations['total']} iterations (mean {iterations['mean']:.1f}, median {iterations['median']:g}, "
+        f"max {iterations['max']}), {iterations['at_cap']} at the cap; {solves['not_solved']} runs not "
+        "solved "
+        "(payloads above the hover limit), flown by the heaviest feasible design. That is "
+        f"{timing['simulate'] / iterations['total']:.3f} s of wall clock per iteration on the "
+        f"{data['settings']['devices']} devices, flights and rollouts included.",
+        "",
+        source([(REDESIGN, "the keys named")], data),
+    ]
+    return "\n".join(lines)
+
+
 def montecarlo_sweeps() -> str:
     data = load(SWEEPS)
     s = data["sweeps"]
@@ -1393,34 +1429,43 @@ def solver_smooth() -> str:
     for name, record in data["smooth"].items():
         moved = record["perturbations"].values()
         tiny = [v for k, v in record["perturbations"].items() if k.endswith(("1ulp", "1e-12"))]
-        statuses = sorted({v["status"] for v in moved})
+        statuses = [f"{n} {status}" for status, n in
+                    sorted(collections.Counter(v["status"] for v in moved).items())]
         residuals = [v["kkt_residual"] for v in moved]
         against = "; ".join(f"b {b}: {v['J_relative_difference']:.1e} ({v['status']})"
                             for b, v in record["against_box_design"].items())
-        rows.append([name, record["sharpness"],
+        rows.append([name, f"{record['sharpness']:g}" if isinstance(record["sharpness"], float)
+                     else record["sharpness"],
                      f"{max(abs(v['J_relative_difference']) for v in moved):.1e}",
                      f"{max(abs(v['J_relative_difference']) for v in tiny):.1e}",
                      f"{', '.join(statuses)}; {min(residuals):.0e} to {max(residuals):.0e}", against])
     lines = table(["problem (3 s)", "b", "largest \\|dJ\\| / J, 12 perturbations",
                    "of them 1 ulp and 1e-12", "their status; KKT residual", "J against the box design"], rows)
-    for label in ("smooth", "box"):
-        key = "finite_differences" if label == "smooth" else "finite_differences_box"
-        if key not in data:
-            continue
-        fd = data[key][label]
-        steps = ", ".join(f"{r['step']:g}: {_relative(r['relative_difference'])}" for r in fd["steps"])
-        lines += ["", f"Central differences of the closed-loop objective ({label} design"
-                  + (f", b = {fd['sharpness']}" if fd["sharpness"] else "") + f"; `{key}.{label}`): "
-                  "gradient along a random unit direction of the log-weights "
-                  f"{_relative(fd['gradient_along_direction'])}; "
-                  f"relative difference per step {steps}."]
+    runs = {label: data[key][label] for label, key in (("smooth", "finite_differences"),
+                                                         ("box", "finite_differences_box")) if key in data}
+    if runs:
+        steps = [r["step"] for r in next(iter(runs.values()))["steps"]]
+        header = ["step (log-weight units)"]
+        for label, fd in runs.items():
+            name = f"{label}" + (f" (b = {fd['sharpness']})" if fd["sharpness"] else "")
+            header += [f"{name}, from the LQR guess", f"{name}, warm-started"]
+        rows = [[f"{h:g}"] + [cell for fd in runs.values() for cell in
+                              (_relative(fd["steps"][i]["relative_difference"]),
+                               _relative(fd["steps"][i].get("relative_difference_warm")))]
+                for i, h in enumerate(steps)]
+        lines += ["", "The central differences D of the closed-loop objective (the hover, "
+                  "one 330 kg plant) along a random unit direction of the log-weights (gradient: "
+                  + ", ".join(f"{label} {fd['gradient_along_direction']:.7g} ({fd.get('status', '-')})"
+                              for label, fd in runs.items())
+                  + "), |D - gradient| / |gradient| per step (`finite_differences*.steps[]`):", ""]
+        lines += table(header, rows)
     lines += ["", source([(OPTIMUM_SMOOTH, "`smooth.<problem>.perturbations`, `.against_box_design`, "
                            "`finite_differences*`")], data)]
     return "\n".join(lines)
 
 
 def _relative(value) -> str:
-    return "NaN" if value is None else f"{value:.2g}"
+    return "NaN" if value is None else f"{value:.1e}"
 
 
 # --- the documents ---------------------------------------------------------------------------------
@@ -1447,6 +1492,7 @@ BLOCKS = (
     Block("docs/performance.md", "spread", performance_spread),
     Block("docs/montecarlo.md", "sweeps", montecarlo_sweeps),
     Block("docs/montecarlo.md", "experiments", montecarlo_experiments),
+    Block("docs/montecarlo.md", "redesign", montecarlo_redesign),
     Block("docs/reproduce.md", "results", reproduce_results),
     Block("docs/reproduce.md", "timing", reproduce_timing),
     Block("docs/tuning.md", "gauss-newton", tuning_gauss_newton),
@@ -1455,6 +1501,7 @@ BLOCKS = (
           lambda: tuning_gradient("benchmarks/results/gradient_tracking_tuned.json")),
     Block("docs/tuning.md", "default-run", tuning_default_run),
     Block("docs/tuning.md", "heldout", tuning_heldout),
+    Block("docs/solver.md", "smooth", solver_smooth),
     Block("docs/tuning.md", "tuned-reproduction", tuning_reproduction),
     Block("docs/tuning.md", "heldout-mpc", lambda: tuning_heldout(TUNING_MPC)),
     Block("docs/tuning.md", "mpc-gradient", tuning_mpc_gradient),
