@@ -1067,6 +1067,21 @@ def montecarlo_redesign() -> str:
     return "\n".join(lines)
 
 
+def montecarlo_per_mass() -> str:
+    """docs/montecarlo.md's per-mass sweep of record: the committed reproduction's, its stages and designs."""
+    data = load(REPRODUCE_FILES[1])
+    timing, design = data["timing_s"], data["design"]
+    iterations = design["iterations"]
+    statuses = ", ".join(f"{v} {k}" for k, v in design["statuses"].items())
+    return (f"The committed reproduction's per-mass sweep ({data['settings']['num_runs']} runs, "
+            f"{data['settings']['devices']} devices; `{REPRODUCE_FILES[1]}`): whole sweep "
+            f"{timing['total']:.1f} s (`timing_s.total`), designs {timing['design']:.1f} s, compile "
+            f"{timing['compile']:.1f} s (of it the designs' {timing['design_compile']:.1f} s), flying "
+            f"{timing['simulate']:.1f} s; {design['designs']} designs ({statuses}), iterations mean "
+            f"{iterations['mean']:.1f}, median {iterations['median']:g}, max {iterations['max']} (`design`). "
+            f"Run: {run_of(data)}.")
+
+
 def montecarlo_sweeps() -> str:
     data = load(SWEEPS)
     s = data["sweeps"]
@@ -1493,6 +1508,7 @@ BLOCKS = (
     Block("docs/montecarlo.md", "sweeps", montecarlo_sweeps),
     Block("docs/montecarlo.md", "experiments", montecarlo_experiments),
     Block("docs/montecarlo.md", "redesign", montecarlo_redesign),
+    Block("docs/montecarlo.md", "per-mass", montecarlo_per_mass),
     Block("docs/reproduce.md", "results", reproduce_results),
     Block("docs/reproduce.md", "timing", reproduce_timing),
     Block("docs/tuning.md", "gauss-newton", tuning_gauss_newton),
