@@ -126,6 +126,13 @@ def test_bad_settings_are_refused_with_name_and_value():
             design(problem, ilqr.ILQRConfig(ts=0.1), initial=problem.control_ref, smooth_limits=sharpness)
 
 
+def test_a_tuning_continuation_trains_at_its_last_sharpness():
+    # The continuation runs once for the first warm starts; the steps design at its last sharpness.
+    assert dataclasses.replace(tuning.QUICK, smooth_limits=(10.0, 30.0)).training_sharpness == 30.0
+    assert dataclasses.replace(tuning.QUICK, smooth_limits=30.0).training_sharpness == 30.0
+    assert tuning.QUICK.training_sharpness is None
+
+
 def _limited_hover():
     """The hover (0.6 s at Ts = 0.1 s) with the thrust angles limited to 0.3 of the LQR guess's largest,
     so that the box-limited design holds some of them at a limit; (problem, config, LQR guess)."""
