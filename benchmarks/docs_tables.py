@@ -162,6 +162,8 @@ TUNING = "benchmarks/results/tuning/tuning.json"
 TUNING_MPC = "benchmarks/results/tuning_mpc/tuning.json"
 TUNED_REPRODUCTION = "benchmarks/results/reproduce_tuned/results.json"
 OPTIMUM_SMOOTH = "benchmarks/results/optimum_smooth.json"
+TUNING_BOX_3S = "benchmarks/results/tuning_hover3s_box/tuning.json"
+TUNING_SMOOTH_3S = "benchmarks/results/tuning_hover3s_smooth/tuning.json"
 REDESIGN = "benchmarks/results/montecarlo_redesign/montecarlo.json"
 GAUSS_NEWTON = "benchmarks/results/gauss_newton.json"
 TUNING_MPC_GRADIENT = "benchmarks/results/tuning_mpc_gradient.json"
@@ -1225,6 +1227,36 @@ def tuning_reproduction() -> str:
     return "\n".join(lines)
 
 
+def tuning_smooth() -> str:
+    """docs/tuning.md's small tuning with box-limited and smooth designs, side by side."""
+    runs = {label: load(path)
+            for label, path in (("box limits", TUNING_BOX_3S), ("smooth (10, 30)", TUNING_SMOOTH_3S))}
+    rows = []
+    for label, data in runs.items():
+        steps = [h for h in data["history"] if not h["skipped"]]
+        statuses = [s for step in data["design_status_per_step"] for attempt in step for s in attempt]
+        exact = sum(s.startswith("converged") for s in statuses)
+        total = data["heldout"]["total"]
+        cases = [v for k, v in data["heldout"].items() if k != "total"]
+        best = min(h["objective"] for h in steps)
+        rows.append([label, f"{sig(steps[0]['objective'], 6)} -> {sig(best, 6)}",
+                     f"{exact} of {len(statuses)}",
+                     f"{sig(total['paper'], 6)} -> {sig(total['tuned'], 6)} "
+                     f"({100 * (total['tuned'] / total['paper'] - 1):+.0f} %), lower on "
+                     f"{sum(v['tuned'] < v['paper'] for v in cases)} of {len(cases)}",
+                     f"{data['timing_s']['per_step_after_first']:.1f} s",
+                     f"{data['timing_s']['total']:.0f} s"])
+    lines = table(["designs", "training objective (`history[].objective`)",
+                   "exact gradients (`design_status_per_step`)",
+                   "held-out total, paper's -> tuned (`heldout`)",
+                   "a step after the first (`timing_s.per_step_after_first`)",
+                   "wall clock (`timing_s.total`)"],
+                  rows)
+    lines += ["", source([(TUNING_BOX_3S, "the keys named")], runs["box limits"]),
+              source([(TUNING_SMOOTH_3S, "the same")], runs["smooth (10, 30)"])]
+    return "\n".join(lines)
+
+
 def tuning_gauss_newton() -> str:
     """docs/tuning.md's Gauss-Newton direction beside the exact gradient, per scenario, and its run."""
     data = load(GAUSS_NEWTON)
@@ -1519,6 +1551,7 @@ BLOCKS = (
     Block("docs/tuning.md", "heldout", tuning_heldout),
     Block("docs/solver.md", "smooth", solver_smooth),
     Block("docs/tuning.md", "tuned-reproduction", tuning_reproduction),
+    Block("docs/tuning.md", "smooth", tuning_smooth),
     Block("docs/tuning.md", "heldout-mpc", lambda: tuning_heldout(TUNING_MPC)),
     Block("docs/tuning.md", "mpc-gradient", tuning_mpc_gradient),
     Block("docs/mpc.md", "targets", mpc_targets),
