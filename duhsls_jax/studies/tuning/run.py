@@ -160,12 +160,6 @@ class TuningConfig:
         horizon_steps(self.duration, self.ts, at_least=2)
         if self.smooth_limits is not None:
             sharpness_stages(self.smooth_limits)
-
-    @property
-    def training_sharpness(self) -> float | None:
-        """The training steps' smooth_limits: the continuation's last sharpness (each step is warm-started
-        from the designs before it; the continuation runs once, for the first warm starts), or None."""
-        return None if self.smooth_limits is None else sharpness_stages(self.smooth_limits)[-1]
         for name in ("scenarios", "heldout_scenarios"):
             unknown = [n for n in getattr(self, name) if n not in scenarios.SCENARIOS]
             if unknown or not self.scenarios:
@@ -177,6 +171,12 @@ class TuningConfig:
             repeated = [v for i, v in enumerate(values) if v in values[:i]]
             if repeated:
                 raise ValueError(f"{name} = {values!r} repeat {repeated[0]!r}: give each once")
+
+    @property
+    def training_sharpness(self) -> float | None:
+        """The training steps' smooth_limits: the continuation's last sharpness (each step is warm-started
+        from the designs before it; the continuation runs once, for the first warm starts), or None."""
+        return None if self.smooth_limits is None else sharpness_stages(self.smooth_limits)[-1]
 
     def solver(self) -> ilqr.ILQRConfig:
         """The iLQR settings of the designs ("unrolled": `unrolled_iterations` of them)."""
