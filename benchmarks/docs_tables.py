@@ -1059,8 +1059,7 @@ def montecarlo_redesign() -> str:
         f"The solves (`solves`): {solves['solved']} of {solves['runs']} runs solved ({statuses}), "
         f"{iterations['total']} iterations (mean {iterations['mean']:.1f}, median {iterations['median']:g}, "
         f"max {iterations['max']}), {iterations['at_cap']} at the cap; {solves['not_solved']} runs not "
-        "solved "
-        "(payloads above the hover limit), flown by the heaviest feasible design. That is "
+        "solved (payloads above the hover limit), flown by the heaviest feasible design. That is "
         f"{timing['simulate'] / iterations['total']:.3f} s of wall clock per iteration on the "
         f"{data['settings']['devices']} devices, flights and rollouts included.",
         "",
