@@ -173,8 +173,9 @@ def test_the_smooth_design_tends_to_the_box_one():
     gaps = []
     for b in (1e2, 1e3, 1e4):
         d = jitted(problem, config, initial=guess, smooth_limits=b)
-        # The solve converges; from b = 1e3 its polished KKT residual is above the gradient's tolerance.
-        assert int(d.status) in (ilqr.SolverStatus.CONVERGED, ilqr.SolverStatus.UNVERIFIED)
+        # A verified optimum at every sharpness (the smooth design's longer polish: SMOOTH_POLISH_STEPS).
+        assert int(d.status) == ilqr.SolverStatus.CONVERGED
+        assert float(d.kkt_residual) <= kkt.kkt_tolerance(jnp.float64)
         gaps.append(float(jnp.max(jnp.abs(d.controls - box.controls) / span[None])))
         cost = float(trajectory_cost(problem, d.states, d.controls))
         print(f"b {b:g}: control gap {gaps[-1]:.2e} of the range, J {cost:.12g}, "
