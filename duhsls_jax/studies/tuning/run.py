@@ -480,13 +480,12 @@ def _load_checkpoint(folder: run_folder.RunFolder, template: OptimiserState, rec
     return state, guess, data["solver_status"]
 
 
-def _continued_guess(problems, guess, config: TuningConfig):
+def _continued_guess(problems, guess, solver: ilqr.ILQRConfig, smooth_limits: tuple):
     """The training's first warm starts with a continuation in the sharpness: each scenario's smooth
     design through all its stages from the LQR guess, at the paper's weights (the steps then design at the
     last sharpness alone, each from the one before: `TuningConfig.training_sharpness`)."""
-    solver = dataclasses.replace(config.solver(), differentiable=False)
     designs = [_design_jit(p, solver, "implicit", initial=jax.tree.map(lambda a: a[i], guess),
-                           smooth_limits=config.smooth_limits) for i, p in enumerate(problems)]
+                           smooth_limits=smooth_limits) for i, p in enumerate(problems)]
     return stack_trees([ilqr.InitialGuess.from_solution(d) for d in designs])
 
 
@@ -615,7 +614,7 @@ def _tune(config: TuningConfig, out: Path, progress, overwrite: bool, recompute_
     template = OptimiserState(0, initial, optimizer_state, initial, math.inf, 0, (), False)
     loaded = None if overwrite else _load_checkpoint(folder, template, recompute_corrupt, guess is not None)
     if loaded is None and isinstance(config.smooth_limits, tuple):
-        guess = _continued_guess(problems, guess, config)
+        guess = _continued_guess(problems, guess, guess_solver, config.smooth_limits)
     resume, carried = None, TrainingState(guess, None, [])
     if loaded is not None:
         resume, guess, status = loaded
