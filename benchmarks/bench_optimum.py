@@ -168,8 +168,11 @@ def _timed(call):
     return out, time.perf_counter() - start
 
 
-def _contexts(problems, guesses, config, log) -> dict:
-    """Every calling context of the module doc, on every scenario (one compile per context)."""
+def _contexts(problems, guesses, config, log, results: dict, save) -> dict:
+    """Every calling context of the module doc, on every scenario (one compile per context).
+
+    Fills `results` one scenario at a time, calling `save()` after each.
+    """
     vmap_design = jax.jit(jax.vmap(lambda p, g: design(p, config, initial=g)))
 
     def traced(problem, guess, log_weights, m3, x0):
@@ -181,7 +184,6 @@ def _contexts(problems, guesses, config, log) -> dict:
         return trajectory_cost(p, d.states, d.controls), d
 
     value_and_grad = jax.jit(jax.value_and_grad(cost, argnums=(0, 1, 2), has_aux=True))
-    results = {}
     for name, problem in problems.items():
         guess = guesses[name]
         inputs = _inputs(problem)
@@ -214,6 +216,7 @@ def _contexts(problems, guesses, config, log) -> dict:
         worst = max(abs(v["J_relative_difference"]) for v in perturbations.values())
         spread = max(abs(results[name][c]["J_relative_difference"]) for c in calls)
         log(f"{name}: contexts' largest |dJ|/J {spread:.2e}; perturbations' {worst:.2e}")
+        save()
     return results
 
 
@@ -417,7 +420,13 @@ def main(argv=None) -> dict:
         "load_average_before": os.getloadavg(),
     }
     first, guess = problems[names[0]], guesses[names[0]]
-    parts = (("contexts", lambda: _contexts(problems, guesses, config, log)),
+    def save():
+        payload["load_average_after"] = os.getloadavg()
+        payload["wall_s"] = time.perf_counter() - start
+        write_json(args.output, payload, started, command=command)
+
+    parts = (("contexts", lambda: _contexts(problems, guesses, config, log, payload.setdefault("contexts", {}),
+                                            save)),
              ("smooth", lambda: _smooth(problems, guesses, config, sharpness, log)),
              ("finite_differences", lambda: _finite_differences(first, config, sharpness[0], log)),
              ("parting", lambda: _parting(first, guess, config, log)),
@@ -432,9 +441,7 @@ def main(argv=None) -> dict:
         if key not in wanted:
             continue
         payload[key] = part()
-        payload["load_average_after"] = os.getloadavg()
-        payload["wall_s"] = time.perf_counter() - start
-        write_json(args.output, payload, started, command=command)
+        save()
         log(f"wrote {args.output} ({key})")
     return payload
 
