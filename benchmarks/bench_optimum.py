@@ -425,8 +425,8 @@ def main(argv=None) -> dict:
         payload["wall_s"] = time.perf_counter() - start
         write_json(args.output, payload, started, command=command)
 
-    parts = (("contexts", lambda: _contexts(problems, guesses, config, log, payload.setdefault("contexts", {}),
-                                            save)),
+    contexts = payload.setdefault("contexts", {}) if "contexts" in args.parts else {}
+    parts = (("contexts", lambda: _contexts(problems, guesses, config, log, contexts, save)),
              ("smooth", lambda: _smooth(problems, guesses, config, sharpness, log)),
              ("finite_differences", lambda: _finite_differences(first, config, sharpness[0], log)),
              ("parting", lambda: _parting(first, guess, config, log)),

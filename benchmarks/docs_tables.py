@@ -1494,20 +1494,37 @@ def solver_smooth() -> str:
         header = ["step (log-weight units)"]
         for label, fd in runs.items():
             name = f"{label}" + (f" (b = {fd['sharpness']})" if fd["sharpness"] else "")
-            header += [f"{name}, from the LQR guess", f"{name}, warm-started"]
+            header += [f"{name}, from the LQR guess", f"{name}, warm-started",
+                       f"{name}, warm-started, extrapolated from h / 10 and h"]
         rows = [[f"{h:g}"] + [cell for fd in runs.values() for cell in
                               (_relative(fd["steps"][i]["relative_difference"]),
-                               _relative(fd["steps"][i].get("relative_difference_warm")))]
+                               _relative(fd["steps"][i].get("relative_difference_warm")),
+                               _extrapolated_error(fd, i))]
                 for i, h in enumerate(steps)]
         lines += ["", "The central differences D of the closed-loop objective (the hover, "
                   "one 330 kg plant) along a random unit direction of the log-weights (gradient: "
                   + ", ".join(f"{label} {fd['gradient_along_direction']:.7g} ({fd.get('status', '-')})"
                               for label, fd in runs.items())
-                  + "), |D - gradient| / |gradient| per step (`finite_differences*.steps[]`):", ""]
+                  + "), |D - gradient| / |gradient| per step (`finite_differences*.steps[]`); the "
+                  "extrapolated difference (100 D(h / 10) - D(h)) / 99 of the warm-started ones cancels "
+                  "the central difference's h^2 term:", ""]
         lines += table(header, rows)
     lines += ["", source([(OPTIMUM_SMOOTH, "`smooth.<problem>.perturbations`, `.against_box_design`, "
                            "`finite_differences*`")], data)]
     return "\n".join(lines)
+
+
+def _extrapolated_error(fd: dict, i: int) -> str:
+    """|R - gradient| / |gradient| of the Richardson extrapolation R of the warm-started central differences
+    at steps i - 1 and i (h / 10 and h), '-' for the first step."""
+    rows = fd["steps"]
+    if i == 0 or "central_difference_warm" not in rows[i]:
+        return "-"
+    ratio = (rows[i]["step"] / rows[i - 1]["step"]) ** 2
+    smaller, larger = rows[i - 1]["central_difference_warm"], rows[i]["central_difference_warm"]
+    extrapolated = (ratio * smaller - larger) / (ratio - 1)
+    slope = fd["gradient_along_direction"]
+    return _relative(abs(extrapolated - slope) / abs(slope))
 
 
 def _relative(value) -> str:
