@@ -27,6 +27,11 @@ design solved from the LQR guess, and warm-started at the unperturbed one).
 `active_set_polish` compares the design with `ILQRConfig(active_set_polish=True)`
 against the default one.
 
+`chattering` records the hover's thrust angles at a limit and how often they
+switch sign between the limits from one step to the next, and the spread of
+its perturbations (1 ulp and 1e-12), with the paper's R and R scaled
+(`R_SCALES`): what makes the hover's minima many.
+
 `parting` steps two solves of the hover (the traced inputs, and log Q[0, 0]
 one ulp up) one iteration at a time and records, per iteration, the largest
 control difference, the controls at a limit and the solver's decisions
@@ -69,7 +74,10 @@ PERTURBED = ("log_q00", "log_r22", "m3", "x0_0")  # the inputs perturbed (`_inpu
 EPSILONS = ("1ulp", 1e-12, 1e-9)
 FD_STEPS = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
 PARTS = ("contexts", "smooth", "finite_differences", "parting", "float32", "speed", "finite_differences_box",
-         "active_set_polish")
+         "active_set_polish", "chattering")
+# The control weights' variants of `_chattering`: R's diagonal scaled by these factors.
+R_SCALES = {"paper": (1.0, 1.0, 1.0, 1.0), "R x 1000": (1e3, 1e3, 1e3, 1e3),
+            "thrust R x 0.01": (0.01, 0.01, 1.0, 1.0)}
 
 
 def _design_with_inputs(problem, guess, log_weights, m3, x0, config, sharpness=None):
@@ -322,6 +330,35 @@ def _active_set_polish(problems, guesses, config, log) -> dict:
     return results
 
 
+def _chattering(problem, config, log) -> dict:
+    """Why the hover has many minima: its thrust angles at a limit, how often they switch sign from one step
+    to the next, and the perturbations' spread, with R as the paper's and scaled (`R_SCALES`)."""
+    results = {}
+    for label, scale in R_SCALES.items():
+        p = problem._replace(weights=problem.weights._replace(R=problem.weights.R * jnp.asarray(scale)))
+        guess = ilqr.initial_guess(p, "lqr", config)
+        inputs = _inputs(p)
+        d = _TRACED(p, guess, *inputs, config)
+        base = _record(p, d)
+        signs, at_limit = np.sign(np.asarray(d.controls)[:, 2:]), base["clamped"][:, 2:]
+        switches = np.sum(at_limit[1:] & at_limit[:-1] & (signs[1:] != signs[:-1]), axis=0)
+        spread = {}
+        for input_name in PERTURBED:
+            for eps in EPSILONS[:2]:
+                moved = _perturbed(inputs, input_name, eps)
+                d = _TRACED(p, guess, *moved, config)
+                spread[f"{input_name}_{eps}"] = _compare(_record(_with_inputs(p, *moved), d), base)
+        worst = max(abs(v["J_relative_difference"]) for v in spread.values())
+        results[label] = {"R_scale": list(scale), "J": base["J"], "status": base["status"],
+                          "thrust_angles_at_a_limit": [int(n) for n in at_limit.sum(axis=0)],
+                          "sign_switches_at_the_limit": [int(n) for n in switches],
+                          "perturbations": spread, "largest_J_relative_difference": worst}
+        log(f"chattering, {label}: {results[label]['thrust_angles_at_a_limit']} thrust angles at a limit, "
+            f"{results[label]['sign_switches_at_the_limit']} sign switches between limits; perturbations' "
+            f"largest |dJ|/J {worst:.2e}")
+    return results
+
+
 def _speed(problem, guess, config, sharpness, repeats, log) -> dict:
     """Run time of the jitted box-limited and smooth designs (compiled already), median of `repeats`."""
     inputs = _inputs(problem)
@@ -434,7 +471,8 @@ def main(argv=None) -> dict:
              ("speed", lambda: _speed(first, guess, config, sharpness[0], args.repeats, log)),
              ("finite_differences_box",
               lambda: _finite_differences(first, config, sharpness[0], log, ("box",))),
-             ("active_set_polish", lambda: _active_set_polish(problems, guesses, config, log)))
+             ("active_set_polish", lambda: _active_set_polish(problems, guesses, config, log)),
+             ("chattering", lambda: _chattering(problems["hover"], config, log)))
     start = time.perf_counter()
     wanted = [p.strip() for p in args.parts.split(",") if p.strip()]
     for key, part in parts:
