@@ -161,6 +161,9 @@ SWEEPS = "benchmarks/results/sweeps.json"
 TUNING = "benchmarks/results/tuning/tuning.json"
 TUNING_MPC = "benchmarks/results/tuning_mpc/tuning.json"
 TUNED_REPRODUCTION = "benchmarks/results/reproduce_tuned/results.json"
+OPTIMUM = "benchmarks/results/optimum.json"
+OPTIMUM_PAPER = "benchmarks/results/optimum_paper.json"
+OPTIMUM_CHATTERING = "benchmarks/results/optimum_chattering.json"
 OPTIMUM_SMOOTH = "benchmarks/results/optimum_smooth.json"
 TUNING_BOX_3S = "benchmarks/results/tuning_hover3s_box/tuning.json"
 TUNING_SMOOTH_3S = "benchmarks/results/tuning_hover3s_smooth/tuning.json"
@@ -1467,6 +1470,57 @@ def mpc_targets() -> str:
     return "\n".join(lines)
 
 
+def solver_contexts(path: str) -> str:
+    """docs/solver.md's calling contexts: per problem the spread of J and of the active set over the contexts
+    (against the eager design) and over the perturbations (against the traced design)."""
+    data = load(path)
+    settings = data["settings"]
+    rows = []
+    for name, record in data["contexts"].items():
+        contexts = {c: v for c, v in record.items() if c != "perturbations"}
+        moved = record["perturbations"]
+        tiny = [v for k, v in moved.items() if k.endswith(("1ulp", "1e-12"))]
+        statuses = sorted({v["status"] for v in [*contexts.values(), *moved.values()]})
+        clamped = [v["clamped"] for v in [*contexts.values(), *moved.values()]]
+        rows.append([
+            name,
+            "; ".join(f"{c}: {v['J_relative_difference']:.1e} ({v['clamped_set_difference']})"
+                      for c, v in contexts.items() if c != "eager"),
+            f"{contexts['eager']['clamped']} ({min(clamped)} to {max(clamped)})",
+            f"{max(abs(v['J_relative_difference']) for v in moved.values()):.1e} "
+            f"({max(v['clamped_set_difference'] for v in moved.values())})",
+            f"{max(abs(v['J_relative_difference']) for v in tiny):.1e} "
+            f"({max(v['clamped_set_difference'] for v in tiny)})",
+            ", ".join(statuses)])
+    lines = table([f"problem ({settings['duration_s']:g} s, N = {settings['steps']})",
+                   "(J - J_eager) / J per context (controls whose clamping differs)",
+                   "controls at a limit, eager (all runs)",
+                   f"largest \\|dJ\\| / J, {len(moved)} perturbations (clamping differs)",
+                   "of them 1 ulp and 1e-12", "statuses"], rows)
+    lines += ["", source([(path, "`contexts.<problem>.<context>.J_relative_difference`, "
+                           "`.clamped_set_difference`, `contexts.<problem>.perturbations`")], data)]
+    return "\n".join(lines)
+
+
+def solver_chattering() -> str:
+    """docs/solver.md's hover minima: thrust angles at a limit, their sign switches, the perturbations'
+    spread, with R as the paper's and scaled."""
+    data = load(OPTIMUM_CHATTERING)
+    rows = [[label, " / ".join(f"{v:g}" for v in record["R_scale"]),
+             f"{record['J']:.7g} ({record['status']})",
+             " / ".join(str(n) for n in record["thrust_angles_at_a_limit"]),
+             " / ".join(str(n) for n in record["sign_switches_at_the_limit"]),
+             f"{record['largest_J_relative_difference']:.1e}"]
+            for label, record in data["chattering"].items()]
+    steps = data["settings"]["steps"]
+    lines = table([f"hover ({data['settings']['duration_s']:g} s, N = {steps})", "R scaled by (T1 / T2 / "
+                   "thrust angles)", "J", "thrust angles at a limit (1 / 2)",
+                   "of them switching sign from the step before (1 / 2)",
+                   "largest \\|dJ\\| / J, 1 ulp and 1e-12 perturbations"], rows)
+    lines += ["", source([(OPTIMUM_CHATTERING, "`chattering.<variant>`")], data)]
+    return "\n".join(lines)
+
+
 def solver_smooth() -> str:
     """docs/solver.md's smooth design: per problem its perturbations, statuses and distance to the box
     design; the closed-loop objective's central differences against its gradient, smooth and box."""
@@ -1565,6 +1619,9 @@ BLOCKS = (
           lambda: tuning_gradient("benchmarks/results/gradient_tracking_tuned.json")),
     Block("docs/tuning.md", "default-run", tuning_default_run),
     Block("docs/tuning.md", "heldout", tuning_heldout),
+    Block("docs/solver.md", "contexts", lambda: solver_contexts(OPTIMUM)),
+    Block("docs/solver.md", "contexts-paper", lambda: solver_contexts(OPTIMUM_PAPER)),
+    Block("docs/solver.md", "chattering", solver_chattering),
     Block("docs/solver.md", "smooth", solver_smooth),
     Block("docs/tuning.md", "tuned-reproduction", tuning_reproduction),
     Block("docs/tuning.md", "smooth", tuning_smooth),

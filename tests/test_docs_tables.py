@@ -70,3 +70,14 @@ def test_equal_cost_reads_the_timed_capped_solves_where_the_file_has_them():
     eq = docs_tables.equal_cost(record)
     assert eq == {"level": 5.2, "timed": True, "ours_iterations": 2, "theirs_iterations": 3, "ours_s": 1.5,
                   "theirs_s": 2.5}
+
+
+def test_extrapolated_difference_cancels_the_h_squared_term():
+    # D(h) = g + c h^2 exactly: the extrapolation from h / 10 and h recovers g; a kink (D off by a
+    # constant at the larger step only) is left visible.
+    g, c = 2.0, 3.0
+    steps = [{"step": h, "central_difference_warm": g + c * h**2} for h in (1e-3, 1e-2)]
+    assert docs_tables._extrapolated_error({"steps": steps, "gradient_along_direction": g}, 0) == "-"
+    assert float(docs_tables._extrapolated_error({"steps": steps, "gradient_along_direction": g}, 1)) < 1e-12
+    steps[1]["central_difference_warm"] += 0.5
+    assert float(docs_tables._extrapolated_error({"steps": steps, "gradient_along_direction": g}, 1)) > 1e-3
