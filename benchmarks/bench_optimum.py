@@ -64,6 +64,7 @@ from duhsls_jax.control.ilqr.gradient import design  # noqa: E402
 from duhsls_jax.control.ilqr.kkt import free_controls  # noqa: E402
 from duhsls_jax.control.ilqr.line_search import trajectory_cost  # noqa: E402
 from duhsls_jax.control.ilqr.solver import initial_loop, iteration  # noqa: E402
+from duhsls_jax.model.geometry import State  # noqa: E402
 from duhsls_jax.studies import scenarios  # noqa: E402
 from duhsls_jax.studies.tuning import LogWeights, ObjectiveCoefficients  # noqa: E402
 from duhsls_jax.studies.tuning.objective import objective_and_grad, objective_value  # noqa: E402
@@ -77,7 +78,7 @@ PARTS = ("contexts", "smooth", "finite_differences", "parting", "float32", "spee
          "active_set_polish", "chattering")
 # The control weights' variants of `_chattering`: R's diagonal scaled by these factors.
 R_SCALES = {"paper": (1.0, 1.0, 1.0, 1.0), "R x 1000": (1e3, 1e3, 1e3, 1e3),
-            "thrust R x 0.01": (0.01, 0.01, 1.0, 1.0)}
+            "thrust-angle R x 1e6": (1.0, 1.0, 1e6, 1e6), "thrust-angle R x 1e8": (1.0, 1.0, 1e8, 1e8)}
 
 
 def _design_with_inputs(problem, guess, log_weights, m3, x0, config, sharpness=None):
@@ -331,8 +332,9 @@ def _active_set_polish(problems, guesses, config, log) -> dict:
 
 
 def _chattering(problem, config, log) -> dict:
-    """Why the hover has many minima: its thrust angles at a limit, how often they switch sign from one step
-    to the next, and the perturbations' spread, with R as the paper's and scaled (`R_SCALES`)."""
+    """Why the hover has many minima: its thrust angles at a limit, how often they switch sign from one
+    step to the next, the vertical force P_i (cos eta_i - cos(lambda_i + eta_i)) they give up there (mean,
+    N), and the perturbations' spread, with R as the paper's and scaled (`R_SCALES`)."""
     results = {}
     for label, scale in R_SCALES.items():
         p = problem._replace(weights=problem.weights._replace(R=problem.weights.R * jnp.asarray(scale)))
@@ -342,6 +344,10 @@ def _chattering(problem, config, log) -> dict:
         base = _record(p, d)
         signs, at_limit = np.sign(np.asarray(d.controls)[:, 2:]), base["clamped"][:, 2:]
         switches = np.sum(at_limit[1:] & at_limit[:-1] & (signs[1:] != signs[:-1]), axis=0)
+        controls, states = np.asarray(d.controls), np.asarray(d.states)[:len(d.controls)]
+        pitch = states[:, [State.ETA1, State.ETA2]]  # the thrust's direction is lambda_i + eta_i (Eq. 7)
+        given_up = controls[:, :2] * (np.cos(pitch) - np.cos(controls[:, 2:] + pitch))
+        shed = np.where(at_limit, given_up, np.nan)  # the vertical force the thrust angle gives up, N
         spread = {}
         for input_name in PERTURBED:
             for eps in EPSILONS[:2]:
@@ -352,6 +358,8 @@ def _chattering(problem, config, log) -> dict:
         results[label] = {"R_scale": list(scale), "J": base["J"], "status": base["status"],
                           "thrust_angles_at_a_limit": [int(n) for n in at_limit.sum(axis=0)],
                           "sign_switches_at_the_limit": [int(n) for n in switches],
+                          "vertical_force_shed_at_the_limit_N": [
+                              float(np.nanmean(c)) if np.any(np.isfinite(c)) else None for c in shed.T],
                           "perturbations": spread, "largest_J_relative_difference": worst}
         log(f"chattering, {label}: {results[label]['thrust_angles_at_a_limit']} thrust angles at a limit, "
             f"{results[label]['sign_switches_at_the_limit']} sign switches between limits; perturbations' "
