@@ -1510,12 +1510,15 @@ def solver_chattering() -> str:
              f"{record['J']:.7g} ({record['status']})",
              " / ".join(str(n) for n in record["thrust_angles_at_a_limit"]),
              " / ".join(str(n) for n in record["sign_switches_at_the_limit"]),
+             " / ".join("-" if f is None else f"{f:.0f}"
+                        for f in record["vertical_force_shed_at_the_limit_N"]),
              f"{record['largest_J_relative_difference']:.1e}"]
             for label, record in data["chattering"].items()]
     steps = data["settings"]["steps"]
     lines = table([f"hover ({data['settings']['duration_s']:g} s, N = {steps})", "R scaled by (T1 / T2 / "
                    "thrust angles)", "J", "thrust angles at a limit (1 / 2)",
                    "of them switching sign from the step before (1 / 2)",
+                   "vertical force they give up there, mean, N (1 / 2)",
                    "largest \\|dJ\\| / J, 1 ulp and 1e-12 perturbations"], rows)
     lines += ["", source([(OPTIMUM_CHATTERING, "`chattering.<variant>`")], data)]
     return "\n".join(lines)
