@@ -24,6 +24,8 @@ central differences of the closed-loop tuning objective along the
 log-weights against its gradient for steps 1e-6 to 1e-2 (each perturbed
 design solved from the LQR guess, and warm-started at the unperturbed one).
 
+`contexts_smooth` is the same for the smooth design (the first `--sharpness`).
+
 `active_set_polish` compares the design with `ILQRConfig(active_set_polish=True)`
 against the default one.
 
@@ -74,8 +76,8 @@ from .common import RESULTS_DIR, machine_info, summary, write_json  # noqa: E402
 PERTURBED = ("log_q00", "log_r22", "m3", "x0_0")  # the inputs perturbed (`_inputs`)
 EPSILONS = ("1ulp", 1e-12, 1e-9)
 FD_STEPS = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
-PARTS = ("contexts", "smooth", "finite_differences", "parting", "float32", "speed", "finite_differences_box",
-         "active_set_polish", "chattering")
+PARTS = ("contexts", "contexts_smooth", "smooth", "finite_differences", "parting", "float32", "speed",
+         "finite_differences_box", "active_set_polish", "chattering")
 # The control weights' variants of `_chattering`: R's diagonal scaled by these factors.
 R_SCALES = {"paper": (1.0, 1.0, 1.0, 1.0), "R x 1000": (1e3, 1e3, 1e3, 1e3),
             "thrust-angle R x 1e6": (1.0, 1.0, 1e6, 1e6), "thrust-angle R x 1e8": (1.0, 1.0, 1e8, 1e8)}
@@ -177,19 +179,21 @@ def _timed(call):
     return out, time.perf_counter() - start
 
 
-def _contexts(problems, guesses, config, log, results: dict, save) -> dict:
+def _contexts(problems, guesses, config, log, results: dict, save, smooth_limits=None) -> dict:
     """Every calling context of the module doc, on every scenario (one compile per context).
 
-    Fills `results` one scenario at a time, calling `save()` after each.
+    Fills `results` one scenario at a time, calling `save()` after each. `smooth_limits`: the smooth
+    design's in every context (None: the box-limited design).
     """
-    vmap_design = jax.jit(jax.vmap(lambda p, g: design(p, config, initial=g)))
+    b = smooth_limits
+    vmap_design = jax.jit(jax.vmap(lambda p, g: design(p, config, initial=g, smooth_limits=b)))
 
     def traced(problem, guess, log_weights, m3, x0):
-        return _TRACED(problem, guess, log_weights, m3, x0, config)
+        return _TRACED(problem, guess, log_weights, m3, x0, config, b)
 
     def cost(log_weights, m3, x0, problem, guess):
         p = _with_inputs(problem, log_weights, m3, x0)
-        d = design(p, config, initial=guess)
+        d = design(p, config, initial=guess, smooth_limits=b)
         return trajectory_cost(p, d.states, d.controls), d
 
     value_and_grad = jax.jit(jax.value_and_grad(cost, argnums=(0, 1, 2), has_aux=True))
@@ -198,8 +202,8 @@ def _contexts(problems, guesses, config, log, results: dict, save) -> dict:
         inputs = _inputs(problem)
         rebuilt = _with_inputs(problem, *inputs)
         calls = {
-            "eager": (problem, lambda: design(problem, config, initial=guess)),
-            "jit": (problem, lambda: _JIT_DESIGN(problem, config, initial=guess)),
+            "eager": (problem, lambda: design(problem, config, initial=guess, smooth_limits=b)),
+            "jit": (problem, lambda: _JIT_DESIGN(problem, config, initial=guess, smooth_limits=b)),
             "vmap_of_one": (problem, lambda: jax.tree.map(lambda a: a[0], vmap_design(
                 jax.tree.map(lambda a: jnp.asarray(a)[None], problem),
                 jax.tree.map(lambda a: a[None], guess)))),
@@ -470,8 +474,12 @@ def main(argv=None) -> dict:
         payload["wall_s"] = time.perf_counter() - start
         write_json(args.output, payload, started, command=command)
 
-    contexts = payload.setdefault("contexts", {}) if "contexts" in args.parts else {}
-    parts = (("contexts", lambda: _contexts(problems, guesses, config, log, contexts, save)),
+    wanted = [p.strip() for p in args.parts.split(",") if p.strip()]
+    contexts = {key: payload.setdefault(key, {}) if key in wanted else {}
+                for key in ("contexts", "contexts_smooth")}
+    parts = (("contexts", lambda: _contexts(problems, guesses, config, log, contexts["contexts"], save)),
+             ("contexts_smooth", lambda: _contexts(problems, guesses, config, log,
+                                                   contexts["contexts_smooth"], save, sharpness[0])),
              ("smooth", lambda: _smooth(problems, guesses, config, sharpness, log)),
              ("finite_differences", lambda: _finite_differences(first, config, sharpness[0], log)),
              ("parting", lambda: _parting(first, guess, config, log)),
@@ -482,7 +490,6 @@ def main(argv=None) -> dict:
              ("active_set_polish", lambda: _active_set_polish(problems, guesses, config, log)),
              ("chattering", lambda: _chattering(problems["hover"], config, log)))
     start = time.perf_counter()
-    wanted = [p.strip() for p in args.parts.split(",") if p.strip()]
     for key, part in parts:
         if key not in wanted:
             continue
