@@ -165,6 +165,7 @@ OPTIMUM = "benchmarks/results/optimum.json"
 OPTIMUM_PAPER = "benchmarks/results/optimum_paper.json"
 OPTIMUM_CHATTERING = "benchmarks/results/optimum_chattering.json"
 OPTIMUM_SMOOTH = "benchmarks/results/optimum_smooth.json"
+OPTIMUM_CONTEXTS_SMOOTH = "benchmarks/results/optimum_contexts_smooth.json"
 TUNING_BOX_3S = "benchmarks/results/tuning_hover3s_box/tuning.json"
 TUNING_SMOOTH_3S = "benchmarks/results/tuning_hover3s_smooth/tuning.json"
 REDESIGN = "benchmarks/results/montecarlo_redesign/montecarlo.json"
@@ -1470,13 +1471,15 @@ def mpc_targets() -> str:
     return "\n".join(lines)
 
 
-def solver_contexts(path: str) -> str:
+def solver_contexts(path: str, key: str = "contexts") -> str:
     """docs/solver.md's calling contexts: per problem the spread of J and of the active set over the contexts
-    (against the eager design) and over the perturbations (against the traced design)."""
+    (against the eager design) and over the perturbations (against the traced design); `key`
+    "contexts_smooth" for the smooth design's."""
     data = load(path)
     settings = data["settings"]
+    design_name = f"smooth b = {settings['sharpness'][0]}, " if key == "contexts_smooth" else ""
     rows = []
-    for name, record in data["contexts"].items():
+    for name, record in data[key].items():
         contexts = {c: v for c, v in record.items() if c != "perturbations"}
         moved = record["perturbations"]
         tiny = [v for k, v in moved.items() if k.endswith(("1ulp", "1e-12"))]
@@ -1492,13 +1495,13 @@ def solver_contexts(path: str) -> str:
             f"{max(abs(v['J_relative_difference']) for v in tiny):.1e} "
             f"({max(v['clamped_set_difference'] for v in tiny)})",
             ", ".join(statuses)])
-    lines = table([f"problem ({settings['duration_s']:g} s, N = {settings['steps']})",
+    lines = table([f"problem ({design_name}{settings['duration_s']:g} s, N = {settings['steps']})",
                    "(J - J_eager) / J per context (controls whose clamping differs)",
                    "controls at a limit, eager (all runs)",
                    f"largest \\|dJ\\| / J, {len(moved)} perturbations (clamping differs)",
                    "of them 1 ulp and 1e-12", "statuses"], rows)
-    lines += ["", source([(path, "`contexts.<problem>.<context>.J_relative_difference`, "
-                           "`.clamped_set_difference`, `contexts.<problem>.perturbations`")], data)]
+    lines += ["", source([(path, f"`{key}.<problem>.<context>.J_relative_difference`, "
+                           f"`.clamped_set_difference`, `{key}.<problem>.perturbations`")], data)]
     return "\n".join(lines)
 
 
@@ -1625,6 +1628,8 @@ BLOCKS = (
     Block("docs/solver.md", "contexts", lambda: solver_contexts(OPTIMUM)),
     Block("docs/solver.md", "contexts-paper", lambda: solver_contexts(OPTIMUM_PAPER)),
     Block("docs/solver.md", "chattering", solver_chattering),
+    Block("docs/solver.md", "contexts-smooth",
+          lambda: solver_contexts(OPTIMUM_CONTEXTS_SMOOTH, "contexts_smooth")),
     Block("docs/solver.md", "smooth", solver_smooth),
     Block("docs/tuning.md", "tuned-reproduction", tuning_reproduction),
     Block("docs/tuning.md", "smooth", tuning_smooth),
