@@ -168,6 +168,8 @@ OPTIMUM_SMOOTH = "benchmarks/results/optimum_smooth.json"
 OPTIMUM_CONTEXTS_SMOOTH = "benchmarks/results/optimum_contexts_smooth.json"
 TUNING_BOX_3S = "benchmarks/results/tuning_hover3s_box/tuning.json"
 TUNING_SMOOTH_3S = "benchmarks/results/tuning_hover3s_smooth/tuning.json"
+TUNING_BOX_10S = "benchmarks/results/tuning_hover10s_box/tuning.json"
+TUNING_SMOOTH_10S = "benchmarks/results/tuning_hover10s_smooth/tuning.json"
 REDESIGN = "benchmarks/results/montecarlo_redesign/montecarlo.json"
 GAUSS_NEWTON = "benchmarks/results/gauss_newton.json"
 TUNING_MPC_GRADIENT = "benchmarks/results/tuning_mpc_gradient.json"
@@ -1232,31 +1234,32 @@ def tuning_reproduction() -> str:
 
 def tuning_smooth() -> str:
     """docs/tuning.md's small tuning with box-limited and smooth designs, side by side."""
-    runs = {label: load(path)
-            for label, path in (("box limits", TUNING_BOX_3S), ("smooth (10, 30)", TUNING_SMOOTH_3S))}
+    paths = {("3 s", "box limits"): TUNING_BOX_3S, ("3 s", "smooth (10, 30)"): TUNING_SMOOTH_3S,
+             ("10 s", "box limits"): TUNING_BOX_10S, ("10 s", "smooth (10, 30)"): TUNING_SMOOTH_10S}
+    runs = {key: load(path) for key, path in paths.items()}
     rows = []
-    for label, data in runs.items():
+    for (_, label), data in runs.items():
         steps = [h for h in data["history"] if not h["skipped"]]
         statuses = [s for step in data["design_status_per_step"] for attempt in step for s in attempt]
         exact = sum(s.startswith("converged") for s in statuses)
         total = data["heldout"]["total"]
         cases = [v for k, v in data["heldout"].items() if k != "total"]
         best = min(h["objective"] for h in steps)
-        rows.append([label, f"{sig(steps[0]['objective'], 6)} -> {sig(best, 6)}",
+        rows.append([f"{data['settings']['duration']:g} s", label,
+                     f"{sig(steps[0]['objective'], 6)} -> {sig(best, 6)}",
                      f"{exact} of {len(statuses)}",
                      f"{sig(total['paper'], 6)} -> {sig(total['tuned'], 6)} "
                      f"({100 * (total['tuned'] / total['paper'] - 1):+.0f} %), lower on "
                      f"{sum(v['tuned'] < v['paper'] for v in cases)} of {len(cases)}",
                      f"{data['timing_s']['per_step_after_first']:.1f} s",
                      f"{data['timing_s']['total']:.0f} s"])
-    lines = table(["designs", "training objective (`history[].objective`)",
+    lines = table(["hover (`settings.duration`)", "designs", "training objective (`history[].objective`)",
                    "exact gradients (`design_status_per_step`)",
                    "held-out total, paper's -> tuned (`heldout`)",
                    "a step after the first (`timing_s.per_step_after_first`)",
                    "wall clock (`timing_s.total`)"],
                   rows)
-    lines += ["", source([(TUNING_BOX_3S, "the keys named")], runs["box limits"]),
-              source([(TUNING_SMOOTH_3S, "the same")], runs["smooth (10, 30)"])]
+    lines += [""] + [source([(paths[key], "the keys named")], data) for key, data in runs.items()]
     return "\n".join(lines)
 
 
