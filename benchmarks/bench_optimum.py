@@ -110,6 +110,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="parts to run, comma-separated (default all: %(default)s)")
     parser.add_argument("--output", type=Path, default=RESULTS_DIR / "optimum.json")
     args = parser.parse_args(argv)
+    unknown = sorted({p.strip() for p in args.parts.split(",") if p.strip()} - set(PARTS))
+    if unknown:
+        parser.error(f"--parts {args.parts!r}: unknown {', '.join(unknown)}; "
+                     f"the parts are {', '.join(PARTS)}")
     if args.paper:
         args.duration = 50.0
     return args
@@ -469,6 +473,7 @@ def main(argv=None) -> dict:
         "load_average_before": os.getloadavg(),
     }
     first, guess = problems[names[0]], guesses[names[0]]
+    hover = problems.get("hover") or scenarios.scenario_problem("hover", duration=args.duration, ts=args.ts)
     def save():
         payload["load_average_after"] = os.getloadavg()
         payload["wall_s"] = time.perf_counter() - start
@@ -488,7 +493,7 @@ def main(argv=None) -> dict:
              ("finite_differences_box",
               lambda: _finite_differences(first, config, sharpness[0], log, ("box",))),
              ("active_set_polish", lambda: _active_set_polish(problems, guesses, config, log)),
-             ("chattering", lambda: _chattering(problems["hover"], config, log)))
+             ("chattering", lambda: _chattering(hover, config, log)))
     start = time.perf_counter()
     for key, part in parts:
         if key not in wanted:

@@ -59,6 +59,17 @@ def test_options_devices_name_and_opt_in_sections():
     assert parse_args(["--sections", "sweeps", "--sweeps-paper"]).sweeps_paper
 
 
+def test_the_optimum_benchmark_refuses_an_unknown_part(capsys):
+    from benchmarks.bench_optimum import PARTS, parse_args
+
+    assert parse_args(["--parts", "chattering", "--paper"]).duration == 50.0
+    with pytest.raises(SystemExit) as refused:
+        parse_args(["--parts", "contexts,chatter"])
+    assert refused.value.code == 2
+    message = capsys.readouterr().err
+    assert "unknown chatter" in message and all(part in message for part in PARTS)
+
+
 def test_batch_solve_map_option():
     from benchmarks.__main__ import parse_args
 
