@@ -161,6 +161,18 @@ def _perturbed(inputs, name, eps):
     return log_weights, m3, x0
 
 
+def _perturbations(problem, inputs, design_of, reference: dict, epsilons=EPSILONS) -> dict:
+    """Each `PERTURBED` input moved by each of `epsilons`, designed by `design_of(moved inputs)`, against
+    `reference` (`_compare`), keyed '<input>_<eps>'."""
+    out = {}
+    for input_name in PERTURBED:
+        for eps in epsilons:
+            moved = _perturbed(inputs, input_name, eps)
+            out[f"{input_name}_{eps}"] = _compare(_record(_with_inputs(problem, *moved), design_of(moved)),
+                                                  reference)
+    return out
+
+
 def _record(problem, d) -> dict:
     J = trajectory_cost(problem, d.states, d.controls)
     return {"J": float(J), "clamped": np.asarray(~free_controls(problem, d.controls)),
@@ -222,13 +234,8 @@ def _contexts(problems, guesses, config, log, results: dict, save, smooth_limits
                 f"clamped, {records[context]['status']} ({seconds[context]:.1f} s, compile included)")
         base = records["eager"]
         results[name] = {c: _compare(r, base) | {"first_call_s": seconds[c]} for c, r in records.items()}
-        perturbations = {}
-        for input_name in PERTURBED:
-            for eps in EPSILONS:
-                d = traced(problem, guess, *_perturbed(inputs, input_name, eps))
-                p = _with_inputs(problem, *_perturbed(inputs, input_name, eps))
-                reference = records["traced_log_weights_m3_x0"]
-                perturbations[f"{input_name}_{eps}"] = _compare(_record(p, d), reference)
+        perturbations = _perturbations(problem, inputs, lambda moved: traced(problem, guess, *moved),
+                                       records["traced_log_weights_m3_x0"])
         results[name]["perturbations"] = perturbations
         worst = max(abs(v["J_relative_difference"]) for v in perturbations.values())
         spread = max(abs(results[name][c]["J_relative_difference"]) for c in calls)
@@ -308,13 +315,8 @@ def _smooth(problems, guesses, config, sharpness, log) -> dict:
                 "controls_difference_over_range": float(gap.max())}
             if b == sharpness[0]:
                 base = r
-        perturbations = {}
-        for input_name in PERTURBED:
-            for eps in EPSILONS:
-                moved = _perturbed(inputs, input_name, eps)
-                d = traced(problem, guess, *moved, sharpness[0])
-                record = _record(_with_inputs(problem, *moved), d)
-                perturbations[f"{input_name}_{eps}"] = _compare(record, base)
+        perturbations = _perturbations(problem, inputs,
+                                       lambda moved: traced(problem, guess, *moved, sharpness[0]), base)
         worst = max(abs(v["J_relative_difference"]) for v in perturbations.values())
         log(f"{name} smooth b = {_label(sharpness[0])}: perturbations' largest |dJ|/J {worst:.2e}; "
             "against the box "
@@ -356,12 +358,8 @@ def _chattering(problem, config, log) -> dict:
         pitch = states[:, [State.ETA1, State.ETA2]]  # the thrust's direction is lambda_i + eta_i (Eq. 7)
         given_up = controls[:, :2] * (np.cos(pitch) - np.cos(controls[:, 2:] + pitch))
         shed = np.where(at_limit, given_up, np.nan)  # the vertical force the thrust angle gives up, N
-        spread = {}
-        for input_name in PERTURBED:
-            for eps in EPSILONS[:2]:
-                moved = _perturbed(inputs, input_name, eps)
-                d = _TRACED(p, guess, *moved, config)
-                spread[f"{input_name}_{eps}"] = _compare(_record(_with_inputs(p, *moved), d), base)
+        spread = _perturbations(p, inputs, lambda moved: _TRACED(p, guess, *moved, config), base,
+                                EPSILONS[:2])
         worst = max(abs(v["J_relative_difference"]) for v in spread.values())
         results[label] = {"R_scale": list(scale), "J": base["J"], "status": base["status"],
                           "thrust_angles_at_a_limit": [int(n) for n in at_limit.sum(axis=0)],
