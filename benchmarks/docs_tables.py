@@ -1508,6 +1508,22 @@ def solver_contexts(path: str, key: str = "contexts") -> str:
     return "\n".join(lines)
 
 
+def readme_optimum() -> str:
+    """README's which-optimum sentence: the largest move of J under a 1 ulp or 1e-12 input change, hover
+    and tracking (3 s), and the hover with the thrust angles weighted 1e8 times more."""
+    data, chattering = load(OPTIMUM), load(OPTIMUM_CHATTERING)["chattering"]
+
+    def tiny(name):
+        moved = data["contexts"][name]["perturbations"]
+        return max(abs(v["J_relative_difference"]) for k, v in moved.items() if k.endswith(("1ulp", "1e-12")))
+
+    return (f"Which optimum (docs/solver.md): bit-reproducible per program and input; with the paper's "
+            f"weights the hover's thrust angles flip +-25 deg per step, so a 1e-12 input change can "
+            f"move J by {tiny('hover'):.1e} to another optimum (tracking 1 / 2: {tiny('tracking1'):.1e} / "
+            f"{tiny('tracking2'):.1e}; angles weighted 1e8 x: "
+            f"{chattering['thrust-angle R x 1e8']['largest_J_relative_difference']:.1e}; 3 s).")
+
+
 def solver_chattering() -> str:
     """docs/solver.md's hover minima: thrust angles at a limit, their sign switches, the perturbations'
     spread, with R as the paper's and scaled."""
@@ -1607,6 +1623,7 @@ BLOCKS = (
     Block("README.md", "reproduction", readme_reproduction),
     Block("README.md", "gradients", readme_gradients),
     Block("README.md", "speed", readme_speed),
+    Block("README.md", "optimum", readme_optimum),
     Block("docs/performance.md", "iteration", performance_iteration),
     Block("docs/performance.md", "baselines", performance_baselines),
     Block("docs/performance.md", "limits", performance_limits),
